@@ -1,0 +1,50 @@
+# exaug: every target a user needs, nothing installed by hand.
+#   make demo   the whole pipeline on the embedded synthetic worlds
+#   make test   the test suite (what CI runs)
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+EXAUG := $(BIN)/exaug
+STAMP := $(VENV)/.installed
+RUN ?= manifests/runs/demo.yaml
+CAMERA ?=
+WORKERS ?= 2
+
+.PHONY: setup test demo bench lint shards depth-train clean
+
+setup: $(STAMP)
+
+# The venv is rebuilt when the project's dependencies change.  torch is pinned to
+# 2.13.0 (the CPU wheel on this machine's disk); a loose pin would pull a CUDA build.
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	fi
+	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+test: setup
+	$(BIN)/python -m pytest
+
+demo: setup
+	$(EXAUG) run $(RUN) --workers $(WORKERS)
+
+# A new target camera: depth and clouds are reused, only render runs.
+shards: setup
+	@[ -n "$(CAMERA)" ] || { echo "usage: make shards CAMERA=manifests/cameras/NEW.yaml [RUN=...]"; exit 2; }
+	$(EXAUG) run $(RUN) --workers $(WORKERS) --camera $(CAMERA)
+
+bench: setup
+	$(BIN)/python -m exaug.bench --out bench.json
+
+lint: setup
+	$(BIN)/ruff check exaug tests
+
+clean:
+	rm -rf out bench.json

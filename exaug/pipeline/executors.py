@@ -1,0 +1,79 @@
+"""Executors: where a stage's partitions run.
+
+One interface, ``map(fn, stage, keys) -> iterator of fn(stage, key)`` in completion
+order.  A stage never knows which executor runs it, so the same partitions can go
+to a process pool here or to a Ray cluster later (a ``RayExecutor`` only has to
+implement ``map`` with ``ray.remote(fn)``): nothing may rely on shared memory,
+globals or one process.  Results must be small (JSON-able summaries); data goes
+through files in the partition's work folder.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from typing import Callable, Iterable, Iterator
+
+
+class Executor:
+    workers: int = 1
+
+    def map(self, fn: Callable, stage, keys: Iterable[str]) -> Iterator:
+        raise NotImplementedError
+
+
+class SerialExecutor(Executor):
+    """Runs partitions in this process, in order (``--workers 1``)."""
+
+    def map(self, fn, stage, keys):
+        for k in keys:
+            yield fn(stage, k)
+
+
+def _init_worker(threads: int) -> None:
+    # Each worker gets its share of the cores; BLAS/torch pools would otherwise oversubscribe.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        import cv2
+
+        cv2.setNumThreads(threads)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+class LocalExecutor(Executor):
+    """A pool of ``workers`` spawned processes (``--workers N``)."""
+
+    def __init__(self, workers: int = 2):
+        self.workers = max(1, int(workers))
+
+    def map(self, fn, stage, keys):
+        keys = list(keys)
+        if self.workers == 1 or len(keys) <= 1:
+            yield from SerialExecutor().map(fn, stage, keys)
+            return
+        threads = max(1, (os.cpu_count() or 1) // self.workers)
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(threads,)) as pool:
+            pending = {pool.submit(fn, stage, k) for k in keys}
+            try:
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                    for f in done:
+                        yield f.result()  # re-raises a worker's error here
+            finally:
+                for f in pending:
+                    f.cancel()
+
+
+def make_executor(workers: int) -> Executor:
+    return SerialExecutor() if workers <= 1 else LocalExecutor(workers)
