@@ -1,0 +1,67 @@
+"""A small stage used by the runner tests: each partition writes a block of numbers,
+finalize streams them into one zarr store.  ``delay`` slows partitions down so a test
+can kill a run mid-way."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from exaug.pipeline.manifests import Field
+from exaug.pipeline.runner import Input, PartResult, Stage, run_stage
+from exaug.pipeline.stores import StoreWriter
+
+SCHEMA = "exaug.toy/1"
+
+
+class ToyStage(Stage):
+    name = "toy"
+    version = "1"
+    PARAMS = {"n_parts": Field("int", default=6), "scale": Field("float", default=1.0)}
+
+    def partitions(self):
+        return [f"part-{i:03d}" for i in range(self.params["n_parts"])]
+
+    def process(self, key, work):
+        i = int(key.split("-")[1])
+        # Not a param: a slow run must have the same fingerprint as a fast one.
+        time.sleep(float(os.environ.get("EXAUG_TOY_DELAY", "0")))
+        base = 0.0
+        src = self.inputs.get("upstream")
+        if src is not None:
+            base = float((Path(src.path) / "total.txt").read_text())
+        rows = (np.arange(100, dtype=np.float64) + i * 100) * self.params["scale"] + base
+        np.save(work / "rows.npy", rows)
+        return PartResult(counts={"frames_in": 100, "frames_out": 100})
+
+    def finalize(self, results, parts, final):
+        n = sum(r.counts["frames_out"] for r in results.values())
+        w = StoreWriter(final, SCHEMA, attrs={"fingerprint": self.fingerprint()})
+        ap = w.appender("data/x", (n,), np.float64, shard_frames=64)
+        total = 0.0
+        for k in results:
+            rows = np.load(parts[k] / "rows.npy")
+            ap.append(rows)
+            total += float(rows.sum())
+        w.write("meta/episode_ends", np.array([n], dtype=np.int64))
+        w.close()
+        (final / "total.txt").write_text(repr(total))
+        return {}
+
+
+def chain(root: Path, scale: float = 1.0, n_parts: int = 6):
+    a = ToyStage(root / "a.zarr", params={"scale": scale, "n_parts": n_parts})
+    b = ToyStage(root / "b.zarr", inputs={"upstream": Input(root / "a.zarr", producer=a)},
+                 params={"n_parts": 3})
+    return a, b
+
+
+if __name__ == "__main__":  # used by the kill-and-resume test
+    root = Path(sys.argv[1])
+    a, b = chain(root)
+    run_stage(a, progress=False)
+    run_stage(b, progress=False)
