@@ -73,10 +73,22 @@ class Input:
 
     path: Path
     producer: "Stage | None" = None  # the stage that writes it, when it is a stage output
+    store: bool = False  # a finished store made by an earlier run (fingerprint from its _stage.json)
+
+    @classmethod
+    def finished_store(cls, path: str | Path) -> "Input":
+        """An input store that a stage of another run (or a stage CLI command) already wrote."""
+        path = Path(path)
+        if read_report(path) is None:
+            raise StageError(f"{path}: not a finished store (no _stage.json); run the stage that writes it first")
+        return cls(path, store=True)
 
     def fingerprint(self) -> str:
         if self.producer is not None:
             return self.producer.fingerprint()
+        if self.store:
+            rep = read_report(self.path)
+            return rep.get("fingerprint", "unfinished") if rep else "unfinished"
         return raw_fingerprint(self.path)
 
 

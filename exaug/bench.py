@@ -1,0 +1,80 @@
+"""``make bench``: every measured figure of the README, in one table and bench.json.
+
+Each part of the data flow owns a ``bench()`` function next to its code that
+returns a flat dict ``{figure_name: number}`` (medians over repeats, ratios against
+a reference measured in the same run) and optionally ``"tables": {name: markdown}``.
+This module only runs them, writes ``bench.json`` and prints the figures.
+
+    python -m exaug.bench --out bench.json [--only splat,ingest]
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import platform
+import sys
+import time
+import traceback
+
+import click
+
+#: part -> "module:function"; the order is the data flow's.
+BENCHES = {
+    "synth": "exaug.stages.synth:bench",
+    "ingest": "exaug.stages.ingest:bench",
+    "depth": "exaug.stages.depth:bench",
+    "splat": "exaug.pipeline.splat:bench",
+    "render": "exaug.stages.render:bench",
+    "trainer": "exaug.trainer.train:bench",
+}
+
+
+def machine() -> dict:
+    import os
+
+    import torch
+
+    return {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
+            "cuda": torch.cuda.is_available(), "platform": platform.platform()}
+
+
+@click.command()
+@click.option("--out", default="bench.json", show_default=True)
+@click.option("--only", default="", help="Comma-separated parts to run (default: all).")
+def main(out, only):
+    parts = [p for p in BENCHES if not only or p in only.split(",")]
+    results: dict = {"machine": machine(), "figures": {}, "tables": {}, "errors": {}}
+    for part in parts:
+        module, fn = BENCHES[part].split(":")
+        t0 = time.perf_counter()
+        click.echo(f"bench {part} ...", err=True)
+        try:
+            figures = getattr(importlib.import_module(module), fn)()
+        except Exception as e:  # noqa: BLE001 - a failing bench is reported, and fails the run
+            results["errors"][part] = f"{type(e).__name__}: {e}"
+            traceback.print_exc()
+            continue
+        tables = figures.pop("tables", {}) if isinstance(figures, dict) else {}
+        for k, v in figures.items():
+            results["figures"][f"{part}.{k}"] = v
+        for k, v in tables.items():
+            results["tables"][f"{part}.{k}"] = v
+        results["figures"][f"{part}.bench_seconds"] = round(time.perf_counter() - t0, 1)
+    with open(out, "w") as fh:
+        json.dump(results, fh, indent=2, sort_keys=True)
+    width = max((len(k) for k in results["figures"]), default=10)
+    click.echo(f"\n{'figure':<{width}}  value")
+    click.echo(f"{'-' * width}  -----")
+    for k, v in results["figures"].items():
+        click.echo(f"{k:<{width}}  {v:.4g}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    for name, md in results["tables"].items():
+        click.echo(f"\n## {name}\n{md}")
+    for part, err in results["errors"].items():
+        click.echo(f"\nFAILED {part}: {err}", err=True)
+    click.echo(f"\nwrote {out}")
+    sys.exit(1 if results["errors"] else 0)
+
+
+if __name__ == "__main__":
+    main()
