@@ -188,25 +188,37 @@ _INTRINSICS = ("fx", "fy", "cx", "cy")
 #: Per model: (required parameters, optional parameters with defaults).
 CAMERA_MODEL_PARAMS: dict[str, tuple[tuple[str, ...], dict[str, Any]]] = {
     "pinhole": (_INTRINSICS, {"k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0}),
-    "kannala_brandt": (_INTRINSICS, {"k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0}),
+    # max_theta (rad): largest incidence the lens sees; lens_radius (px along u): the
+    # lens circle.  Both optional (None: the whole monotone range of the polynomial).
+    "kannala_brandt": (_INTRINSICS, {"k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0,
+                                     "max_theta": None, "lens_radius": None}),
     "ucm": (_INTRINSICS + ("alpha",), {}),
     "eucm": (_INTRINSICS + ("alpha", "beta"), {}),
     "double_sphere": (_INTRINSICS + ("xi", "alpha"), {}),
-    "equirectangular": ((), {}),
+    # 360 x 180 deg over the image: u = fx * azimuth + cx, v = fy * asin(y / |P|) + cy.
+    # Defaults fx = W / 2pi, fy = H / pi, cx = W/2 - 0.5, cy = H/2 - 0.5 (a crop or resize
+    # of the full panorama sets them explicitly).
+    "equirectangular": ((), {"fx": None, "fy": None, "cx": None, "cy": None}),
     # Two Kannala-Brandt lenses back to back in one image.  fx fy cx cy are the
     # front lens (full-image px); the rear lens has the same focal length and
     # distortion, centred at (cx_rear, cy_rear) (default: cx + width/2, cy).
-    # lens_roll rotates each lens image about its optical axis (the raw Theta S
-    # stream has the lenses turned by 90 degrees); max_theta is each lens's
-    # half field of view (rad).
+    # lens_roll (rad) is how far the front lens image must be turned *clockwise* on
+    # screen to stand upright (the raw Theta S stream: +pi/2); lens_roll_rear the same
+    # for the rear lens (default -lens_roll: the Theta S rear lens needs a
+    # counter-clockwise turn).  max_theta is each lens's half field of view (rad);
+    # lens_radius the lens circle (px along u).
     "dual_fisheye": (
         _INTRINSICS,
         {"k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0, "cx_rear": None, "cy_rear": None,
-         "lens_roll": 0.0, "max_theta": math.radians(95.0), "lens_radius": None},
+         "lens_roll": 0.0, "lens_roll_rear": None, "max_theta": math.radians(95.0), "lens_radius": None},
     ),
     # Depth360 learned lens profile: B slope weights, B bin widths (sum 1),
-    # range (sx, sy) in (0, 1) and offset (ox, oy) in (-1, 1).
-    "learned": ((), {"slopes": None, "widths": None, "sx": None, "sy": None, "ox": 0.0, "oy": 0.0}),
+    # range (sx, sy) (the network's are in (0, 1)) and offset (ox, oy) in (-1, 1), in
+    # Depth360's normalisation x = ox + sx (u - (W-1)/2) / ((W-1)/2).  ellipse
+    # [ex, ey, ax, ay]: the valid-pixel ellipse in those normalised coordinates
+    # (default [ox, oy, sx, sy]: the ellipse inscribed in the image).
+    "learned": ((), {"slopes": None, "widths": None, "sx": None, "sy": None, "ox": 0.0, "oy": 0.0,
+                     "ellipse": None}),
 }
 
 _CAMERA_PARAM_CHECKS: dict[str, Callable[[Any], str | None]] = {
@@ -214,8 +226,10 @@ _CAMERA_PARAM_CHECKS: dict[str, Callable[[Any], str | None]] = {
     "fy": _positive,
     "max_theta": _positive,
     "lens_radius": _positive,
-    "sx": lambda x: None if 0 < x < 1 else f"a value in (0, 1), got {x!r}",
-    "sy": lambda x: None if 0 < x < 1 else f"a value in (0, 1), got {x!r}",
+    # A cropped or resized learned camera may have a range outside the network's (0, 1).
+    "sx": _positive,
+    "sy": _positive,
+    "ellipse": lambda e: None if e[2] > 0 and e[3] > 0 else f"positive ellipse semi-axes, got {e!r}",
 }
 
 
@@ -232,8 +246,9 @@ def camera_schema(model: str) -> dict[str, Field]:
     for p in required:
         schema[p] = Field("float", required=True, check=_CAMERA_PARAM_CHECKS.get(p))
     for p, default in optional.items():
-        kind = "list[float]" if p in ("slopes", "widths") else "float"
-        schema[p] = Field(kind, default=default, check=_CAMERA_PARAM_CHECKS.get(p))
+        kind = "list[float]" if p in ("slopes", "widths", "ellipse") else "float"
+        schema[p] = Field(kind, default=default, check=_CAMERA_PARAM_CHECKS.get(p),
+                          length=4 if p == "ellipse" else None)
     return schema
 
 
@@ -269,6 +284,15 @@ def validate_camera(data: Any, file=None, base: Path | None = None, prefix: str 
         raise ManifestError(file, prefix + "alpha", f"expected a value in [0, 1], got {out['alpha']!r}")
     if model == "eucm" and out["beta"] <= 0:
         raise ManifestError(file, prefix + "beta", f"expected a positive number, got {out['beta']!r}")
+    if model == "equirectangular":
+        defaults = {"fx": out["width"] / (2 * math.pi), "fy": out["height"] / math.pi,
+                    "cx": out["width"] / 2.0 - 0.5, "cy": out["height"] / 2.0 - 0.5}
+        for p, v in defaults.items():
+            if out[p] is None:
+                out[p] = v
+        for p in ("fx", "fy"):
+            if out[p] <= 0:
+                raise ManifestError(file, prefix + p, f"expected a positive number, got {out[p]!r}")
     if model == "dual_fisheye":
         if out["cx_rear"] is None:
             out["cx_rear"] = out["cx"] + out["width"] / 2.0
