@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from typing import Callable, Iterable, Iterator
 
@@ -33,14 +34,12 @@ class SerialExecutor(Executor):
 
 def _init_worker(threads: int) -> None:
     # Each worker gets its share of the cores; BLAS/torch pools would otherwise oversubscribe.
+    # The variables cover libraries a partition imports later; importing torch here
+    # would cost every worker a second of start-up even for stages that never use it.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
-    try:
-        import torch
-
-        torch.set_num_threads(threads)
-    except ImportError:  # pragma: no cover
-        pass
+    if "torch" in sys.modules:  # pragma: no cover - only when a start method copies modules
+        sys.modules["torch"].set_num_threads(threads)
     try:
         import cv2
 

@@ -37,8 +37,14 @@ SHARD_SCHEMA = "exaug.shard/1"
 DEFAULT_SHARD_FRAMES = 256
 
 
-def default_compressor():
-    return BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+def default_compressor(dtype=None):
+    """Blosc-zstd.  Bytes (images, masks) get level 1 without shuffling: measured on
+    416x128 frames it is 1.5x faster than level 3 + bitshuffle and compresses better
+    (0.69 vs 0.94), and image writing is what finalize spends its time on.  Wider
+    types (depth, poses) keep byte shuffling, which is what makes floats compress."""
+    if dtype is not None and np.dtype(dtype).itemsize == 1:
+        return BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle")
+    return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
 
 
 class ArrayAppender:
@@ -105,7 +111,7 @@ class StoreWriter:
             shards = None
         return self.root.create_array(
             name, shape=shape, dtype=dtype, chunks=chunks, shards=shards,
-            compressors=default_compressor(), fill_value=0 if np.dtype(dtype).kind != "f" else np.nan,
+            compressors=default_compressor(dtype), fill_value=0 if np.dtype(dtype).kind != "f" else np.nan,
         )
 
     def appender(self, name: str, shape: tuple, dtype, per_frame: bool = True, **kw) -> ArrayAppender:
@@ -193,6 +199,39 @@ class EpisodeStore(ReplayStore):
 
     SCHEMA = EPISODES_SCHEMA
 
+    def rgb(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of global frame ``i`` at the working size."""
+        return np.asarray(self.data["rgb"][int(i)])
+
+    def frames(self, a: int, b: int) -> np.ndarray:
+        """(b - a, H, W, 3) uint8 RGB of global frames [a, b) (e.g. one episode's bounds)."""
+        return np.asarray(self.data["rgb"][int(a):int(b)])
+
+    @property
+    def has_depth_true(self) -> bool:
+        return "depth_true" in self.data
+
+    def depth_true(self, i: int) -> np.ndarray:
+        """(H, W) float32 true z-depth [m] of frame ``i`` (NaN: no depth); synthetic datasets only."""
+        if not self.has_depth_true:
+            raise StoreError(f"{self.path}: no data/depth_true (only synthetic datasets with _truth have it)")
+        return np.asarray(self.data["depth_true"][int(i)], dtype=np.float32)
+
+    def camera(self, episode: int | None = None):
+        """The source camera at the working size, with its mount on the robot (a ``Camera``).
+
+        Sources with different intrinsics (KITTI sequences 00-02 vs 04-10) give one camera per
+        episode (``attrs["camera_per_episode"]``): then pass ``episode``; without it this raises
+        rather than hand back the wrong intrinsics.
+        """
+        from .cameras import Camera
+
+        if self.attrs.get("camera_per_episode"):
+            if episode is None:
+                raise StoreError(f"{self.path}: episodes have different cameras; ask for camera(episode=e)")
+            return Camera.from_manifest(self.attrs["episodes"][int(episode)]["camera"])
+        return Camera.from_manifest(self.attrs["camera"])
+
 
 class DepthStore(ReplayStore):
     """Per-frame z-depth (``exaug.depth/1``), aligned frame by frame with an episode store."""
@@ -203,37 +242,58 @@ class DepthStore(ReplayStore):
 class ShardStore(ReplayStore):
     """Target-camera training shards (``exaug.shard/1``): the trainer's only input.
 
-    Layout (N frames, E episodes, P cloud points in all)::
+    Written by ``exaug.stages.render.RenderStage``.  Layout (N frames, E episodes,
+    P cloud points in all)::
 
-        data/image       (N, h, w, 3) uint8   synthetic target-camera view
-        data/valid       (N, h, w)    bool    pixels that received colour
-        data/time        (N,) float64 s
-        data/pose        (N, 3) float64       [x, y, yaw] odometry frame, m / rad
-        data/vel         (N, 2) float64       measured [v, w], m/s, rad/s
-        data/cmd         (N, 2) float64       commanded [v, w] (NaN unknown)
-        data/collision   (N,) bool
+        data/image        (N, h, w, 3) uint8  synthetic target-camera view (a dual
+                                              fisheye target: both lenses side by side)
+        data/valid        (N, h, w)    bool   pixels that received colour
+        data/time         (N,) float64 s
+        data/pose         (N, 3) float64      [x, y, yaw] odometry frame, m / rad
+        data/vel          (N, 2) float64      measured [v, w], m/s, rad/s
+        data/cmd          (N, 2) float64      commanded [v, w] (NaN unknown)
+        data/collision    (N,) bool
+        data/source_frame (N,) int64          frame index in its source file
+        data/episode      (N,) int64          episode index of each frame
         meta/episode_ends (E,) int64
-        clouds/points    (P, 3) float32       robot frame of the frame's own pose, m:
+        clouds/points     (P, 3) float32      robot frame of the frame's own pose, m:
                                               source-frame points in the collision
                                               height band, within the cloud radius
-        clouds/weights   (P,) float32         the appendix's area weights w^g, m^2
-        clouds/offsets   (N+1,) int64         frame i's points: [offsets[i], offsets[i+1])
+        clouds/weights    (P,) float32        the appendix's area weights w^g, m^2
+        clouds/offsets    (N+1,) int64        frame i's points: [offsets[i], offsets[i+1])
 
-    Attributes: schema, camera (manifest dict), camera_name, dataset, rate (Hz),
-    robot (manifest dict), pair_window, depth_estimator, depth_metric,
-    height_band [lo, hi] (m), cloud_radius (m), fingerprints, provenance.
+    Image-like arrays have one-frame chunks inside zarr shards of ``block_frames``
+    frames (256), each written whole by one writer; the ragged cloud arrays have
+    chunks of 16384 points.
+
+    Attributes: schema, camera (target manifest dict), camera_name, dataset,
+    format, rate (Hz), robot (manifest dict), pair_window, source_camera,
+    depth_estimator, depth_metric, depth_scale, scale_source, height_band
+    [lo, hi] (m), cloud_radius (m), method (paper | nearest), truth (the
+    synthetic ``_truth`` folder relative to the shard's parent, or null),
+    episodes (copied from the episode store), inputs (input stores relative to
+    the shard's parent), fingerprint, fingerprints, provenance.
     """
 
     SCHEMA = SHARD_SCHEMA
 
     def __init__(self, path: str | Path, require_finished: bool = True):
         super().__init__(path, require_finished)
+        if "clouds" not in self.root:
+            raise StoreError(f"{self.path}: no clouds group: not a complete {SHARD_SCHEMA} store")
         self.clouds = self.root["clouds"]
         self.cloud_offsets = np.asarray(self.clouds["offsets"][:], dtype=np.int64)
+        if len(self.cloud_offsets) != self.n_frames + 1:
+            raise StoreError(f"{self.path}: clouds/offsets has {len(self.cloud_offsets)} entries, "
+                             f"expected frames + 1 = {self.n_frames + 1}")
 
     def image(self, i: int) -> np.ndarray:
         """(h, w, 3) uint8 target view of frame ``i``."""
         return np.asarray(self.data["image"][int(i)])
+
+    def valid(self, i: int) -> np.ndarray:
+        """(h, w) bool: the pixels of frame ``i`` that received colour."""
+        return np.asarray(self.data["valid"][int(i)])
 
     def cloud(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``'s J_geo cloud: points (P_i, 3) float32 robot frame [m], weights (P_i,) float32."""
