@@ -1,0 +1,8 @@
+"""The trainer: a separate consumer of shard stores (it reads them only through ``ShardStore``).
+
+Modules: ``dataset`` (ShardDataset, collate), ``policy`` (pi_theta), ``objective`` (J and its
+terms), ``train`` (``train(config) -> run_dir``, ``exaug train``), ``evaluate``
+(``evaluate(config) -> dict``, ``exaug evaluate``), ``plots`` (bird's-eye views), ``bench``
+(``bench() -> dict`` for ``make bench``), ``synthetic`` (small shard stores for tests).
+Imported lazily: ``import exaug.trainer`` costs nothing.
+"""

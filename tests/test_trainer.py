@@ -1,0 +1,209 @@
+"""The trainer end to end on tiny synthetic shard stores: pairs, mixing, policy limits,
+training with resume, evaluation tables and the conditioning check."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from exaug.cli import main as cli
+from exaug.pipeline.errors import StoreError
+from exaug.pipeline.manifests import ManifestError
+from exaug.trainer.dataset import ShardDataset, ShardSource, collate
+from exaug.trainer.evaluate import TruthScenes, evaluate
+from exaug.trainer.geometry import relative_pose
+from exaug.trainer.objective import cylinder_mask
+from exaug.trainer.policy import Policy
+from exaug.trainer.synthetic import write_synthetic_shard
+from exaug.trainer.train import load_policy, train
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shards")
+    gs = write_synthetic_shard(d / "gs.zarr", dataset="gs", episodes=3, frames=20, size=(32, 32), rate=3.0,
+                               pair_window=12, seed=1)
+    kitti = write_synthetic_shard(d / "kitti.zarr", dataset="kitti", episodes=2, frames=20, size=(48, 40),
+                                  rate=10.0, pair_window=2, speed=1.0, seed=2, with_truth=False)
+    return gs, kitti
+
+
+def _poses(path):
+    from exaug.pipeline.stores import ShardStore
+
+    s = ShardStore(path)
+    return np.asarray(s.data["pose"][:]), s.episode_of(np.arange(s.n_frames))
+
+
+def test_sample_keys_goal_pose_and_pair_window(shards):
+    gs, kitti = shards
+    ds = ShardDataset([gs, kitti], n_steps=8, seed=3, image_size=(32, 32))
+    poses = [_poses(gs), _poses(kitti)]
+    for i in range(60):
+        x = ds[i]
+        s, c, g = int(x["source"]), int(x["frame_c"]), int(x["frame_g"])
+        pose, ep = poses[s]
+        assert ep[c] == ep[g], "a pair never crosses an episode boundary"
+        assert 1 <= g - c <= (12 if s == 0 else 2), "goal at most N_p frames ahead (12 GS, 2 KITTI)"
+        assert x["goal_pose"].numpy() == pytest.approx(relative_pose(pose[c], pose[g]), abs=1e-5)
+        assert 0.0 <= x["radius"] <= 1.0 and 0.5 <= x["w_limit"] <= 1.5
+        assert x["image_c"].shape == (3, 32, 32) and x["image_c"].dtype == torch.uint8
+        assert x["cloud_points"].shape[1] == 3 and len(x["cloud_points"]) == len(x["cloud_weights"])
+        assert x["vel_target"].shape == (8, 2)
+    # dt spans the whole window: N_p / (rate * N_s)
+    assert ds.index[0].dt == pytest.approx(12 / (3.0 * 8)) and ds.index[1].dt == pytest.approx(2 / (10.0 * 8))
+
+
+def test_samples_are_reproducible_and_seeded(shards):
+    a = ShardDataset([shards[0]], seed=5)[7]
+    b = ShardDataset([shards[0]], seed=5)[7]
+    c = ShardDataset([shards[0]], seed=6)[7]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in ("radius", "frame_c", "w_limit"))
+
+
+def test_weights_set_the_mixture(shards):
+    ds = ShardDataset([ShardSource(shards[0], weight=3.0), ShardSource(shards[1], weight=1.0)], seed=0)
+    frac = np.mean([ds.draw(i)[0] == 0 for i in range(2000)])
+    assert frac == pytest.approx(0.75, abs=0.04)
+
+
+def test_held_out_episodes_are_disjoint_from_training(shards):
+    train_ds = ShardDataset([shards[0]], split="train")
+    test_ds = ShardDataset([shards[0]], split="test")
+    _, ep = _poses(shards[0])
+    tr = {int(ep[train_ds.draw(i)[1]]) for i in range(300)}
+    te = {int(ep[test_ds.draw(i)[1]]) for i in range(300)}
+    assert te == {2} and tr == {0, 1}  # 3 episodes, holdout 0.2 -> the last one
+
+
+def test_collate_pads_clouds_with_a_mask(shards):
+    ds = ShardDataset([shards[0]], seed=0)
+    samples = [ds[i] for i in range(5)]
+    b = collate(samples)
+    n = [len(s["cloud_points"]) for s in samples]
+    assert b["cloud_points"].shape == (5, max(n), 3)
+    assert b["cloud_valid"].sum(dim=1).tolist() == n
+    assert b["cloud_weights"][~b["cloud_valid"]].abs().sum() == 0
+
+
+def test_policy_respects_the_limits_and_r_s_prime_only_moves_traversability():
+    torch.manual_seed(0)
+    p = Policy(n_steps=5, width=0.25, hidden=32).eval()
+    B = 6
+    img = torch.randint(0, 255, (B, 3, 24, 40), dtype=torch.uint8)
+    r, wl = torch.rand(B), 0.5 + torch.rand(B)
+    vmax, dt = torch.full((B,), 0.7), torch.full((B,), 0.4)
+    with torch.no_grad():
+        o = p(img, img.flip(0), r, wl, vmax, dt)
+        o2 = p(img, img.flip(0), r, wl, vmax, dt, radius_trav=r + 0.5)
+    v, w = o["vel"][..., 0], o["vel"][..., 1]
+    assert (v >= 0).all() and (v <= 0.7).all() and (w.abs() <= wl[:, None]).all()
+    assert o["waypoints"].shape == (B, 5, 3) and ((o["trav"] > 0) & (o["trav"] < 1)).all()
+    assert torch.equal(o["vel"], o2["vel"]) and not torch.equal(o["trav"], o2["trav"])
+
+
+def _cfg(stores, out, **kw):
+    cfg = {"out": str(out), "shards": [{"path": str(stores[0]), "weight": 2.0}, str(stores[1])], "steps": 6,
+           "batch_size": 4, "image_size": [32, 32], "model": {"width": 0.25, "hidden": 32}, "workers": 0,
+           "log_every": 2, "checkpoint_every": 3}
+    cfg.update(kw)
+    return cfg
+
+
+def test_train_writes_a_run_and_resumes_to_the_same_weights(shards, tmp_path):
+    full = train(_cfg(shards, tmp_path / "full"), progress=False)
+    lines = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [2, 4, 6]
+    assert all(math.isfinite(r["loss"]) and r["steps_per_s"] > 0 for r in lines)
+    assert {"pose", "geo", "diff", "trav", "total"} <= set(lines[0])
+    assert (full / "checkpoints" / "step_0000003.pt").is_file() and (full / "model.pt").is_file()
+    # Interrupted after 3 steps, then resumed: the same weights as the uninterrupted run.
+    half = train(_cfg(shards, tmp_path / "half", steps=3), progress=False)
+    resumed = train(_cfg(shards, half, steps=6), progress=False)
+    a, _ = load_policy(full)
+    b, _ = load_policy(resumed)
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.allclose(x.float(), y.float(), atol=1e-5), k
+    # A finished run of the same config is a cache hit (the summary is not rewritten).
+    mtime = (full / "train.json").stat().st_mtime_ns
+    train(_cfg(shards, tmp_path / "full"), progress=False)
+    assert (full / "train.json").stat().st_mtime_ns == mtime
+
+
+def test_train_refuses_bad_configs(shards, tmp_path):
+    with pytest.raises(ManifestError, match="variant"):
+        train(_cfg(shards, tmp_path / "x", variant="fancy"))
+    with pytest.raises(ManifestError, match="stepz"):
+        train(_cfg(shards, tmp_path / "x", stepz=3))
+    with pytest.raises(StoreError, match="not a store"):
+        train(_cfg(shards, tmp_path / "x", shards=[str(tmp_path / "missing.zarr")]))
+    (tmp_path / "bad.yaml").write_text("shards: [a.zarr]\nvariant: nope\n")
+    r = CliRunner().invoke(cli, ["train", str(tmp_path / "bad.yaml")])
+    assert r.exit_code == 2 and "variant" in r.output
+
+
+def test_collision_check_against_the_true_mesh(shards):
+    # GS episode 0's first box stands 0.65 m left of its path at 35 % of the episode (a 0.4 m cube,
+    # near face 0.45 m from the path).  Seen from that frame's pose, in its robot frame:
+    from exaug.trainer.synthetic import DEFAULT_BOXES
+
+    frac, side, half, _ = DEFAULT_BOXES[0]
+    f = int(frac * 19)
+    truth = TruthScenes([shards[0]], density=400.0)
+    pts = torch.from_numpy(truth.points(0, f, reach=4.0))[None]
+    valid = torch.ones(pts.shape[:2], dtype=torch.bool)
+    wp = torch.tensor([[[0.0, side, 0.0], [0.0, -0.3, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    m, _ = cylinder_mask(wp, pts, valid, torch.tensor([0.35]))
+    # inside the box: hit; 0.3 m to the right: clear; on the path with r = 0.35 < 0.45: clear
+    assert m.any(dim=2)[0].tolist()[:3] == [True, False, False]
+    # on the path with r = 0.5 > 0.45 (box edges are at 0.45 m and the box is axis-aligned, so
+    # allow the rotation of the path): hit
+    m, _ = cylinder_mask(wp, pts, valid, torch.tensor([0.6]))
+    assert m.any(dim=2)[0, 2]
+
+
+def test_evaluate_writes_both_tables_and_the_conditioning_check(shards, tmp_path):
+    full = train(_cfg(shards, tmp_path / "full"), progress=False)
+    imit = train(_cfg(shards, tmp_path / "imit", variant="imitation"), progress=False)
+    res = evaluate({
+        "out": str(tmp_path / "eval"), "shards": [str(shards[0])], "samples": 24, "batch_size": 12,
+        "robot": {"name": "vizbot", "radius": 0.35, "w_max": 0.8},
+        "methods": [{"label": "Random", "kind": "random"}, {"label": "Imitation Learning", "run": str(imit)},
+                    {"label": "ExAug (full)", "run": str(full)}],
+        "dataset_ablation": [{"datasets": ["gs", "kitti"], "run": str(full)}],
+        "conditioning": {"run": str(full), "samples": 8, "plots": 1, "radii": [0.1, 1.0], "w_limits": [0.5, 1.5]},
+    })
+    assert [r["label"] for r in res["table_a"]] == ["Random", "Imitation Learning", "ExAug (full)"]
+    for r in res["table_a"] + res["table_c"]:
+        assert 0 <= r["pga"] <= 1 and 0 <= r["pcf"] <= 1 and math.isfinite(r["j_dagger"])
+    assert res["table_a"][0]["pta"] is None and 0 <= res["table_a"][2]["pta"] <= 1
+    assert res["pcf_source"] == "true world mesh"
+    c = res["conditioning"]
+    assert len(c["clearance_m"]) == 2 and len(c["turning_rad"]) == 2
+    # |w| <= w_l by construction, so a tighter limit can never turn more.
+    assert c["turning_rad"][0] <= c["turning_rad"][1] + 1e-9
+    md = (tmp_path / "eval" / "tables.md").read_text()
+    assert "Table I[a]" in md and "Table I[c]" in md and "| ✓ |   | ✓ |" in md
+    assert json.loads((tmp_path / "eval" / "tables.json").read_text())["table_a"][2]["label"] == "ExAug (full)"
+    assert (tmp_path / "eval" / "conditioning.png").stat().st_size > 1000
+
+
+def test_fast_frame_reader_returns_what_zarr_returns(shards):
+    from exaug.pipeline.stores import ShardStore
+    from exaug.trainer.dataset import FrameReader
+
+    store = ShardStore(shards[1])
+    r = FrameReader(store.path, "data/image", store.data["image"])
+    assert r.fast
+    for i in (0, 7, 39):
+        assert np.array_equal(r[i], np.asarray(store.data["image"][i]))
+    # Uncached and cached datasets deliver identical samples.
+    a = ShardDataset([shards[1]], seed=4, cache_mb=0)[3]
+    b = ShardDataset([shards[1]], seed=4, cache_mb=64)[3]
+    assert torch.equal(a["image_c"], b["image_c"]) and torch.equal(a["image_g"], b["image_g"])
