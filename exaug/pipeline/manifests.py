@@ -432,11 +432,37 @@ RUN_SCHEMA = {
     "target_cameras": Field("list[str]", default=[]),
     "depth": Field("mapping", default={}),
     "params": Field("mapping", default={}),
+    "experiments": Field("mapping"),
     "description": Field("str"),
 }
 
+#: The paper's offline evaluation (Table I[a], I[c], Fig. 6) as run by ``exaug run``.
+EXPERIMENTS_SCHEMA = {
+    "robot": Field("path", required=True),  # the held-out evaluation robot (Vizbot role)
+    "table_a": Field("mapping"),
+    "table_c": Field("mapping"),
+    "conditioning": Field("mapping"),
+    "evaluate": Field("mapping", default={}),  # settings passed to the evaluator (samples, seed, ...)
+}
+TABLE_A_SCHEMA = {
+    "train_camera": Field("str", required=True),  # name of one of the run's target cameras
+    "eval_camera": Field("path", required=True),  # held-out camera manifest
+    "imitation_datasets": Field("list[str]", default=["gs"]),  # the paper's IL uses raw GS images
+}
+ALL_SUBSETS = [["gs", "recon", "kitti"], ["gs", "recon"], ["gs", "kitti"], ["recon", "kitti"],
+               ["gs"], ["recon"], ["kitti"]]
+TABLE_C_SCHEMA = {
+    "train_camera": Field("str", required=True),
+    "eval_camera": Field("path", required=True),
+    "subsets": Field("any", default=ALL_SUBSETS),
+}
+CONDITIONING_SCHEMA = {
+    "radii": Field("list[float]", default=[0.1, 0.4, 0.7, 1.0]),
+    "w_limits": Field("list[float]", default=[0.5, 1.0, 1.5]),
+}
+
 #: Stage names whose params a run manifest may set.
-RUN_PARAM_STAGES = ("synth", "ingest", "depth", "render", "train", "evaluate", "export")
+RUN_PARAM_STAGES = ("synth", "ingest", "depth", "clouds", "render", "train", "evaluate", "export")
 
 
 @dataclass
@@ -449,6 +475,34 @@ class RunManifest:
     depth: dict
     params: dict
     file: Path
+    experiments: dict | None = None
+
+
+def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str], dataset_names: list[str]) -> dict:
+    e = validate(d, EXPERIMENTS_SCHEMA, run_file, base, "experiments.")
+    e["robot"] = load_robot(e["robot"])
+    for key, schema in (("table_a", TABLE_A_SCHEMA), ("table_c", TABLE_C_SCHEMA)):
+        if e[key] is None:
+            continue
+        t = validate(e[key], schema, run_file, base, f"experiments.{key}.")
+        if t["train_camera"] not in camera_names:
+            raise ManifestError(run_file, f"experiments.{key}.train_camera",
+                                f"expected one of the run's target cameras ({', '.join(camera_names)}), "
+                                f"got {t['train_camera']!r}")
+        t["eval_camera"] = load_camera(t["eval_camera"])
+        subsets = t.get("subsets", [t.get("imitation_datasets")])
+        if not isinstance(subsets, list) or not all(isinstance(x, list) and x for x in subsets):
+            raise ManifestError(run_file, f"experiments.{key}.subsets", "expected a list of dataset-name lists")
+        for sub in subsets:
+            for name in sub:
+                if name not in dataset_names:
+                    raise ManifestError(run_file, f"experiments.{key}", f"expected dataset names of the run "
+                                        f"({', '.join(dataset_names)}), got {name!r}")
+        e[key] = t
+    if e["conditioning"] is not None:
+        e["conditioning"] = validate(e["conditioning"], CONDITIONING_SCHEMA, run_file, base,
+                                     "experiments.conditioning.")
+    return e
 
 
 def load_run(path: str | Path, extra_cameras: list[str | Path] = ()) -> RunManifest:
@@ -482,7 +536,10 @@ def load_run(path: str | Path, extra_cameras: list[str | Path] = ()) -> RunManif
             raise ManifestError(path, f"params.{k}", f"unknown stage; expected one of {', '.join(RUN_PARAM_STAGES)}")
         if not isinstance(v, dict):
             raise ManifestError(path, f"params.{k}", _type_error("a mapping of stage params", v))
+    experiments = None
+    if d["experiments"] is not None:
+        experiments = load_experiments(d["experiments"], path, base, [c["name"] for c in cams], names)
     return RunManifest(
         name=d["name"] or path.stem, out=d["out"], datasets=datasets, target_cameras=cams,
-        target_camera_files=cam_files, depth=depth, params=params, file=path,
+        target_camera_files=cam_files, depth=depth, params=params, file=path, experiments=experiments,
     )

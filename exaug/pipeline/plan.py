@@ -16,6 +16,15 @@ Output paths (``OUT`` is the run manifest's ``out``)::
     OUT/depth/<dataset>/<estimator>.zarr     exaug.depth/1
     OUT/clouds/<dataset>/<estimator>.zarr    exaug.clouds/1
     OUT/shards/<camera>/<dataset>.zarr       exaug.shard/1
+    OUT/train/<policy>/                      the trainer's run folders
+    OUT/eval/                                tables.md, tables.json, conditioning.png
+
+With an ``experiments`` section the run also trains and evaluates the paper's offline
+comparison (Table I[a]: Random, Imitation Learning, ExAug without view augmentation,
+without J_geo, full; Table I[c]: dataset subsets; Fig. 6: conditioning) on held-out
+episodes seen through held-out cameras by a held-out robot (the Vizbot role).
+"Without view augmentation" and imitation learning train on the *source* views: shards
+rendered with each dataset's own camera at its own mount (camera name ``source``).
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ import click
 
 from .cliutil import handle_errors, on_error_option, workers_option
 from .executors import make_executor
-from .manifests import RunManifest, load_run
+from .manifests import ManifestError, RunManifest, load_run
 from .runner import Input, Stage, format_skips, run_stage, summary_table
 
 
@@ -52,10 +61,10 @@ def build_plan(run: RunManifest) -> Plan:
     from exaug.stages.clouds import CloudStage
     from exaug.stages.depth import DepthStage
     from exaug.stages.ingest import IngestStage
-    from exaug.stages.render import RenderStage
     from exaug.stages.synth import SynthStage
 
     plan = Plan(run)
+    renders: dict[str, tuple[Input, Input, Input]] = {}
     out = run.out
     est = run.depth["estimator"]
     for ds in run.datasets:
@@ -76,17 +85,103 @@ def build_plan(run: RunManifest) -> Plan:
                            config={"estimator": est, "scale": run.depth.get("scale")}, label=f"depth:{ds.name}")
         dp = Input(depth.out, producer=depth)
         clouds = CloudStage(out / "clouds" / ds.name / f"{est}.zarr", inputs={"episodes": ep, "depth": dp},
-                            params=_params(run, "render"), label=f"clouds:{ds.name}")
+                            params=_params(run, "clouds"), label=f"clouds:{ds.name}")
         plan.stages += [ingest, depth, clouds]
+        renders[ds.name] = (ep, dp, Input(clouds.out, producer=clouds))
         for cam in run.target_cameras:
-            render = RenderStage(out / "shards" / cam["name"] / f"{ds.name}.zarr",
-                                 inputs={"episodes": ep, "depth": dp, "clouds": Input(clouds.out, producer=clouds)},
-                                 params=_params(run, "render"),
-                                 config={"camera": cam, "camera_name": cam["name"]},
-                                 label=f"render:{cam['name']}/{ds.name}")
-            plan.stages.append(render)
-            plan.shards[(cam["name"], ds.name)] = render.out
+            _render(plan, run, ds.name, renders[ds.name], cam, cam["name"])
+    if run.experiments:
+        add_experiments(plan, run, renders)
     return plan
+
+
+def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | None, name: str) -> Input:
+    """A render stage for (camera, dataset), added once; ``camera=None`` is the dataset's source camera."""
+    from exaug.stages.render import RenderStage
+
+    key = (name, ds_name)
+    for st in plan.stages:
+        if st.name == "render" and (st.config.get("camera_name"), st.out.stem) == key:
+            return Input(st.out, producer=st)
+    ep, dp, cl = inputs
+    st = RenderStage(run.out / "shards" / name / f"{ds_name}.zarr",
+                     inputs={"episodes": ep, "depth": dp, "clouds": cl}, params=_params(run, "render"),
+                     config={"camera": camera, "camera_name": name}, label=f"render:{name}/{ds_name}")
+    plan.stages.append(st)
+    plan.shards[key] = st.out
+    return Input(st.out, producer=st)
+
+
+def train_settings(run: RunManifest) -> dict:
+    """params.train: the trainer's settings (validated by the trainer); paths and variants are the plan's."""
+    from exaug.trainer.train import DEFAULTS
+
+    settings = _params(run, "train")
+    allowed = set(DEFAULTS) - {"out", "shards", "variant", "name"}
+    for k in settings:
+        if k not in allowed:
+            raise ManifestError(run.file, f"params.train.{k}", f"unknown train setting; expected one of "
+                                f"{', '.join(sorted(allowed))}")
+    return settings
+
+
+def add_experiments(plan: Plan, run: RunManifest, renders: dict) -> None:
+    from exaug.stages.policy import EvaluateStage, TrainStage
+
+    ex = run.experiments
+    settings = train_settings(run)
+    policies: dict[str, Stage] = {}
+
+    def policy(name: str, variant: str, camera: str, datasets: list[str]) -> str:
+        if name not in policies:
+            inputs = {}
+            for ds in datasets:
+                cam = next((c for c in run.target_cameras if c["name"] == camera), None)
+                inputs[f"shard:{camera}/{ds}"] = _render(plan, run, ds, renders[ds], cam, camera)
+            st = TrainStage(run.out / "train" / name, inputs=inputs,
+                            config={"variant": variant, "train": settings}, label=f"train:{name}")
+            plan.stages.append(st)
+            policies[name] = st
+        return name
+
+    all_ds = [d.name for d in run.datasets]
+    methods, ablation, cond = [], [], None
+    eval_inputs: dict[str, Input] = {}
+    cam_a = cam_c = None
+    if ex.get("table_a"):
+        a = ex["table_a"]
+        cam_a = a["eval_camera"]["name"]
+        methods = [
+            {"label": "Random", "kind": "random"},
+            {"label": "Imitation Learning",
+             "policy": policy("imitation", "imitation", "source", a["imitation_datasets"])},
+            {"label": "ExAug wo data aug.", "policy": policy("no-aug", "no-aug", "source", all_ds)},
+            {"label": "ExAug wo geo. loss", "policy": policy(f"no-geo-{a['train_camera']}", "no-geo",
+                                                             a["train_camera"], all_ds)},
+            {"label": "ExAug (full)", "policy": policy(f"full-{a['train_camera']}", "full", a["train_camera"], all_ds)},
+        ]
+        for ds in all_ds:
+            eval_inputs[f"eval_a:{ds}"] = _render(plan, run, ds, renders[ds], a["eval_camera"], cam_a)
+        if ex.get("conditioning"):
+            cond = dict(ex["conditioning"], policy=f"full-{a['train_camera']}")
+    if ex.get("table_c"):
+        c = ex["table_c"]
+        cam_c = c["eval_camera"]["name"]
+        for sub in c["subsets"]:
+            tag = "+".join(sub)
+            ablation.append({"datasets": list(sub),
+                             "policy": policy(f"full-{c['train_camera']}-{tag}", "full", c["train_camera"], sub)})
+        for ds in all_ds:
+            eval_inputs[f"eval_c:{ds}"] = _render(plan, run, ds, renders[ds], c["eval_camera"], cam_c)
+    inputs = dict(eval_inputs)
+    for name, st in policies.items():
+        inputs[f"policy:{name}"] = Input(st.out, producer=st)
+    robot = ex["robot"]
+    plan.stages.append(EvaluateStage(
+        run.out / "eval", inputs=inputs, label="evaluate",
+        config={"robot": {"name": robot["name"], "radius": robot["radius"], "w_max": robot["w_max"]},
+                "methods": methods, "ablation": ablation, "conditioning": cond,
+                "settings": dict(ex.get("evaluate") or {}), "camera_a": cam_a, "camera_c": cam_c}))
 
 
 @click.command("run")

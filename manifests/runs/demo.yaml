@@ -12,3 +12,14 @@ target_cameras:
   - ../cameras/theta_s_spherical.yaml
 depth:
   estimator: gt
+params:
+  train: {steps: 300, batch_size: 16, image_size: [64, 64], model: {width: 0.5, hidden: 128}, workers: 1,
+          checkpoint_every: 100}
+# The paper's offline comparison on held-out episodes, seen by held-out cameras on a held-out
+# robot (the Vizbot role): Table I[a] (spherical), Table I[c] (narrow FoV), Fig. 6.
+experiments:
+  robot: ../robots/vizbot.yaml
+  table_a: {train_camera: theta_s_spherical, eval_camera: ../cameras/vizbot_spherical.yaml}
+  table_c: {train_camera: realsense_d435i, eval_camera: ../cameras/vizbot_realsense.yaml}
+  conditioning: {radii: [0.1, 0.4, 0.7, 1.0], w_limits: [0.5, 1.0, 1.5]}
+  evaluate: {samples: 256}
