@@ -71,7 +71,8 @@ def build_plan(run: RunManifest) -> Plan:
         producer = None
         if ds.synth is not None:
             producer = SynthStage(ds.source, params=_params(run, "synth"),
-                                  config={"dataset": ds.format, **ds.synth}, label=f"synth:{ds.name}")
+                                  config={"dataset": ds.format, **ds.synth, "camera": ds.camera, "robot": ds.robot},
+                                  label=f"synth:{ds.name}")
             plan.stages.append(producer)
         ingest = IngestStage(out / "episodes" / f"{ds.name}.zarr",
                              inputs={"source": Input(ds.source, producer=producer)},
