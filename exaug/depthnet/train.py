@@ -1,0 +1,406 @@
+"""``depth-train``: monodepth2-style self-supervised depth + pose, with ExAug's additions.
+
+Per step, for a batch of target frames t with neighbours t-1, t+1 (same episode):
+
+* depth network (ResNet-18 encoder, multi-scale disparity decoder, learned-camera
+  head) on frame t; pose network on the pairs (t-1, t) and (t, t+1);
+* each source frame is warped into t through the predicted depth, camera and pose;
+  loss = per-pixel minimum of 0.85 SSIM + 0.15 L1 over the sources, auto-masked
+  against the unwarped sources, + 1e-3 edge-aware smoothness / 2^scale, averaged
+  over scales 0..3 (disparities upsampled to full resolution);
+* + ``pose_weight`` x L1 between predicted and odometry camera motions (planar
+  relative pose of ``data/pose`` through the camera mount): this is what makes the
+  depth metric;
+* camera: ``learned`` (Depth360 head, per image) or ``calibrated`` (the episode
+  store's camera, fixed).
+
+Checkpoints (``OUT/checkpoint.pt``) hold the networks, the optimiser, the step and
+the full config; ``--resume`` continues from one.  ``OUT/log.jsonl`` gets one line
+per logged step and per validation (metrics of :mod:`exaug.depthnet.metrics` on the
+held-out episodes' ``data/depth_true``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from exaug.pipeline.errors import StageError
+
+from .camera import FixedCamera, LearnedCamera, odometry_camera_motion, to_grid
+from .decoder import DepthDecoderLearnedCamera, disp_to_depth
+from .losses import min_reprojection_loss, pose_loss, smoothness_loss, warp
+from .metrics import DepthEvaluator, episode_splits
+from .posenet import PoseNet
+from .resnet import ResnetEncoder
+
+CHECKPOINT = "checkpoint.pt"
+LOG = "log.jsonl"
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; stored in every checkpoint."""
+
+    episodes: list[str] = field(default_factory=list)  # episode store paths
+    width: int = 416
+    height: int = 128
+    scales: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
+    num_bins: int = 16
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    frame_stride: int = 1  # neighbours are t - stride, t + stride
+    batch: int = 8
+    lr: float = 1e-4
+    steps: int = 0  # 0: use epochs
+    epochs: int = 1
+    pose_weight: float = 1.0
+    pose_rot_weight: float = 1.0
+    smooth_weight: float = 1e-3
+    camera_mode: str = "learned"  # learned | calibrated
+    automask: bool = True
+    flip_aug: bool = True  # learned camera only: a flip mirrors the odometry too
+    color_aug: bool = True
+    seed: int = 0
+    log_every: int = 10
+    val_every: int = 0  # steps; 0: at the end only
+    val_frames: int = 64
+    eval_max_depth: float = 80.0
+    checkpoint_every: int = 200
+
+
+# ----------------------------------------------------------------------------
+# Data
+
+
+class EpisodeFrames:
+    """Frames of one episode store for training: RGB cached in memory, triplets, cameras.
+
+    ``triplets(split)`` -> (M, 3) int64 global frame indices (t - s, t, t + s) inside one
+    episode; "train" / "val" episodes as :func:`~exaug.depthnet.metrics.episode_splits` says.
+    """
+
+    def __init__(self, path: str | Path, cfg: TrainConfig):
+        from exaug.pipeline.stores import EpisodeStore
+
+        self.store = EpisodeStore(path)
+        self.path = Path(path)
+        n, h, w = self.store.data["rgb"].shape[:3]
+        if (w, h) != (cfg.width, cfg.height):
+            raise StageError(f"{path}: frames are {w}x{h}, the depth network is configured for "
+                             f"{cfg.width}x{cfg.height}; train stores of one working size together")
+        self.rgb = np.asarray(self.store.data["rgb"][:])
+        self.pose = np.asarray(self.store.data["pose"][:], dtype=np.float64)
+        self.depth_true = self.store.data["depth_true"] if "depth_true" in self.store.data else None
+        self.camera = dict(self.store.attrs.get("camera") or {})
+        self.mount = self.camera.get("mount")
+        s = cfg.frame_stride
+        splits = episode_splits(self.store)
+        self.split_frames = {"train": [], "val": []}
+        trip = {"train": [], "val": []}
+        for e in range(self.store.n_episodes):
+            a, b = self.store.episode_bounds(e)
+            key = splits[e]
+            self.split_frames[key].append(np.arange(a, b))
+            t = np.arange(a + s, b - s)
+            if len(t):
+                trip[key].append(np.stack([t - s, t, t + s], 1))
+        self._trip = {k: (np.concatenate(v) if v else np.zeros((0, 3), np.int64)) for k, v in trip.items()}
+        self.fixed: FixedCamera | None = None
+        if cfg.camera_mode == "calibrated":
+            if not self.camera:
+                raise StageError(f"{path}: camera_mode calibrated needs the store's camera attribute")
+            self.fixed = FixedCamera(self.camera, h, w)
+
+    def triplets(self, split: str) -> np.ndarray:
+        return self._trip[split]
+
+    def val_frames(self) -> np.ndarray:
+        f = self.split_frames["val"]
+        return np.concatenate(f) if f else np.zeros(0, np.int64)
+
+
+def _to_tensor(rgb: np.ndarray, device) -> torch.Tensor:
+    return torch.from_numpy(rgb).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def _color_jitter(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Same random brightness / contrast / saturation for all frames of a sample: (B, 3, H, W)."""
+    b = x.shape[0]
+    r = torch.rand(b, 3, generator=gen).to(x.device)
+    bright = (0.8 + 0.4 * r[:, 0]).view(b, 1, 1, 1)
+    contrast = (0.8 + 0.4 * r[:, 1]).view(b, 1, 1, 1)
+    sat = (0.8 + 0.4 * r[:, 2]).view(b, 1, 1, 1)
+    x = x * bright
+    mean = x.mean((1, 2, 3), keepdim=True)
+    x = (x - mean) * contrast + mean
+    grey = x.mean(1, keepdim=True)
+    x = (x - grey) * sat + grey
+    return x.clamp(0, 1)
+
+
+# ----------------------------------------------------------------------------
+# The model
+
+
+class DepthModel(torch.nn.Module):
+    def __init__(self, cfg: TrainConfig):
+        super().__init__()
+        self.encoder = ResnetEncoder(18)
+        self.decoder = DepthDecoderLearnedCamera(self.encoder.num_ch_enc, cfg.scales, cfg.num_bins)
+        self.pose = PoseNet()
+        init_camera_head(self.decoder)
+
+
+def init_camera_head(dec: DepthDecoderLearnedCamera) -> None:
+    """Start the learned camera near a moderate field of view (~70 deg across the width).
+
+    Small output weights with biases: slope weights 0.5 (h(r) ~ 1 - r^2), uniform bin
+    widths, range 0.5, offset 0.  A zero bias would leave ReLU units dead at the start.
+    """
+    lin = dec.layer("linear2")
+    k = dec.num_bins
+    with torch.no_grad():
+        lin.weight.mul_(0.01)
+        lin.bias.zero_()
+        lin.bias[:k] = 0.5
+        lin.bias[k:2 * k] = 1.0
+
+
+def _flip_motion(T: torch.Tensor) -> torch.Tensor:
+    Fm = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=T.dtype, device=T.device))
+    return Fm @ T @ Fm
+
+
+class Trainer:
+    """Owns the data, the model, the optimiser and the log of one ``depth-train`` run."""
+
+    def __init__(self, cfg: TrainConfig, out: str | Path, device: str = "cpu", resume: bool = False,
+                 stream=sys.stderr):
+        self.out = Path(out)
+        self.device = torch.device(device)
+        self.stream = stream
+        ck_path = self.out / CHECKPOINT
+        state = None
+        if ck_path.is_file():
+            if not resume:
+                raise StageError(f"{ck_path} exists; pass --resume to continue it or choose another --out")
+            state = load_checkpoint(ck_path)
+            saved = TrainConfig(**state["config"])
+            # A resumed run keeps its model and data; only the length and logging may change.
+            for k in ("steps", "epochs", "log_every", "val_every", "checkpoint_every", "val_frames"):
+                setattr(saved, k, getattr(cfg, k))
+            cfg = saved
+        elif resume:
+            raise StageError(f"{ck_path}: nothing to resume (no checkpoint there)")
+        self.cfg = cfg
+        if not cfg.episodes:
+            raise StageError("depth-train needs at least one --episodes store")
+        if cfg.camera_mode not in ("learned", "calibrated"):
+            raise StageError(f"camera_mode must be learned or calibrated, got {cfg.camera_mode!r}")
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.data = [EpisodeFrames(p, cfg) for p in cfg.episodes]
+        if cfg.camera_mode == "calibrated":
+            for d in self.data:
+                d.fixed.to(self.device)
+        self.n_train = sum(len(d.triplets("train")) for d in self.data)
+        if self.n_train == 0:
+            raise StageError("no training triplets: episodes need at least 2*frame_stride+1 frames")
+        self.model = DepthModel(cfg).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.step = 0
+        if state is not None:
+            self.model.encoder.load_state_dict(state["encoder"])
+            self.model.decoder.load_state_dict(state["decoder"])
+            self.model.pose.load_state_dict(state["pose"])
+            self.opt.load_state_dict(state["optimizer"])
+            self.step = int(state["step"])
+            if "rng" in state:
+                self.rng.bit_generator.state = state["rng"]
+        self.total_steps = cfg.steps or max(1, math.ceil(self.n_train / cfg.batch)) * cfg.epochs
+
+    # --- one step ------------------------------------------------------------
+
+    def sample(self):
+        """A batch from one store (chosen in proportion to its training triplets)."""
+        sizes = np.array([len(d.triplets("train")) for d in self.data], dtype=np.float64)
+        di = int(self.rng.choice(len(self.data), p=sizes / sizes.sum()))
+        d = self.data[di]
+        trip = d.triplets("train")
+        rows = trip[self.rng.integers(0, len(trip), self.cfg.batch)]
+        return d, rows
+
+    def losses(self, d: EpisodeFrames, rows: np.ndarray, train: bool = True) -> dict:
+        cfg, dev = self.cfg, self.device
+        imgs = {fid: _to_tensor(d.rgb[rows[:, j]], dev) for j, fid in enumerate((-1, 0, 1))}
+        T_odo = {fid: torch.from_numpy(odometry_camera_motion(d.pose[rows[:, 1]], d.pose[rows[:, j]],
+                                                               d.mount)).float().to(dev)
+                 for j, fid in ((0, -1), (2, 1))}
+        flip = train and cfg.flip_aug and cfg.camera_mode == "learned" and bool(self.rng.random() < 0.5)
+        if flip:
+            imgs = {k: torch.flip(v, [3]) for k, v in imgs.items()}
+            T_odo = {k: _flip_motion(v) for k, v in T_odo.items()}
+        if train and cfg.color_aug:
+            # The same jitter for every frame of a sample (same seed per frame): the pose net
+            # must not see a brightness change between frames.
+            seed = int(self.rng.integers(1 << 31))
+            aug = {k: _color_jitter(v, torch.Generator().manual_seed(seed)) for k, v in imgs.items()}
+        else:
+            aug = imgs
+        m = self.model
+        outputs, drops, widths, rng_, off = m.decoder(m.encoder(aug[0]))
+        H, W = cfg.height, cfg.width
+        cam = d.fixed if cfg.camera_mode == "calibrated" else LearnedCamera(drops, widths, rng_, off, H, W)
+        total = torch.zeros((), device=dev)
+        out = {}
+        T_pred = {}
+        for fid in (-1, 1):
+            pair = torch.cat([aug[fid], aug[0]] if fid < 0 else [aug[0], aug[fid]], 1)
+            T_pred[fid], _, _ = m.pose(pair, invert=fid < 0)
+        ploss = sum(pose_loss(T_pred[f], T_odo[f], cfg.pose_rot_weight) for f in (-1, 1)) / 2
+        photo_total = torch.zeros((), device=dev)
+        for s in cfg.scales:
+            disp = outputs[("disp", s)]
+            disp_up = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False) if s else disp
+            _, depth = disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
+            pts = cam.backproject(depth)  # (B, 3, HW) target optical frame
+            warped, valid = [], []
+            for fid in (-1, 1):
+                T = T_pred[fid]
+                p_src = T[:, :3, :3] @ pts + T[:, :3, 3:4]
+                uv, ok = cam.project(p_src)
+                grid = to_grid(uv, ok, H, W)
+                warped.append(warp(imgs[fid], grid))
+                inside = (grid.abs() <= 1.0).all(-1) & ok.reshape(-1, H, W)
+                valid.append(inside.unsqueeze(1))
+            photo, mask = min_reprojection_loss(warped, [imgs[-1], imgs[1]], imgs[0], cfg.automask, valid)
+            color_s = F.interpolate(imgs[0], size=disp.shape[-2:], mode="area") if s else imgs[0]
+            smooth = smoothness_loss(disp, color_s)
+            total = total + photo + cfg.smooth_weight * smooth / (2 ** s)
+            photo_total = photo_total + photo
+            if s == 0:
+                out["mask_frac"] = float(mask.mean())
+        total = total / len(cfg.scales) + cfg.pose_weight * ploss
+        out.update(loss=total, photo=float(photo_total.detach()) / len(cfg.scales), pose=float(ploss.detach()),
+                   t_pred=float(T_pred[1][:, :3, 3].detach().norm(dim=1).mean()),
+                   t_odo=float(T_odo[1][:, :3, 3].norm(dim=1).mean()))
+        return out
+
+    def train_step(self) -> dict:
+        self.model.train()
+        d, rows = self.sample()
+        out = self.losses(d, rows, train=True)
+        self.opt.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        self.opt.step()
+        self.step += 1
+        out["loss"] = float(out["loss"].detach())
+        return out
+
+    # --- the loop ------------------------------------------------------------
+
+    def run(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        cfg = self.cfg
+        t0, frames0, step0 = time.perf_counter(), 0, self.step
+        last = {}
+        while self.step < self.total_steps:
+            last = self.train_step()
+            frames0 += cfg.batch
+            if self.step % cfg.log_every == 0 or self.step == self.total_steps:
+                fps = frames0 / max(time.perf_counter() - t0, 1e-9)
+                rec = {"step": self.step, "of": self.total_steps, "frames_per_s": round(fps, 2),
+                       **{k: round(v, 5) for k, v in last.items()}}
+                self._log(rec)
+                self._say(f"step {self.step}/{self.total_steps}  loss {last['loss']:.4f}  photo {last['photo']:.4f}"
+                          f"  pose {last['pose']:.4f}  |t| {last['t_pred']:.3f}/{last['t_odo']:.3f} m"
+                          f"  {fps:.1f} frames/s")
+            if cfg.val_every and self.step % cfg.val_every == 0:
+                self.validate()
+            if self.step % cfg.checkpoint_every == 0:
+                self.save()
+        self.save()
+        val = self.validate()
+        return {"steps": self.step, "trained_steps": self.step - step0, "last": last, "validation": val,
+                "frames_per_s": frames0 / max(time.perf_counter() - t0, 1e-9)}
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Metric and median-scaled errors on held-out frames with truth (if any)."""
+        cfg = self.cfg
+        self.model.eval()
+        results = {}
+        for d in self.data:
+            frames = d.val_frames()
+            if d.depth_true is None or not len(frames):
+                continue
+            pick = frames[np.linspace(0, len(frames) - 1, min(cfg.val_frames, len(frames))).astype(int)]
+            ev = DepthEvaluator(cfg.min_depth, cfg.eval_max_depth)
+            for i in range(0, len(pick), 16):
+                idx = pick[i:i + 16]
+                x = _to_tensor(d.rgb[idx], self.device)
+                outputs, *_ = self.model.decoder(self.model.encoder(x), compute_scales=[0])
+                _, depth = disp_to_depth(outputs[("disp", 0)], cfg.min_depth, cfg.max_depth)
+                gt = np.asarray(d.depth_true.get_orthogonal_selection((idx,)), dtype=np.float32)
+                ev.add(gt, depth[:, 0].cpu().numpy())
+            results[str(d.path)] = ev.result()
+        if results:
+            self._log({"step": self.step, "validation": results})
+            for k, r in results.items():
+                mm, md = r.get("metric", {}), r.get("median", {})
+                if mm:
+                    self._say(f"val {Path(k).name} ({r['frames']} frames): metric AbsRel {mm['abs_rel']:.3f} "
+                              f"RMSE {mm['rmse']:.3f} d1 {mm['a1']:.3f} | median-scaled AbsRel "
+                              f"{md['abs_rel']:.3f} d1 {md['a1']:.3f} | scale gt/pred {r['scale_ratio']:.3f}")
+        self.model.train()
+        return results
+
+    def save(self) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = {
+            "format": "exaug.depth-checkpoint/1",
+            "config": asdict(self.cfg),
+            "encoder": self.model.encoder.state_dict(),
+            "decoder": self.model.decoder.state_dict(),
+            "pose": self.model.pose.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "step": self.step,
+            "rng": self.rng.bit_generator.state,
+        }
+        path = self.out / CHECKPOINT
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)  # a kill mid-save never leaves a half checkpoint
+        return path
+
+    def _log(self, rec: dict) -> None:
+        with open(self.out / LOG, "a") as fh:
+            fh.write(json.dumps(rec, default=float) + "\n")
+
+    def _say(self, text: str) -> None:
+        if self.stream is not None:
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise StageError(f"{path}: checkpoint not found (write one with exaug depth-train)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise StageError(f"{path}: cannot read the checkpoint: {e}") from None
+    if not isinstance(state, dict) or state.get("format") != "exaug.depth-checkpoint/1":
+        raise StageError(f"{path}: not an exaug depth-train checkpoint (format exaug.depth-checkpoint/1)")
+    return state

@@ -1,0 +1,364 @@
+"""The ``depth`` stage: per-frame z-depth for an episode store, by a pluggable estimator.
+
+Estimators (``config["estimator"]``):
+
+* ``gt``: truth.  Synthetic worlds: ``data/depth_true`` of the episode store, copied.
+  Real KITTI: the velodyne scan of each frame projected into cam2 with the episode
+  store's camera (sparse: most pixels NaN; the store says so in ``scale_source`` and
+  ``sparse``).  Neither available: a :class:`StageError`.
+* ``selfsup``: a checkpoint written by ``exaug depth-train`` (``inputs["checkpoint"]``).
+* ``exaug-official``: the ExAug authors' ``encoder.pth`` + ``depth.pth``
+  (``inputs["checkpoint"]`` is their folder), see :mod:`exaug.depthnet.official`.
+
+Output ``exaug.depth/1`` (N frames of the episode store, h x w its working size)::
+
+    data/depth        (N, h, w) float16  z-depth, metres, NaN = no depth
+    meta/episode_ends (E,) int64         copied from the episode store
+    attrs: schema, estimator, metric (bool), scale_source (how metres were
+           established), camera (the camera to back-project with: the episode
+           store's, or the learned camera averaged over the frames), sparse (bool),
+           episodes_fingerprint, dataset, working_size, provenance
+
+Partitions are blocks of ``block`` frames (a multiple of the store's shard size, so
+the final store is written shard by shard from the parts in order).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+
+from exaug.pipeline.errors import InputError, StageError
+from exaug.pipeline.manifests import Field
+from exaug.pipeline.runner import Input, PartResult, Stage
+from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DEPTH_SCHEMA, EpisodeStore, StoreWriter
+
+ESTIMATORS = ("gt", "selfsup", "exaug-official")
+
+# Loaded networks per process, so the partitions a worker runs share one model.
+_PREDICTORS: dict = {}
+
+
+class DepthStage(Stage):
+    name = "depth"
+    version = "1"
+    PARAMS = {
+        "batch": Field("int", default=16, check=lambda x: None if x > 0 else f"a positive batch, got {x}"),
+        "flip": Field("bool", default=True),  # horizontal-flip averaging (the official inference)
+        "block": Field("int", default=DEFAULT_SHARD_FRAMES,
+                       check=lambda x: None if x > 0 and x % DEFAULT_SHARD_FRAMES == 0
+                       else f"a positive multiple of {DEFAULT_SHARD_FRAMES}, got {x}"),
+        "kitti_root": Field("str"),  # KITTI dataset/ folder for velodyne truth (default: the store's source)
+        "max_depth": Field("float", default=100.0),
+    }
+
+    def __init__(self, out, inputs=None, params=None, config=None, label=None):
+        super().__init__(out, inputs, params, config, label)
+        est = self.config.get("estimator", "gt")
+        if est not in ESTIMATORS:
+            raise StageError(f"{self.label}: unknown depth estimator {est!r}; expected one of {', '.join(ESTIMATORS)}")
+        if "episodes" not in self.inputs:
+            raise StageError(f"{self.label}: needs an 'episodes' input (an exaug.episodes/1 store)")
+        if est != "gt" and "checkpoint" not in self.inputs:
+            what = "a depth-train checkpoint (--checkpoint)" if est == "selfsup" else \
+                "the folder of the authors' encoder.pth and depth.pth (--weights-dir)"
+            raise StageError(f"{self.label}: estimator {est} needs {what}")
+        scale = self.config.get("scale")
+        if scale is not None and not (isinstance(scale, (int, float)) and scale > 0):
+            raise StageError(f"{self.label}: scale must be a positive number, got {scale!r}")
+        self.device = "cpu"  # not fingerprinted: where the network runs does not change what it means
+
+    # --- helpers -----------------------------------------------------------
+
+    @property
+    def estimator(self) -> str:
+        return self.config.get("estimator", "gt")
+
+    def _store(self) -> EpisodeStore:
+        return EpisodeStore(self.inputs["episodes"].path)
+
+    def _predictor(self):
+        from exaug.depthnet.infer import DepthPredictor
+        from exaug.depthnet.official import WeightsError
+
+        path = Path(self.inputs["checkpoint"].path)
+        key = (self.estimator, str(path.resolve()), self.inputs["checkpoint"].fingerprint(), self.params["flip"],
+               self.device)
+        if key not in _PREDICTORS:
+            _PREDICTORS.clear()
+            try:
+                if self.estimator == "selfsup":
+                    p = DepthPredictor.from_checkpoint(path, device=self.device, flip=self.params["flip"])
+                else:
+                    p = DepthPredictor.from_official(path, device=self.device, flip=self.params["flip"])
+            except WeightsError:
+                raise
+            except (OSError, ValueError, KeyError, RuntimeError) as e:
+                raise StageError(f"{path}: cannot load the {self.estimator} depth network: {e}") from None
+            _PREDICTORS[key] = p
+        return _PREDICTORS[key]
+
+    # --- the contract -------------------------------------------------------
+
+    def partitions(self) -> list[str]:
+        n = self._store().n_frames
+        return [f"frames-{a:07d}" for a in range(0, n, self.params["block"])]
+
+    def process(self, key: str, work: Path) -> PartResult:
+        es = self._store()
+        a = int(key.split("-")[1])
+        b = min(a + self.params["block"], es.n_frames)
+        if self.estimator == "gt":
+            depth, extra = self._truth(es, a, b)
+            np.save(work / "depth.npy", depth)
+        else:
+            pred = self._predictor()
+            if self.estimator == "exaug-official":
+                # The released network was trained on masked fisheye images (GS's Theta S).
+                pred.mask = None
+                if (es.attrs.get("camera") or {}).get("model") == "dual_fisheye":
+                    from exaug.depthnet.infer import ellipse_mask
+
+                    pred.mask = ellipse_mask(pred.height, pred.width).to(pred.device)
+            out = np.empty((b - a,) + tuple(es.data["rgb"].shape[1:3]), np.float16)
+            cams = {"drops": [], "widths": [], "range": [], "offset": []}
+            bs = self.params["batch"]
+            for i in range(a, b, bs):
+                rgb = np.asarray(es.data["rgb"][i:min(i + bs, b)])
+                d, cam = pred.predict(rgb)
+                d = d * float(self.config.get("scale") or 1.0)
+                out[i - a:i - a + len(d)] = np.clip(d, 0, 65000).astype(np.float16)
+                for k in cams:
+                    cams[k].append(cam[k])
+            np.save(work / "depth.npy", out)
+            np.savez(work / "camera.npz", **{k: np.concatenate(v) for k, v in cams.items()})
+            extra = {}
+        return PartResult(counts={"frames_in": b - a, "frames_out": b - a}, extra=extra)
+
+    def _truth(self, es: EpisodeStore, a: int, b: int):
+        if "depth_true" in es.data:
+            d = np.asarray(es.data["depth_true"][a:b]).astype(np.float16)
+            if self.config.get("scale"):
+                d = (d.astype(np.float32) * float(self.config["scale"])).astype(np.float16)
+            return d, {"source": "depth_true"}
+        if es.attrs.get("format") == "kitti" or es.attrs.get("dataset") == "kitti":
+            root = self.params.get("kitti_root") or _store_source(es)
+            if root is None:
+                raise StageError(f"{es.path}: KITTI velodyne truth needs the dataset folder; give --kitti-root")
+            return velodyne_depth(es, a, b, Path(root)), {"source": "velodyne", "sparse": True}
+        raise StageError(
+            f"{es.path}: estimator gt needs true depth, but the store has no data/depth_true (synthetic "
+            f"worlds ingest it from _truth) and is not KITTI (velodyne); use --estimator selfsup or "
+            "exaug-official")
+
+    def finalize(self, results, parts, final: Path) -> dict:
+        es = self._store()
+        n = es.n_frames
+        h, w = es.data["rgb"].shape[1:3]
+        attrs = self._attrs(es, results, parts)
+        wr = StoreWriter(final, DEPTH_SCHEMA, attrs=attrs)
+        ap = wr.appender("data/depth", (n, h, w), np.float16, per_frame=True)
+        for pdir in parts.values():
+            ap.append(np.load(pdir / "depth.npy"))
+        wr.write("meta/episode_ends", es.episode_ends)
+        wr.close()
+        return {"depth": {k: attrs[k] for k in ("estimator", "metric", "scale_source", "sparse")}}
+
+    def _attrs(self, es: EpisodeStore, results, parts) -> dict:
+        est, scale = self.estimator, self.config.get("scale")
+        cam = dict(es.attrs.get("camera") or {})
+        sparse = False
+        if est == "gt":
+            sparse = any(r.extra.get("sparse") for r in results.values())
+            metric = True
+            src = ("KITTI velodyne scans projected into cam2 (sparse: pixels without a lidar return are NaN)"
+                   if sparse else "ground truth (data/depth_true of the synthetic world)")
+        else:
+            if est == "selfsup":
+                cfg = self._predictor().checkpoint["config"]
+                use_learned = cfg.get("camera_mode", "learned") == "learned"
+                metric = cfg.get("pose_weight", 0) > 0
+                src = (f"odometry pose loss during depth-train (weight {cfg.get('pose_weight')}, "
+                       f"{Path(self.inputs['checkpoint'].path).name})" if metric else
+                       "none: the checkpoint was trained without the odometry pose loss")
+            else:
+                use_learned = True
+                metric = True
+                src = "ExAug authors' network, trained with a pose loss against GS/RECON/KITTI odometry"
+            if use_learned:
+                from exaug.depthnet.camera import learned_camera_manifest
+
+                z = [np.load(p / "camera.npz") for p in parts.values()]
+                mean = {k: np.concatenate([x[k] for x in z]).mean(0) for k in ("drops", "widths", "range", "offset")}
+                cam = learned_camera_manifest(mean["drops"], mean["widths"], mean["range"], mean["offset"],
+                                              cam.get("width", es.data["rgb"].shape[2]),
+                                              cam.get("height", es.data["rgb"].shape[1]),
+                                              mount=cam.get("mount"), name=f"learned-{es.attrs.get('dataset')}")
+        if scale is not None:
+            metric = True
+            src = f"user scale x{float(scale):g} applied to: {src}"
+        rep = es.stage_report() if (es.path / "_stage.json").is_file() else {}
+        return {
+            "estimator": est, "metric": bool(metric), "scale_source": src, "camera": cam, "sparse": bool(sparse),
+            "episodes_fingerprint": rep.get("fingerprint") or self.inputs["episodes"].fingerprint(),
+            "dataset": es.attrs.get("dataset"), "working_size": es.attrs.get("working_size"),
+            "provenance": {"stage": "depth", "version": self.version, "estimator": est,
+                           "params": self.params, "scale": scale,
+                           "checkpoint": str(self.inputs["checkpoint"].path) if "checkpoint" in self.inputs else None},
+        }
+
+
+def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
+    """calib.txt -> {"P2": (3, 4), "Tr": (4, 4), ...}; lines that are not ``key: floats`` are ignored."""
+    if not path.is_file():
+        raise InputError(path, "expected a KITTI calib.txt (P0..P3, Tr) for velodyne truth", frames=0)
+    out = {}
+    for line in path.read_text().splitlines():
+        key, _, rest = line.partition(":")
+        try:
+            vals = np.array([float(x) for x in rest.split()])
+        except ValueError:
+            continue
+        if vals.size == 12:
+            out[key.strip()] = vals.reshape(3, 4)
+    if "P2" not in out or "Tr" not in out:
+        raise InputError(path, "expected P2: and Tr: lines of 12 numbers", frames=0)
+    tr = np.eye(4)
+    tr[:3] = out["Tr"]
+    out["Tr"] = tr
+    return out
+
+
+def velodyne_depth(es: EpisodeStore, a: int, b: int, root: Path) -> np.ndarray:
+    """(b - a, h, w) float16 z-depth in cam2 from each frame's velodyne scan (NaN: no return).
+
+    Points go velodyne -> rectified cam0 (Tr) -> cam2 (P2 = K [I | t], so + K^-1 P2[:, 3]),
+    and are projected with the episode store's camera (cam2 at the working size, which
+    encodes whatever crop and resize ingest applied).  The nearest return wins a pixel.
+    """
+    h, w = es.data["rgb"].shape[1:3]
+    per_episode = es.attrs.get("camera_per_episode")
+
+    def intrinsics(e: int):
+        # KITTI sequences differ in intrinsics; ingest records them per episode when they do.
+        cam = per_episode[e] if isinstance(per_episode, list) and per_episode[e] else es.attrs.get("camera") or {}
+        if cam.get("model") != "pinhole":
+            raise StageError(f"{es.path}: velodyne truth needs a pinhole cam2 camera, got {cam.get('model')}")
+        return tuple(float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
+    episodes = es.attrs.get("episodes") or []
+    src_frames = np.asarray(es.data["source_frame"][a:b])
+    ep_of = es.episode_of(np.arange(a, b))
+    out = np.full((b - a, h, w), np.nan, np.float32)
+    calib_cache: dict[str, tuple] = {}
+    for i, (e, sf) in enumerate(zip(ep_of, src_frames)):
+        seq = Path(root) / episodes[e]["source"]
+        if str(seq) not in calib_cache:
+            c = read_kitti_calib(seq / "calib.txt")
+            K = c["P2"][:, :3]
+            T = c["Tr"].copy()
+            T[:3, 3] += np.linalg.solve(K, c["P2"][:, 3])
+            calib_cache[str(seq)] = T
+        T = calib_cache[str(seq)]
+        fx, fy, cx, cy = intrinsics(int(e))
+        f = seq / "velodyne" / f"{int(sf):06d}.bin"
+        if not f.is_file():
+            raise InputError(f, "expected the frame's velodyne scan (float32 x, y, z, reflectance rows)", frame=int(sf))
+        raw = np.fromfile(f, dtype="<f4")
+        if raw.size % 4:
+            raise InputError(f, f"expected a multiple of 4 float32 values, got {raw.size}", frame=int(sf))
+        pts = raw.reshape(-1, 4)[:, :3].astype(np.float64)
+        pc = pts @ T[:3, :3].T + T[:3, 3]
+        pc = pc[pc[:, 2] > 0.1]
+        u = np.round(fx * pc[:, 0] / pc[:, 2] + cx).astype(np.int64)
+        v = np.round(fy * pc[:, 1] / pc[:, 2] + cy).astype(np.int64)
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, z = u[ok], v[ok], pc[ok, 2]
+        idx = v * w + u
+        order = np.lexsort((z, idx))  # by pixel, nearest first: the first of each pixel wins
+        idx, z = idx[order], z[order]
+        first = np.ones(len(idx), bool)
+        first[1:] = idx[1:] != idx[:-1]
+        out[i].reshape(-1)[idx[first]] = z[first]
+    return out.astype(np.float16)
+
+
+def _store_source(es: EpisodeStore) -> str | None:
+    prov = es.attrs.get("provenance") or {}
+    src = prov.get("source") if isinstance(prov, dict) else None
+    if src and not Path(src).is_absolute():
+        src = str((es.path.parent / src).resolve())
+    return src
+
+
+def depth_stage(episodes: Path, out: Path, estimator: str, checkpoint: Path | None = None,
+                scale: float | None = None, params: dict | None = None, producer=None) -> DepthStage:
+    """Build the stage (what ``exaug run``'s plan and the CLI both call)."""
+    inputs = {"episodes": Input(Path(episodes), producer)}
+    if checkpoint is not None:
+        inputs["checkpoint"] = Input(Path(checkpoint))
+    return DepthStage(Path(out), inputs, params or {}, {"estimator": estimator, "scale": scale},
+                      label=f"depth:{Path(out).parent.name}/{Path(out).name}")
+
+
+@click.command("depth")
+@click.option("--estimator", type=click.Choice(ESTIMATORS), default="gt", show_default=True)
+@click.option("--episodes", "episodes", type=click.Path(path_type=Path), required=True,
+              help="Episode store (exaug.episodes/1).")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Depth store to write.")
+@click.option("--checkpoint", type=click.Path(path_type=Path), help="selfsup: a depth-train checkpoint.")
+@click.option("--weights-dir", type=click.Path(path_type=Path),
+              help="exaug-official: folder with the authors' encoder.pth and depth.pth.")
+@click.option("--scale", type=float, help="Multiply depth by this (makes a non-metric estimate metric).")
+@click.option("--batch", type=int, default=16, show_default=True)
+@click.option("--no-flip", is_flag=True, help="Skip horizontal-flip averaging (2x faster).")
+@click.option("--kitti-root", type=click.Path(path_type=Path), help="gt on KITTI: the dataset/ folder.")
+@click.option("--device", default="auto", show_default=True, help="cpu, cuda, or auto.")
+@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--on-error", type=click.Choice(["fail", "skip"]), default="fail", show_default=True)
+def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, no_flip, kitti_root, device,
+              workers, on_error):
+    """Estimate z-depth for every frame of an episode store."""
+    from exaug.pipeline.cliutil import handle_errors
+
+    @handle_errors
+    def run():
+        from exaug.pipeline.executors import make_executor
+        from exaug.pipeline.runner import run_stage, summary_table
+
+        if checkpoint is not None and weights_dir is not None:
+            raise StageError("give --checkpoint (selfsup) or --weights-dir (exaug-official), not both")
+        ck = checkpoint if estimator == "selfsup" else weights_dir if estimator == "exaug-official" else None
+        if estimator != "gt" and ck is None:
+            raise StageError(f"--estimator {estimator} needs "
+                             + ("--checkpoint" if estimator == "selfsup" else "--weights-dir"))
+        if ck is not None and not Path(ck).exists():
+            raise StageError(f"{ck}: does not exist")
+        params = {"batch": batch, "flip": not no_flip}
+        if kitti_root is not None:
+            params["kitti_root"] = str(kitti_root)
+        stage = depth_stage(episodes, out, estimator, ck, scale, params)
+        stage.device = _device(device)
+        outcome = run_stage(stage, make_executor(workers), on_error=on_error)
+        click.echo(summary_table([outcome]))
+        d = outcome.report.get("depth", {})
+        click.echo(f"metric: {d.get('metric')}  scale: {d.get('scale_source')}")
+
+    run()
+
+
+def _device(name: str) -> str:
+    if name == "auto":
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def read_json(p: Path) -> dict:  # small helper for tests and tools
+    return json.loads(Path(p).read_text())
+
+
+__all__ = ["DepthStage", "depth_cmd", "depth_stage", "ESTIMATORS", "InputError"]

@@ -1,0 +1,310 @@
+"""Depth: official-weights layout, camera maths, losses, metrics, the depth stage, training."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from exaug.depthnet.camera import (
+    LearnedCamera,
+    learned_camera_manifest,
+    manifest_drops,
+    odometry_camera_motion,
+)
+from exaug.depthnet.decoder import DepthDecoderLearnedCamera
+from exaug.depthnet.losses import SSIM, min_reprojection_loss
+from exaug.depthnet.metrics import DepthEvaluator, compute_errors, depth_quality
+from exaug.depthnet.official import WeightsError, load_official, save_official_layout
+from exaug.depthnet.resnet import ResnetEncoder
+from exaug.pipeline.errors import StageError
+from exaug.pipeline.manifests import validate_camera
+from exaug.pipeline.runner import run_stage
+from exaug.pipeline.stores import EPISODES_SCHEMA, DepthStore, StoreWriter
+
+torch.set_num_threads(1)
+
+W, H = 96, 64  # the smallest sizes whose /32 feature maps can be reflection-padded
+
+
+def make_episode_store(path: Path, n_eps=2, frames=8, w=W, h=H, truth=True, camera=None, fmt="recon",
+                       splits=("train", "test")) -> Path:
+    """A tiny finished episode store: a textured wall moving closer, poses driving forward."""
+    rng = np.random.default_rng(0)
+    n = n_eps * frames
+    tex = rng.integers(0, 255, (h, 4 * w, 3), dtype=np.uint8)
+    rgb = np.stack([np.roll(tex, -3 * (i % frames), axis=1)[:, :w] for i in range(n)])
+    pose = np.zeros((n, 3))
+    pose[:, 0] = np.tile(np.arange(frames) * 0.2, n_eps)
+    cam = camera or {"model": "pinhole", "width": w, "height": h, "fx": w / 2, "fy": w / 2,
+                     "cx": (w - 1) / 2, "cy": (h - 1) / 2, "mount": {"xyz": [0.2, 0, 0.5], "rpy": [0, 0, 0]}}
+    wr = StoreWriter(path, EPISODES_SCHEMA, attrs={
+        "dataset": "tiny", "format": fmt, "rate": 3.0, "robot": {"radius": 0.2}, "camera": validate_camera(cam),
+        "working_size": [w, h], "truth": None, "provenance": {},
+        "episodes": [{"source": f"ep{e}", "split": splits[e % len(splits)], "truth_id": f"ep{e:03d}",
+                      "first_source_frame": 0} for e in range(n_eps)]})
+    wr.appender("data/rgb", (n, h, w, 3), np.uint8).append(rgb)
+    wr.write("data/time", np.arange(n) / 3.0)
+    wr.write("data/pose", pose)
+    wr.write("data/vel", np.zeros((n, 2)))
+    wr.write("data/cmd", np.full((n, 2), np.nan))
+    wr.write("data/collision", np.zeros(n, bool))
+    wr.write("data/source_frame", np.tile(np.arange(frames), n_eps).astype(np.int64))
+    if truth:
+        d = np.broadcast_to(np.linspace(2, 10, w, dtype=np.float32), (n, h, w)).astype(np.float16)
+        wr.appender("data/depth_true", (n, h, w), np.float16).append(d)
+    wr.write("meta/episode_ends", np.arange(1, n_eps + 1, dtype=np.int64) * frames)
+    wr.close()
+    (path / "_stage.json").write_text(json.dumps({"fingerprint": "test-episodes"}))
+    return path
+
+
+# ----------------------------------------------------------------------------
+# Official weights
+
+
+def test_official_weights_load_with_strict_keys(tmp_path):
+    enc = ResnetEncoder(18)
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16)
+    save_official_layout(enc, dec, tmp_path)
+    state = torch.load(tmp_path / "encoder.pth", weights_only=True)
+    assert {"height", "width", "use_stereo"} <= set(state)
+    assert "encoder.fc.weight" in state and "encoder.layer2.0.downsample.1.running_var" in state
+    dstate = torch.load(tmp_path / "depth.pth", weights_only=True)
+    assert "decoder.0.conv.conv.weight" in dstate and "decoder.10.conv.weight" in dstate
+    assert tuple(dstate["decoder.24.weight"].shape) == (36, 256)
+    assert tuple(dstate["decoder.23.weight"].shape) == (256, 1024)
+    e2, d2, meta = load_official(tmp_path)
+    assert meta["width"] == 416 and meta["height"] == 128 and meta["num_bins"] == 16
+    for k, v in dec.state_dict().items():
+        assert torch.equal(d2.state_dict()[k], v), k
+    # At the official size the camera head sees 512 x 1 x 2 features (no pooling).
+    with torch.no_grad():
+        outs, drops, widths, rng, off = d2(e2(torch.rand(1, 3, 128, 416)))
+    assert outs[("disp", 0)].shape == (1, 1, 128, 416) and drops.shape == (1, 16)
+    assert torch.allclose(widths.sum(1), torch.ones(1), atol=1e-4) or widths.sum() == 0
+
+
+def test_official_weights_mismatch_names_the_keys(tmp_path):
+    enc = ResnetEncoder(18)
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16)
+    save_official_layout(enc, dec, tmp_path)
+    d = torch.load(tmp_path / "depth.pth", weights_only=True)
+    d["decoder.99.weight"] = d.pop("decoder.20.weight")
+    torch.save(d, tmp_path / "depth.pth")
+    with pytest.raises(WeightsError) as ei:
+        load_official(tmp_path)
+    msg = str(ei.value)
+    assert "decoder.20.weight" in msg and "decoder.99.weight" in msg and "missing" in msg and "unexpected" in msg
+    e = torch.load(tmp_path / "encoder.pth", weights_only=True)
+    del e["use_stereo"]
+    torch.save(e, tmp_path / "encoder.pth")
+    with pytest.raises(WeightsError, match="use_stereo"):
+        load_official(tmp_path)
+    with pytest.raises(WeightsError, match="not found"):
+        load_official(encoder=tmp_path / "nope.pth", depth=tmp_path / "depth.pth")
+
+
+# ----------------------------------------------------------------------------
+# Camera maths
+
+
+def test_learned_camera_projection_inverts_backprojection():
+    g = torch.Generator().manual_seed(1)
+    b, k = 3, 16
+    slopes = torch.rand(b, k, generator=g)
+    widths = torch.rand(b, k, generator=g) + 0.1
+    widths = widths / widths.sum(1, keepdim=True)
+    c = torch.cumsum(slopes, 1)
+    drops = c * widths / (c * widths).sum(1, keepdim=True)
+    rng = 0.3 + 0.4 * torch.rand(b, 2, generator=g)
+    off = 0.1 * (torch.rand(b, 2, generator=g) - 0.5)
+    cam = LearnedCamera(drops.double(), widths.double(), rng.double(), off.double(), H, W)
+    depth = 1 + 5 * torch.rand(b, 1, H, W, generator=g).double()
+    pts = cam.backproject(depth)
+    assert torch.allclose(pts[:, 2], depth.reshape(b, -1))  # z-depth
+    uv, valid = cam.project(pts)
+    v, u = torch.meshgrid(torch.arange(H).double(), torch.arange(W).double(), indexing="ij")
+    ref = torch.stack([u.reshape(-1), v.reshape(-1)], 1).expand(b, -1, -1)
+    assert valid.float().mean() > 0.95
+    assert (uv - ref)[valid].abs().max() < 1e-3
+
+
+def test_learned_camera_manifest_round_trips_and_validates():
+    k = 16
+    slopes = np.random.default_rng(2).random(k)
+    widths = np.full(k, 1 / k)
+    c = np.cumsum(slopes)
+    drops = c * widths / (c * widths).sum()
+    m = learned_camera_manifest(drops, widths, [0.6, 0.4], [0.01, -0.02], 416, 128,
+                                mount={"xyz": [0.2, 0, 0.3], "rpy": [0, 0, 0]})
+    validate_camera(m)  # a valid manifest for back-projection downstream
+    d2, w2 = manifest_drops(m)
+    assert np.allclose(d2, drops, atol=1e-9) and np.allclose(w2, widths)
+
+
+def test_odometry_motion_driving_forward_moves_points_away_in_the_earlier_frame():
+    mount = {"xyz": [0.2, 0.0, 0.5], "rpy": [0.0, 0.0, 0.0]}
+    T = odometry_camera_motion(np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0]), mount)
+    p = T @ np.array([0.0, 0.0, 5.0, 1.0])  # 5 m ahead of the later (target) camera
+    assert np.allclose(p[:3], [0.0, 0.0, 6.0])
+    # A left turn of the robot: a point straight ahead of the target camera lies to the left
+    # (negative optical x) in the source camera... after turning left it was to the right? check sign:
+    T = odometry_camera_motion(np.array([0.0, 0.0, math.pi / 2]), np.zeros(3), {"xyz": [0, 0, 0], "rpy": [0, 0, 0]})
+    p = T @ np.array([0.0, 0.0, 1.0, 1.0])  # ahead of the target = robot +y of the source = left = -x optical
+    assert np.allclose(p[:3], [-1.0, 0.0, 0.0], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------
+# Losses and metrics
+
+
+def test_ssim_and_min_reprojection_with_automask():
+    g = torch.Generator().manual_seed(0)
+    tgt = torch.rand(2, 3, 16, 24, generator=g)
+    assert SSIM()(tgt, tgt).max() < 1e-6
+    good, bad = tgt.clone(), torch.rand(2, 3, 16, 24, generator=g)
+    loss_good, _ = min_reprojection_loss([good, bad], [bad, bad], tgt)
+    loss_bad, _ = min_reprojection_loss([bad, bad], [torch.rand_like(bad), torch.rand_like(bad)], tgt)
+    assert loss_good < 1e-4 < loss_bad
+    # A static scene (sources identical to the target) is masked out by the auto-mask.
+    _, mask = min_reprojection_loss([bad], [tgt], tgt)
+    assert mask.mean() < 0.01
+
+
+def test_metrics_perfect_and_median_scaling():
+    gt = np.linspace(1, 20, 1000)
+    e = compute_errors(gt, gt)
+    assert e["abs_rel"] == 0 and e["rmse"] == 0 and e["a1"] == 1
+    ev = DepthEvaluator(0.1, 80)
+    ev.add(gt.reshape(20, 50), 0.5 * gt.reshape(20, 50))  # right shape, half the scale
+    r = ev.result()
+    assert r["median"]["abs_rel"] < 1e-9 and abs(r["metric"]["abs_rel"] - 0.5) < 1e-9
+    assert abs(r["scale_ratio"] - 2.0) < 1e-9
+
+
+# ----------------------------------------------------------------------------
+# The depth stage
+
+
+def test_gt_depth_store_copies_truth(tmp_path):
+    from exaug.stages.depth import depth_stage
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    out = tmp_path / "depth" / "gt.zarr"
+    oc = run_stage(depth_stage(eps, out, "gt"), progress=False)
+    ds = DepthStore(out)
+    assert ds.attrs["schema"] == "exaug.depth/1" and ds.attrs["metric"] is True
+    assert ds.attrs["estimator"] == "gt" and "ground truth" in ds.attrs["scale_source"]
+    assert ds.attrs["camera"]["model"] == "pinhole" and ds.attrs["episodes_fingerprint"] == "test-episodes"
+    assert ds.data["depth"].dtype == np.float16 and ds.data["depth"].shape == (16, H, W)
+    assert np.array_equal(np.asarray(ds.data["depth"][:]), np.asarray(__import__("zarr").open_group(
+        str(eps), mode="r")["data/depth_true"][:]))
+    assert list(ds.episode_ends) == [8, 16] and oc.report["counts"]["frames_out"] == 16
+    q = depth_quality({"tiny/gt": (out, eps)})
+    assert q["results"]["tiny/gt"]["metric"]["abs_rel"] == 0 and "| tiny/gt | metric | 8 |" in q["markdown"]
+
+
+def test_gt_without_truth_is_a_clear_error(tmp_path):
+    from exaug.stages.depth import depth_stage
+
+    eps = make_episode_store(tmp_path / "ep.zarr", truth=False)
+    with pytest.raises(StageError, match="no data/depth_true"):
+        run_stage(depth_stage(eps, tmp_path / "d.zarr", "gt"), progress=False)
+
+
+def test_kitti_gt_projects_velodyne_into_cam2(tmp_path):
+    from exaug.stages.depth import depth_stage
+
+    f = 32.0
+    cam = {"model": "pinhole", "width": W, "height": H, "fx": f, "fy": f, "cx": W // 2, "cy": H // 2,
+           "mount": {"xyz": [0, 0, 1.65], "rpy": [0, 0, 0]}}
+    eps = make_episode_store(tmp_path / "ep.zarr", n_eps=1, frames=3, truth=False, camera=cam, fmt="kitti")
+    seq = tmp_path / "kitti" / "ep0"
+    (seq / "velodyne").mkdir(parents=True)
+    # Tr maps velodyne (x fwd, y left, z up) to cam0 (x right, y down, z fwd); cam2 is 0.5 m left of cam0.
+    tr = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]], float)
+    p2 = np.array([[f, 0, 600.0, f * 0.5], [0, f, 180.0, 0], [0, 0, 1, 0]])  # native-size K
+    fmt12 = lambda m: " ".join(f"{x:.12e}" for x in m.reshape(-1))  # noqa: E731
+    (seq / "calib.txt").write_text(f"P0: {fmt12(p2)}\nP1: {fmt12(p2)}\nP2: {fmt12(p2)}\nP3: {fmt12(p2)}\n"
+                                   f"Tr: {fmt12(tr)}\n")
+    for i in range(3):
+        # One point 8 m ahead on cam2's axis (0.5 m right of cam0 = velodyne y -0.5), one behind it.
+        pts = np.array([[8.0, 0.5, 0.0, 1.0], [12.0, 0.5, 0.0, 1.0], [-5, 0, 0, 1]], np.float32)
+        pts.tofile(seq / "velodyne" / f"{i:06d}.bin")
+    out = tmp_path / "d.zarr"
+    run_stage(depth_stage(eps, out, "gt", params={"kitti_root": str(tmp_path / "kitti")}), progress=False)
+    ds = DepthStore(out)
+    d = np.asarray(ds.data["depth"][0], np.float32)
+    assert ds.attrs["sparse"] is True and "velodyne" in ds.attrs["scale_source"]
+    assert d[H // 2, W // 2] == 8.0 and np.isfinite(d).sum() == 1  # nearest return wins, one pixel
+
+
+# ----------------------------------------------------------------------------
+# Training and the selfsup estimator
+
+
+def _cfg(eps, **kw):
+    from exaug.depthnet.train import TrainConfig
+
+    base = dict(episodes=[str(eps)], width=W, height=H, batch=2, steps=2, log_every=1, val_frames=4,
+                checkpoint_every=1000)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_train_checkpoint_resume_and_selfsup_store(tmp_path):
+    from exaug.depthnet.train import Trainer, load_checkpoint
+    from exaug.stages.depth import depth_stage
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    run = tmp_path / "run"
+    res = Trainer(_cfg(eps), run, stream=None).run()
+    assert res["steps"] == 2 and np.isfinite(res["last"]["loss"]) and res["frames_per_s"] > 0
+    assert str(eps) in res["validation"]  # held-out episode with truth was evaluated
+    ck = load_checkpoint(run / "checkpoint.pt")
+    assert ck["step"] == 2 and ck["config"]["width"] == W and ck["config"]["pose_weight"] > 0
+    with pytest.raises(StageError, match="--resume"):
+        Trainer(_cfg(eps), run, stream=None)
+    res2 = Trainer(_cfg(eps, steps=3), run, resume=True, stream=None).run()
+    assert res2["steps"] == 3 and res2["trained_steps"] == 1
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert any("frames_per_s" in r for r in log) and any("validation" in r for r in log)
+
+    out = tmp_path / "selfsup.zarr"
+    run_stage(depth_stage(eps, out, "selfsup", run / "checkpoint.pt", params={"batch": 4}), progress=False)
+    ds = DepthStore(out)
+    d = np.asarray(ds.data["depth"][:], np.float32)
+    assert d.shape == (16, H, W) and np.isfinite(d).all() and (d >= 0.1 - 1e-3).all()
+    assert ds.attrs["metric"] is True and "pose loss" in ds.attrs["scale_source"]
+    cam = validate_camera(ds.attrs["camera"])
+    assert cam["model"] == "learned" and len(cam["slopes"]) == 16 and cam["mount"]["xyz"] == [0.2, 0, 0.5]
+
+
+def test_calibrated_camera_training_runs(tmp_path):
+    from exaug.depthnet.train import Trainer
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    res = Trainer(_cfg(eps, camera_mode="calibrated", steps=1), tmp_path / "run", stream=None).run()
+    assert np.isfinite(res["last"]["loss"])
+
+
+def test_depth_cli_errors_and_gt(tmp_path):
+    from click.testing import CliRunner
+
+    from exaug.stages.depth import depth_cmd
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    r = CliRunner().invoke(depth_cmd, ["--estimator", "selfsup", "--episodes", str(eps), "--out",
+                                       str(tmp_path / "d.zarr")])
+    assert r.exit_code == 1 and "--checkpoint" in r.output
+    r = CliRunner().invoke(depth_cmd, ["--estimator", "exaug-official", "--episodes", str(eps), "--out",
+                                       str(tmp_path / "d.zarr"), "--weights-dir", str(tmp_path)])
+    assert r.exit_code == 1 and "encoder.pth" in r.output
+    r = CliRunner().invoke(depth_cmd, ["--episodes", str(eps), "--out", str(tmp_path / "g.zarr")])
+    assert r.exit_code == 0, r.output
+    assert "metric: True" in r.output
