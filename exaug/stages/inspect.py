@@ -1,0 +1,202 @@
+"""``exaug inspect SHARD --frame K``: look at one frame of a shard store.
+
+Writes a PNG contact sheet with, left to right: the source frame and its depth
+(when the shard's input stores are still where the shard's ``inputs`` attribute
+says), the synthetic target view (pixels that received no colour in magenta),
+the true target view rendered in the synthetic world (when the shard's
+``truth`` is known), and the frame's J_geo cloud seen from above (robot at the
+bottom centre looking up, x forward; points coloured by height in the
+collision band, the cloud radius as a circle, 1 m grid).  ``--ply`` exports the
+frame's cloud through open3d: the full coloured robot-frame cloud when the
+source stores are reachable, else the J_geo cloud (coloured by area weight).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.errors import StageError
+
+TILE_H = 192
+
+
+def _tile(img: np.ndarray, title: str, h: int = TILE_H) -> np.ndarray:
+    import cv2
+
+    img = np.ascontiguousarray(img)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, -1)
+    scale = h / img.shape[0]
+    w = max(1, int(round(img.shape[1] * scale)))
+    interp = cv2.INTER_NEAREST if scale >= 1 else cv2.INTER_AREA
+    t = cv2.resize(img, (w, h), interpolation=interp)
+    bar = np.full((22, w, 3), 32, np.uint8)
+    cv2.putText(bar, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (235, 235, 235), 1, cv2.LINE_AA)
+    return np.concatenate([bar, t], 0)
+
+
+def depth_colour(depth: np.ndarray) -> np.ndarray:
+    """z-depth (H, W) m -> RGB uint8 (inverse depth, turbo colour map stretched between its
+    2nd and 98th percentiles; black = no depth)."""
+    import cv2
+
+    d = np.asarray(depth, np.float32)
+    ok = np.isfinite(d) & (d > 0)
+    inv = np.zeros_like(d)
+    inv[ok] = 1.0 / d[ok]
+    # stretch between percentiles: z-depth of a >180 deg lens tends to 0 at its rim
+    lo, hi = (np.percentile(inv[ok], [2, 98]) if ok.any() else (0.0, 1.0))
+    g = np.clip((inv - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    c = cv2.applyColorMap(g, cv2.COLORMAP_TURBO)[..., ::-1].copy()
+    c[~ok] = 0
+    return c
+
+
+def top_view(points: np.ndarray, radius: float, band=(0.2, 0.65), size: int = 256) -> np.ndarray:
+    """J_geo cloud (P, 3) robot frame -> (size, size, 3) RGB bird's-eye view."""
+    import cv2
+
+    img = np.full((size, size, 3), 16, np.uint8)
+    extent = max(radius, 1.0) * 1.05
+    s = (size - 1) / (2 * extent)
+    cx, cy = size / 2, size - 1 - 0.1 * size  # robot near the bottom, looking up
+    s = min(s, (size * 0.85) / extent)
+
+    def px(x, y):  # robot x forward -> up; y left -> left
+        return (cx - y * s, cy - x * s)
+
+    for m in range(-int(extent) - 1, int(extent) + 2):
+        a, b = px(m, -extent), px(m, extent)
+        cv2.line(img, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), (48, 48, 48), 1)
+        a, b = px(-extent, m), px(extent, m)
+        cv2.line(img, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), (48, 48, 48), 1)
+    cv2.circle(img, (int(cx), int(cy)), int(radius * s), (90, 90, 160), 1, cv2.LINE_AA)
+    if len(points):
+        u, v = px(points[:, 0], points[:, 1])
+        t = np.clip((points[:, 2] - band[0]) / max(band[1] - band[0], 1e-6), 0, 1)
+        col = cv2.applyColorMap((t * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_VIRIDIS)[:, 0, ::-1]
+        ok = (u >= 0) & (u < size) & (v >= 0) & (v < size)
+        img[v[ok].astype(int), u[ok].astype(int)] = col[ok]
+    cv2.circle(img, (int(cx), int(cy)), 4, (255, 80, 80), -1, cv2.LINE_AA)
+    cv2.line(img, (int(cx), int(cy)), (int(cx), int(cy - 14)), (255, 80, 80), 2)
+    return img
+
+
+def _source_stores(shard):
+    """(EpisodeStore, DepthStore) named by the shard's ``inputs`` attribute, or (None, None)."""
+    from exaug.pipeline.stores import DepthStore, EpisodeStore
+
+    ins = shard.attrs.get("inputs") or {}
+    try:
+        es = EpisodeStore((shard.path.parent / ins["episodes"]).resolve())
+        ds = DepthStore((shard.path.parent / ins["depth"]).resolve())
+        return es, ds
+    except Exception:  # noqa: BLE001 - moved or deleted inputs just mean fewer tiles
+        return None, None
+
+
+def contact_sheet(shard_path, frame: int):
+    """(sheet RGB uint8, info dict) for frame ``frame`` of a shard store."""
+    from exaug.pipeline.cameras import Camera
+    from exaug.pipeline.stores import ShardStore
+
+    sh = ShardStore(shard_path)
+    if not 0 <= frame < sh.n_frames:
+        raise StageError(f"{sh.path}: frame {frame} out of range (the shard has {sh.n_frames} frames)")
+    tiles = []
+    info = {"frame": frame, "shard": str(sh.path)}
+    es, ds = _source_stores(sh)
+    if es is not None:
+        tiles.append(_tile(np.asarray(es.data["rgb"][frame]), f"source {sh.attrs.get('dataset')} #{frame}"))
+        tiles.append(_tile(depth_colour(np.asarray(ds.data["depth"][frame], np.float32)),
+                           f"depth ({ds.attrs.get('estimator')})"))
+    img = sh.image(frame).copy()
+    valid = np.asarray(sh.data["valid"][frame])
+    img[~valid] = (255, 0, 255)
+    tiles.append(_tile(img, f"synthetic {sh.attrs.get('camera_name')} ({sh.attrs.get('method')})"))
+    truth = sh.attrs.get("truth")
+    if truth:
+        try:
+            from exaug.synth import load_world
+
+            e = int(np.asarray(sh.data["episode"][frame]))
+            tid = (sh.attrs.get("episodes") or [{}])[e].get("truth_id")
+            world = load_world((sh.path.parent / truth).resolve(), tid)
+            rgb, _ = world.render(Camera.from_manifest(sh.attrs["camera"]), np.asarray(sh.data["pose"][frame]))
+            tiles.append(_tile(rgb, "true target view"))
+        except Exception as ex:  # noqa: BLE001 - the sheet is still useful without it
+            info["truth_error"] = str(ex)
+    pts, w = sh.cloud(frame)
+    band = sh.attrs.get("height_band") or (0.2, 0.65)
+    tiles.append(_tile(top_view(pts, float(sh.attrs.get("cloud_radius") or 3.0), band),
+                       f"J_geo cloud from above ({len(pts)} pts)"))
+    sheet = np.concatenate([np.pad(t, ((0, 0), (0, 6), (0, 0))) for t in tiles], 1)
+    info.update(points=int(len(pts)), valid_fraction=float(valid.mean()), tiles=len(tiles))
+    return sheet, info
+
+
+def export_ply(shard_path, frame: int, path) -> str:
+    """Write frame ``frame``'s cloud as PLY via open3d; returns which cloud was written."""
+    import open3d as o3d
+    import torch
+
+    from exaug.pipeline.backproject import colored_cloud
+    from exaug.pipeline.stores import ShardStore
+    from exaug.stages.clouds import source_camera
+
+    sh = ShardStore(shard_path)
+    es, ds = _source_stores(sh)
+    pc = o3d.geometry.PointCloud()
+    if es is not None:
+        e = int(np.asarray(sh.data["episode"][frame]))
+        cam = source_camera(es, ds, e)
+        depth = np.asarray(ds.data["depth"][frame], np.float32) * float(sh.attrs.get("depth_scale") or 1.0)
+        rgb = np.asarray(es.data["rgb"][frame])
+        if rgb.shape[:2] != depth.shape:
+            import cv2
+
+            rgb = cv2.resize(rgb, depth.shape[::-1], interpolation=cv2.INTER_AREA)
+        pts, col, ok = colored_cloud(torch.from_numpy(depth), torch.from_numpy(rgb), cam)
+        pc.points = o3d.utility.Vector3dVector(pts[ok].double().numpy())
+        pc.colors = o3d.utility.Vector3dVector((col[ok] / 255.0).double().numpy())
+        kind = "full coloured cloud"
+    else:
+        pts, w = sh.cloud(frame)
+        pc.points = o3d.utility.Vector3dVector(pts.astype(np.float64))
+        g = np.clip(w / max(float(np.percentile(w, 95)) if len(w) else 1.0, 1e-9), 0, 1)
+        pc.colors = o3d.utility.Vector3dVector(np.stack([g, 0.3 * np.ones_like(g), 1 - g], -1).astype(np.float64))
+        kind = "J_geo cloud"
+    if not o3d.io.write_point_cloud(str(path), pc):
+        raise StageError(f"{path}: open3d could not write the PLY file")
+    return kind
+
+
+@click.command("inspect")
+@click.argument("shard", type=click.Path(file_okay=False))
+@click.option("--frame", "frame", type=int, default=0, show_default=True, help="Frame index in the shard.")
+@click.option("--out", "out", type=click.Path(dir_okay=False), help="PNG to write (default SHARD-frameK.png).")
+@click.option("--ply", "ply", type=click.Path(dir_okay=False), help="Also export the frame's cloud as PLY.")
+@handle_errors
+def inspect_cmd(shard, frame, out, ply):
+    """Contact sheet of one shard frame (source, depth, synthetic and true views, J_geo cloud)."""
+    import cv2
+
+    sheet, info = contact_sheet(shard, frame)
+    out = Path(out) if out else Path(str(Path(shard)).rstrip("/").removesuffix(".zarr") + f"-frame{frame}.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), sheet[..., ::-1]):
+        raise StageError(f"{out}: could not write the PNG")
+    click.echo(f"contact sheet: {out}  ({info['tiles']} tiles, {info['points']} J_geo points, "
+               f"{100 * info['valid_fraction']:.0f}% of target pixels synthesised)")
+    if "truth_error" in info:
+        click.echo(f"  (no true view: {info['truth_error']})")
+    if ply:
+        kind = export_ply(shard, frame, ply)
+        click.echo(f"cloud: {ply} ({kind})")
+
+
+__all__ = ["inspect_cmd", "contact_sheet", "export_ply", "top_view", "depth_colour"]
