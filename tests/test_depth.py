@@ -16,7 +16,7 @@ from exaug.depthnet.camera import (
     manifest_drops,
     odometry_camera_motion,
 )
-from exaug.depthnet.decoder import DepthDecoderLearnedCamera
+from exaug.depthnet.decoder import DepthDecoderLearnedCamera, disp_to_depth
 from exaug.depthnet.losses import SSIM, min_reprojection_loss
 from exaug.depthnet.metrics import DepthEvaluator, compute_errors, depth_quality
 from exaug.depthnet.official import WeightsError, load_official, save_official_layout
@@ -308,3 +308,134 @@ def test_depth_cli_errors_and_gt(tmp_path):
     r = CliRunner().invoke(depth_cmd, ["--episodes", str(eps), "--out", str(tmp_path / "g.zarr")])
     assert r.exit_code == 0, r.output
     assert "metric: True" in r.output
+
+
+# ----------------------------------------------------------------------------
+# Speed paths, the small architecture, the pose scale
+
+
+def _random_bn(module: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial BatchNorm statistics, so folding them into the convolutions is exercised."""
+    g = torch.Generator().manual_seed(seed)
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n = m.num_features
+            m.running_mean.copy_(0.1 * torch.randn(n, generator=g))
+            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
+            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
+            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
+
+
+@pytest.mark.parametrize("arch", ["resnet18", "small"])
+def test_fused_inference_equals_the_modules(arch):
+    from exaug.depthnet.infer import DepthPredictor
+    from exaug.depthnet.resnet import arch_width
+
+    torch.manual_seed(0)
+    wm = arch_width(arch)
+    enc = ResnetEncoder(18, width_mult=wm)
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16, width_mult=wm)
+    _random_bn(enc)
+    before = {k: v.clone() for k, v in enc.state_dict().items()}
+    rgb = np.random.default_rng(0).integers(0, 255, (2, H, W, 3), dtype=np.uint8)
+    d_ref, c_ref = DepthPredictor(enc, dec, (W, H), flip=False, optimize="eager").predict(rgb)
+    d_fus, c_fus = DepthPredictor(enc, dec, (W, H), flip=False, optimize="fused").predict(rgb)
+    assert np.allclose(d_fus, d_ref, rtol=1e-4, atol=1e-5)
+    assert np.allclose(c_fus["drops"], c_ref["drops"], atol=1e-5)
+    # The loaded modules keep their layout (official keys load and save unchanged).
+    assert all(torch.equal(before[k], v) for k, v in enc.state_dict().items())
+    assert "encoder.bn1.running_var" in enc.state_dict()
+    # Flip averaging: the mean of the depth of the frame and of its mirror image mirrored back.
+    d_flip, _ = DepthPredictor(enc, dec, (W, H), flip=True).predict(rgb)
+    d_mir, _ = DepthPredictor(enc, dec, (W, H), flip=False).predict(rgb[:, :, ::-1])
+    disp = lambda d: 1.0 / d  # noqa: E731 - averaging happens in disparity
+    assert np.allclose(disp(d_flip), 0.5 * (disp(d_ref) + disp(d_mir[:, :, ::-1])), rtol=1e-4)
+
+
+def test_small_arch_trains_exports_under_20_mb_and_serves(tmp_path):
+    from exaug.depthnet.infer import DepthPredictor
+    from exaug.depthnet.train import Trainer, load_checkpoint
+    from exaug.stages.depth import depth_stage
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    run = tmp_path / "run"
+    res = Trainer(_cfg(eps, arch="small", photo_res="native", camera_mode="calibrated", steps=1), run,
+                  stream=None).run()
+    assert np.isfinite(res["last"]["loss"])
+    model = run / "model.pt"
+    # Parameter counts do not depend on the image size: this is the shipped file's size.
+    assert model.stat().st_size <= 20_000_000
+    ck = load_checkpoint(model)
+    assert ck["inference_only"] and "optimizer" not in ck and "pose" not in ck
+    assert all(v.dtype == torch.float16 for v in ck["encoder"].values() if v.is_floating_point())
+    p = DepthPredictor.from_checkpoint(model)
+    assert p.encoder.num_ch_enc == [32, 32, 64, 128, 256]
+    d, _ = p.predict(np.zeros((1, H, W, 3), np.uint8))
+    assert d.shape == (1, H, W) and np.isfinite(d).all()
+    (tmp_path / "y").mkdir()
+    (tmp_path / "y" / "checkpoint.pt").write_bytes(model.read_bytes())
+    with pytest.raises(StageError, match="cannot be resumed"):
+        Trainer(_cfg(eps, steps=2), tmp_path / "y", resume=True, stream=None)
+    # selfsup depth stage on the exported model: calibrated camera, no flip by default.
+    out = tmp_path / "s.zarr"
+    stage = depth_stage(eps, out, "selfsup", model)
+    assert stage.flip is False and depth_stage(eps, out, "exaug-official", tmp_path).flip is True
+    run_stage(stage, progress=False)
+    ds = DepthStore(out)
+    assert ds.attrs["metric"] is True and ds.attrs["camera"]["model"] == "pinhole"
+
+
+def test_pose_translation_starts_at_the_odometry_step(tmp_path):
+    from exaug.depthnet.train import Trainer
+
+    eps = make_episode_store(tmp_path / "ep.zarr")  # drives 0.2 m forward per frame
+    tr = Trainer(_cfg(eps, arch="small"), tmp_path / "run", stream=None)
+    assert np.allclose(tr.t_init, [0.0, 0.0, -0.2], atol=1e-9)  # the scene comes 0.2 m closer
+    d, rows = tr.sample()
+    x = torch.from_numpy(d.rgb[rows[:, [1, 2]]]).permute(0, 1, 4, 2, 3).float().div(255.0)
+    with torch.no_grad():
+        T, _, t = tr.model.pose(x.reshape(x.shape[0], 6, H, W))
+    assert torch.allclose(t.reshape(-1, 3), torch.tensor([0.0, 0.0, -0.2]), atol=0.03)
+    # Without the initialisation a monodepth2 pose net starts at ~0 m (the first shift's finding).
+    tr0 = Trainer(_cfg(eps, arch="small", pose_t_init=False, pose_t_scale=0.01), tmp_path / "run0", stream=None)
+    with torch.no_grad():
+        _, _, t0 = tr0.model.pose(x.reshape(x.shape[0], 6, H, W))
+    assert t0.abs().max() < 0.05
+
+
+def test_init_depth_starts_the_disparity_heads_at_that_depth(tmp_path):
+    from exaug.depthnet.train import Trainer
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    tr = Trainer(_cfg(eps, arch="small", init_depth=5.0), tmp_path / "run", stream=None)
+    x = torch.from_numpy(tr.data[0].rgb[:2]).permute(0, 3, 1, 2).float().div(255.0)
+    with torch.no_grad():
+        outputs, *_ = tr.model.decoder(tr.model.encoder(x))
+    for s in (0, 1, 2, 3):
+        _, depth = disp_to_depth(outputs[("disp", s)], 0.1, 100.0)
+        assert 3.5 < float(depth.median()) < 7.0, s
+
+
+def test_training_is_reproducible_from_the_seed(tmp_path):
+    from exaug.depthnet.train import PRESETS, Trainer, load_checkpoint
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    preset = {k: v for k, v in PRESETS["demo"].items() if k not in ("steps", "val_every", "log_every",
+                                                                     "checkpoint_every", "batch")}
+    states = []
+    for name in ("a", "b"):
+        Trainer(_cfg(eps, **{**preset, "steps": 2}), tmp_path / name, stream=None).run()
+        states.append(load_checkpoint(tmp_path / name / "model.pt")["decoder"])
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+def test_depth_train_preset_demo_says_how_to_make_its_stores(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from exaug.stages.depth_train import depth_train_cmd
+
+    monkeypatch.chdir(tmp_path)  # no out/demo/episodes here
+    r = CliRunner().invoke(depth_train_cmd, ["--preset", "demo", "--out", str(tmp_path / "run")])
+    assert r.exit_code == 1 and "out/demo/episodes/gs.zarr" in r.output and "manifests/runs/demo.yaml" in r.output
+    r = CliRunner().invoke(depth_train_cmd, ["--out", str(tmp_path / "run")])
+    assert r.exit_code == 1 and "--episodes" in r.output

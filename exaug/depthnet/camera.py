@@ -146,7 +146,8 @@ class FixedCamera:
             uv = torch.stack([fx * X / zc + cx, fy * Y / zc + cy], 2)
             return uv, Z > 1e-3
         bsz, _, n = points.shape
-        uv, valid = self._cam.project(points.permute(0, 2, 1).reshape(-1, 3))
+        # float32 projection (~1e-4 px): this runs per pixel, per source, per scale, per step.
+        uv, valid = self._cam.project(points.permute(0, 2, 1).reshape(-1, 3), compute_dtype=torch.float32)
         uv = torch.as_tensor(uv).to(points.dtype).reshape(bsz, n, 2)
         return uv, torch.as_tensor(valid).reshape(bsz, n)
 

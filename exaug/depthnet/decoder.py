@@ -15,7 +15,8 @@ in this order (index: layer, state-dict keys)::
     24      Linear(256, 2*B + 4)                                    decoder.24.{weight,bias}
 
 The camera head reads the deepest feature map (512 x H/32 x W/32), three stride-2
-convolutions bring a 416x128 input to 512 x 1 x 2, flattened to 1024 features.
+convolutions bring a 416x128 input to 512 x 1 x 2, flattened to 1024 features
+(the ``small`` architecture halves every width: 256 x 1 x 2).
 Other input sizes are pooled to 1 x 2 first (identity at 416x128), so the same
 network trains on small test images.
 """
@@ -77,14 +78,15 @@ class DepthDecoderLearnedCamera(nn.Module):
     """
 
     def __init__(self, num_ch_enc, scales=range(4), num_bins: int = 16, num_output_channels: int = 1,
-                 use_skips: bool = True):
+                 use_skips: bool = True, width_mult: float = 1.0):
         super().__init__()
         self.num_ch_enc = list(num_ch_enc)
         self.scales = list(scales)
         self.num_bins = int(num_bins)
         self.use_skips = use_skips
-        self.num_ch_dec = list(NUM_CH_DEC)
-        self.feat_size = 512
+        # width_mult 1 is the released layout; 0.5 the ``small`` architecture (see resnet.ARCHS).
+        self.num_ch_dec = [int(round(c * width_mult)) for c in NUM_CH_DEC]
+        self.feat_size = self.num_ch_enc[-1]
         convs: "OrderedDict[object, nn.Module]" = OrderedDict()
         for i in range(4, -1, -1):
             cin = self.num_ch_enc[-1] if i == 4 else self.num_ch_dec[i + 1]

@@ -4,6 +4,19 @@
 working size and returns (B, H, W) float32 z-depth plus the per-frame learned
 camera (flip-averaged as the released ExAug code does: the disparity of the
 flipped image is flipped back and averaged; camera outputs are averaged as they are).
+
+Speed (CPU): the network runs as a fused copy - BatchNorm folded into the preceding
+convolutions, weights and activations in channels_last (NHWC, what oneDNN's
+convolutions want), under ``torch.inference_mode``.  The copy computes the same
+function (float32 rounding differences only, ~1e-6 in disparity); the loaded modules
+and their state dicts are untouched.  ``optimize`` picks the path:
+
+* ``"eager"``: the modules as loaded (reference);
+* ``"fused"`` (default): the fused copy;
+* ``"jit"``: the fused copy traced and frozen with TorchScript;
+* ``"compile"``: the fused copy through ``torch.compile`` (Inductor, needs a C++
+  compiler); the first batch compiles (tens of seconds); on any failure it falls
+  back to ``"fused"`` and records why in ``compile_error``.
 """
 
 from __future__ import annotations
@@ -15,7 +28,9 @@ import torch
 import torch.nn.functional as F
 
 from .decoder import DepthDecoderLearnedCamera, disp_to_depth
-from .resnet import ResnetEncoder
+from .resnet import ResnetEncoder, arch_width
+
+OPTIMIZE = ("eager", "fused", "jit", "compile")
 
 
 def ellipse_mask(height: int, width: int) -> torch.Tensor:
@@ -38,7 +53,7 @@ class DepthPredictor:
     def __init__(self, encoder: ResnetEncoder, decoder: DepthDecoderLearnedCamera, size=(416, 128),
                  min_depth: float = 0.1, max_depth: float = 100.0, flip: bool = True, mask: bool = False,
                  device: str | torch.device = "cpu", scale: float = 1.0, threads: int | None = None,
-                 optimize: bool = False):
+                 optimize: str = "fused"):
         self.device = torch.device(device)
         self.encoder = encoder.eval().to(self.device)
         self.decoder = decoder.eval().to(self.device)
@@ -48,10 +63,12 @@ class DepthPredictor:
         self.mask = ellipse_mask(self.height, self.width).to(self.device) if mask else None
         if threads:
             torch.set_num_threads(int(threads))
-        self._frozen = None
-        # optimize: a frozen TorchScript graph (BatchNorm folded into the convolutions,
-        # oneDNN layouts), built lazily on the first batch; bench() measures both paths.
-        self.optimize = bool(optimize)
+        if optimize not in OPTIMIZE:
+            raise ValueError(f"optimize must be one of {', '.join(OPTIMIZE)}, got {optimize!r}")
+        self.optimize = optimize
+        self.compile_error: str | None = None
+        self.compile_s: float | None = None  # seconds the first (compiling) batch took
+        self._net = None  # built lazily on the first batch
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device="cpu", **kw) -> "DepthPredictor":
@@ -59,8 +76,10 @@ class DepthPredictor:
 
         ck = load_checkpoint(path)
         cfg = ck["config"]
-        enc, dec = ResnetEncoder(18), DepthDecoderLearnedCamera(ResnetEncoder().num_ch_enc, cfg["scales"],
-                                                               cfg["num_bins"])
+        wm = arch_width(cfg.get("arch", "resnet18"))
+        enc = ResnetEncoder(18, width_mult=wm)
+        dec = DepthDecoderLearnedCamera(enc.num_ch_enc, cfg["scales"], cfg["num_bins"], width_mult=wm)
+        # Exported (fp16) checkpoints load into float32 modules: load_state_dict casts.
         enc.load_state_dict(ck["encoder"])
         dec.load_state_dict(ck["decoder"])
         p = cls(enc, dec, (cfg["width"], cfg["height"]), cfg["min_depth"], cfg["max_depth"], device=device, **kw)
@@ -76,15 +95,34 @@ class DepthPredictor:
         p.meta = meta
         return p
 
-    def _forward(self, x: torch.Tensor):
-        if self.optimize:
-            if self._frozen is None:
-                self._frozen = _freeze(_Net(self.encoder, self.decoder), x)
-            with torch.no_grad():
-                return self._frozen(x)
-        return _Net(self.encoder, self.decoder)(x)
+    def _build(self, x: torch.Tensor):
+        net = _Net(self.encoder, self.decoder).eval()
+        if self.optimize == "eager":
+            return net
+        fused = fuse_for_inference(net)
+        if self.optimize == "jit":
+            return _freeze(fused, x.contiguous(memory_format=torch.channels_last))
+        if self.optimize == "compile":
+            import time
 
-    @torch.no_grad()
+            try:
+                comp = torch.compile(fused, dynamic=False)
+                t0 = time.perf_counter()
+                comp(x.contiguous(memory_format=torch.channels_last))  # compiles now, not mid-store
+                self.compile_s = time.perf_counter() - t0
+                return comp
+            except Exception as e:  # noqa: BLE001 - no compiler, unsupported op, ...: run uncompiled
+                self.compile_error = f"{type(e).__name__}: {e}"[:500]
+        return fused
+
+    def _forward(self, x: torch.Tensor):
+        if self.optimize != "eager":
+            x = x.contiguous(memory_format=torch.channels_last)
+        if self._net is None:
+            self._net = self._build(x)
+        return self._net(x)
+
+    @torch.inference_mode()
     def predict(self, rgb: np.ndarray) -> tuple[np.ndarray, dict]:
         """(B, H, W, 3) uint8 -> depth (B, H, W) float32 m and camera {drops, widths, range, offset}
         as (B, K) / (B, 2) float32 arrays."""
@@ -110,7 +148,7 @@ class DepthPredictor:
             depth = F.interpolate(depth, size=(h, w), mode="nearest")
         cam = {"drops": drops.float().cpu().numpy(), "widths": widths.float().cpu().numpy(),
                "range": rng.float().cpu().numpy(), "offset": off.float().cpu().numpy()}
-        return depth[:, 0].float().cpu().numpy(), cam
+        return depth[:, 0].float().cpu().contiguous().numpy(), cam
 
 
 class _Net(torch.nn.Module):
@@ -123,6 +161,39 @@ class _Net(torch.nn.Module):
     def forward(self, x):
         outputs, drops, widths, rng, off = self.decoder(self.encoder(x), compute_scales=[0])
         return outputs[("disp", 0)], drops, widths, rng, off
+
+
+def _fold(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d) -> torch.nn.Conv2d:
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    return fuse_conv_bn_eval(conv.eval(), bn.eval())
+
+
+def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
+    """An inference copy of ``net`` (a :class:`_Net` or anything holding ResnetEncoders):
+    every conv + BatchNorm pair of the ResNet encoders folded into one conv (y = W'x + b'
+    with W' = W g / sqrt(var + eps), b' = beta - g mean / sqrt(var + eps)), channels_last.
+
+    Uses the running statistics, so it equals ``net.eval()``; the original is not modified.
+    """
+    import copy
+
+    from .resnet import ResNet18
+
+    net = copy.deepcopy(net).eval()
+    ident = torch.nn.Identity
+    for m in net.modules():
+        if isinstance(m, ResNet18):
+            m.conv1, m.bn1 = _fold(m.conv1, m.bn1), ident()
+            for layer in (m.layer1, m.layer2, m.layer3, m.layer4):
+                for blk in layer:
+                    blk.conv1, blk.bn1 = _fold(blk.conv1, blk.bn1), ident()
+                    blk.conv2, blk.bn2 = _fold(blk.conv2, blk.bn2), ident()
+                    if blk.downsample is not None:
+                        blk.downsample = torch.nn.Sequential(_fold(blk.downsample[0], blk.downsample[1]))
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net.to(memory_format=torch.channels_last)
 
 
 def _freeze(net: torch.nn.Module, example: torch.Tensor):

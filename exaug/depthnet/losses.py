@@ -20,11 +20,13 @@ class SSIM(nn.Module):
         self.C1, self.C2 = 0.01 ** 2, 0.03 ** 2
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        x, y = self.pad(x), self.pad(y)
-        mu_x, mu_y = self.pool(x), self.pool(y)
-        sigma_x = self.pool(x * x) - mu_x ** 2
-        sigma_y = self.pool(y * y) - mu_y ** 2
-        sigma_xy = self.pool(x * y) - mu_x * mu_y
+        c = x.shape[1]
+        # One padded pooling pass over the five statistics' inputs (fewer, larger kernels).
+        stats = self.pool(self.pad(torch.cat([x, y, x * x, y * y, x * y], 1)))
+        mu_x, mu_y, sxx, syy, sxy = torch.split(stats, c, 1)
+        sigma_x = sxx - mu_x ** 2
+        sigma_y = syy - mu_y ** 2
+        sigma_xy = sxy - mu_x * mu_y
         n = (2 * mu_x * mu_y + self.C1) * (2 * sigma_xy + self.C2)
         d = (mu_x ** 2 + mu_y ** 2 + self.C1) * (sigma_x + sigma_y + self.C2)
         return torch.clamp((1 - n / d) / 2, 0, 1)
@@ -40,14 +42,26 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0
     return alpha * ssim + (1 - alpha) * l1
 
 
+def identity_error(sources: list[torch.Tensor], target: torch.Tensor) -> torch.Tensor:
+    """(B, S, H, W) photometric error of the unwarped sources (the auto-mask's reference).
+
+    It does not depend on the networks: compute it once per resolution and pass it to
+    :func:`min_reprojection_loss` as ``ident`` when several scales share a resolution.
+    """
+    with torch.no_grad():
+        return torch.cat([photometric_error(s, target) for s in sources], 1)
+
+
 def min_reprojection_loss(warped: list[torch.Tensor], sources: list[torch.Tensor], target: torch.Tensor,
-                          automask: bool = True, valid: list[torch.Tensor] | None = None):
+                          automask: bool = True, valid: list[torch.Tensor] | None = None,
+                          ident: torch.Tensor | None = None):
     """Per-pixel minimum over source frames, with monodepth2's auto-masking.
 
     warped: source images resampled into the target view; sources: the unwarped
     source images (identity reprojection, for the auto-mask); valid: optional
     (B, 1, H, W) masks of pixels that landed inside a source image (invalid pixels
-    get a large error so another source or the identity wins).
+    get a large error so another source or the identity wins); ident: the
+    precomputed :func:`identity_error` (else computed here).
     Returns (scalar loss, (B, 1, H, W) float mask of the pixels that count).
     """
     errs = []
@@ -58,7 +72,8 @@ def min_reprojection_loss(warped: list[torch.Tensor], sources: list[torch.Tensor
         errs.append(e)
     reproj = torch.cat(errs, 1)
     if automask:
-        ident = torch.cat([photometric_error(s, target) for s in sources], 1)
+        if ident is None:
+            ident = identity_error(sources, target)
         # A tiny random offset breaks ties on static, textureless pixels (as monodepth2).
         ident = ident + torch.randn_like(ident) * 1e-5
         combined = torch.cat([ident, reproj], 1)

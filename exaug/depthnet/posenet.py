@@ -18,18 +18,25 @@ from .resnet import ResnetEncoder
 class PoseDecoder(nn.Module):
     """Features of a two-image encoder -> axis-angle (B, 1, 1, 3) and translation (B, 1, 1, 3).
 
-    The 0.01 output scale is monodepth2's: it starts training near the identity.
+    The 0.01 output scale is monodepth2's: it starts training near the identity.  It
+    stays for the rotation; the translation has its own ``t_scale``: at 0.01 Adam moves
+    a translation by ~1e-4 m per step, so a metric step of 0.2-0.5 m (what the odometry
+    pose loss asks for) takes thousands of steps.  ``t_scale`` changes no parameter
+    (monodepth2 pose weights still load); :meth:`init_translation` starts the
+    translation at the odometry's typical step (through the last convolution's bias).
     """
 
     def __init__(self, num_ch_enc, num_input_features: int = 1, num_frames_to_predict_for: int = 1,
-                 stride: int = 1):
+                 stride: int = 1, t_scale: float = 0.01):
         super().__init__()
         self.num_frames = num_frames_to_predict_for
+        self.t_scale = float(t_scale)
+        c = num_ch_enc[-1] // 2  # 256 for ResNet-18 (monodepth2), 128 for the small architecture
         convs = OrderedDict()
-        convs["squeeze"] = nn.Conv2d(num_ch_enc[-1], 256, 1)
-        convs[("pose", 0)] = nn.Conv2d(num_input_features * 256, 256, 3, stride, 1)
-        convs[("pose", 1)] = nn.Conv2d(256, 256, 3, stride, 1)
-        convs[("pose", 2)] = nn.Conv2d(256, 6 * num_frames_to_predict_for, 1)
+        convs["squeeze"] = nn.Conv2d(num_ch_enc[-1], c, 1)
+        convs[("pose", 0)] = nn.Conv2d(num_input_features * c, c, 3, stride, 1)
+        convs[("pose", 1)] = nn.Conv2d(c, c, 3, stride, 1)
+        convs[("pose", 2)] = nn.Conv2d(c, 6 * num_frames_to_predict_for, 1)
         self.relu = nn.ReLU()
         self.net = nn.ModuleList(list(convs.values()))
 
@@ -40,8 +47,18 @@ class PoseDecoder(nn.Module):
             x = self.net[i](x)
             if i != 3:
                 x = self.relu(x)
-        out = 0.01 * x.mean(3).mean(2).view(-1, self.num_frames, 1, 6)
-        return out[..., :3], out[..., 3:]
+        out = x.mean(3).mean(2).view(-1, self.num_frames, 1, 6)
+        return 0.01 * out[..., :3], self.t_scale * out[..., 3:]
+
+
+    def init_translation(self, t: "torch.Tensor | list[float]") -> None:
+        """Make the initial translation output ``t`` (3,) metres (through the last conv's bias)."""
+        t = torch.as_tensor(t, dtype=torch.float32).reshape(3)
+        last = self.net[3]
+        with torch.no_grad():
+            last.bias[3:6] = t / self.t_scale
+            # Small output weights: the bias dominates at the start, the features learn the rest.
+            last.weight[3:6].mul_(0.1)
 
 
 class PoseNet(nn.Module):
@@ -52,10 +69,10 @@ class PoseNet(nn.Module):
     ordered (target, later source)); ``invert=True`` gives the reverse.
     """
 
-    def __init__(self):
+    def __init__(self, width_mult: float = 1.0, t_scale: float = 0.01):
         super().__init__()
-        self.pose_encoder = ResnetEncoder(18, num_input_images=2)
-        self.pose = PoseDecoder(self.pose_encoder.num_ch_enc, 1, 1)
+        self.pose_encoder = ResnetEncoder(18, num_input_images=2, width_mult=width_mult)
+        self.pose = PoseDecoder(self.pose_encoder.num_ch_enc, 1, 1, t_scale=t_scale)
 
     def forward(self, pair: torch.Tensor, invert: bool = False):
         axisangle, translation = self.pose([self.pose_encoder(pair)])

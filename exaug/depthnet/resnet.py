@@ -15,6 +15,18 @@ import torch.nn as nn
 #: Channels of the five feature maps (strides 2, 4, 8, 16, 32).
 NUM_CH_ENC = (64, 64, 128, 256, 512)
 
+#: Named architectures: channel multiplier of every layer (encoder, decoder, pose net).
+#: ``resnet18`` is monodepth2's / the ExAug release's; ``small`` keeps the ResNet-18 shape
+#: (same depth, strides, skips) at half the width: ~1/4 of the MACs and parameters, so a
+#: checkpoint fits the repository's 20 MB and inference runs >= 20 frames/s on 2 CPU cores.
+ARCHS = {"resnet18": 1.0, "small": 0.5}
+
+
+def arch_width(arch: str) -> float:
+    if arch not in ARCHS:
+        raise ValueError(f"unknown depth architecture {arch!r}; expected one of {', '.join(ARCHS)}")
+    return ARCHS[arch]
+
 
 class BasicBlock(nn.Module):
     """Two 3x3 convolutions with a residual connection (torchvision names)."""
@@ -40,20 +52,21 @@ class BasicBlock(nn.Module):
 class ResNet18(nn.Module):
     """torchvision's resnet18 layout; ``in_channels`` = 3 x number of stacked images."""
 
-    def __init__(self, in_channels: int = 3, num_classes: int = 1000):
+    def __init__(self, in_channels: int = 3, num_classes: int = 1000, width: int = 64):
         super().__init__()
-        self.inplanes = 64
-        self.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.inplanes = width
+        self.conv1 = nn.Conv2d(in_channels, width, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        self.layer1 = self._make_layer(64, 2, 1)
-        self.layer2 = self._make_layer(128, 2, 2)
-        self.layer3 = self._make_layer(256, 2, 2)
-        self.layer4 = self._make_layer(512, 2, 2)
+        self.layer1 = self._make_layer(width, 2, 1)
+        self.layer2 = self._make_layer(2 * width, 2, 2)
+        self.layer3 = self._make_layer(4 * width, 2, 2)
+        self.layer4 = self._make_layer(8 * width, 2, 2)
         self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
-        # Unused by the depth network, but part of every saved ResnetEncoder state dict.
-        self.fc = nn.Linear(512, num_classes)
+        # Unused by the depth network, but part of every saved ResnetEncoder state dict of the
+        # official layout; narrower encoders (no released weights to match) leave it out.
+        self.fc = nn.Linear(512, num_classes) if width == 64 else None
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -80,15 +93,17 @@ class ResnetEncoder(nn.Module):
     (B, 256, H/16, W/16), (B, 512, H/32, W/32).  The input is normalised inside
     ((x - 0.45) / 0.225) exactly as monodepth2 does, so released weights see what they
     were trained on.
+
+    ``width_mult`` scales every layer's channels (1: the official layout; 0.5: ``small``).
     """
 
-    def __init__(self, num_layers: int = 18, num_input_images: int = 1):
+    def __init__(self, num_layers: int = 18, num_input_images: int = 1, width_mult: float = 1.0):
         super().__init__()
         if num_layers != 18:
             raise ValueError(f"only ResNet-18 is implemented, got {num_layers}")
-        self.num_ch_enc = list(NUM_CH_ENC)
+        self.num_ch_enc = [int(round(c * width_mult)) for c in NUM_CH_ENC]
         self.num_input_images = num_input_images
-        self.encoder = ResNet18(in_channels=3 * num_input_images)
+        self.encoder = ResNet18(in_channels=3 * num_input_images, width=self.num_ch_enc[0])
 
     def forward(self, input_image: torch.Tensor) -> list[torch.Tensor]:
         e = self.encoder

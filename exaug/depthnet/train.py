@@ -7,7 +7,11 @@ Per step, for a batch of target frames t with neighbours t-1, t+1 (same episode)
 * each source frame is warped into t through the predicted depth, camera and pose;
   loss = per-pixel minimum of 0.85 SSIM + 0.15 L1 over the sources, auto-masked
   against the unwarped sources, + 1e-3 edge-aware smoothness / 2^scale, averaged
-  over scales 0..3 (disparities upsampled to full resolution);
+  over scales 0..3.  ``photo_res="full"`` (monodepth2's default) upsamples every
+  scale's disparity to the input size; ``"native"`` (monodepth v1 style) computes
+  scale s at H/2^s x W/2^s against area-downsampled images and a resized camera:
+  the element-wise geometry and SSIM, which dominate a CPU step, shrink by
+  1 + 1/4 + 1/16 + 1/64 against 4 full-size passes;
 * + ``pose_weight`` x L1 between predicted and odometry camera motions (planar
   relative pose of ``data/pose`` through the camera mount): this is what makes the
   depth metric;
@@ -15,8 +19,10 @@ Per step, for a batch of target frames t with neighbours t-1, t+1 (same episode)
   store's camera, fixed).
 
 Checkpoints (``OUT/checkpoint.pt``) hold the networks, the optimiser, the step and
-the full config; ``--resume`` continues from one.  ``OUT/log.jsonl`` gets one line
-per logged step and per validation (metrics of :mod:`exaug.depthnet.metrics` on the
+the full config; ``--resume`` continues from one.  ``OUT/model.pt`` is the same run
+exported for inference only (depth encoder + decoder in float16, config, no optimiser
+or pose net): what ``exaug depth --estimator selfsup`` needs and what may be shipped.
+``OUT/log.jsonl`` gets one line per logged step and per validation (metrics of :mod:`exaug.depthnet.metrics` on the
 held-out episodes' ``data/depth_true``).
 """
 
@@ -37,13 +43,25 @@ from exaug.pipeline.errors import StageError
 
 from .camera import FixedCamera, LearnedCamera, odometry_camera_motion, to_grid
 from .decoder import DepthDecoderLearnedCamera, disp_to_depth
-from .losses import min_reprojection_loss, pose_loss, smoothness_loss, warp
+from .losses import identity_error, min_reprojection_loss, pose_loss, smoothness_loss, warp
 from .metrics import DepthEvaluator, episode_splits
 from .posenet import PoseNet
-from .resnet import ResnetEncoder
+from .resnet import ARCHS, ResnetEncoder, arch_width
 
 CHECKPOINT = "checkpoint.pt"
+MODEL = "model.pt"
 LOG = "log.jsonl"
+
+#: Named training set-ups.  ``demo``: the small architecture on the embedded synthetic
+#: worlds (``out/demo/episodes/{gs,recon,kitti}.zarr``), calibrated cameras, per-scale
+#: native-resolution losses - minutes on 2 CPU cores, a <= 20 MB ``model.pt``.
+PRESETS = {
+    "demo": {"arch": "small", "photo_res": "native", "camera_mode": "calibrated", "batch": 4, "lr": 3e-4,
+             "init_depth": 5.0,
+             "steps": 300, "seed": 0, "val_every": 100, "log_every": 10, "checkpoint_every": 100},
+}
+PRESET_EPISODES = {"demo": ["out/demo/episodes/gs.zarr", "out/demo/episodes/recon.zarr",
+                            "out/demo/episodes/kitti.zarr"]}
 
 
 @dataclass
@@ -51,6 +69,11 @@ class TrainConfig:
     """Everything a run depends on; stored in every checkpoint."""
 
     episodes: list[str] = field(default_factory=list)  # episode store paths
+    arch: str = "resnet18"  # resnet18 (monodepth2 / the official layout) | small (half width)
+    photo_res: str = "full"  # full: every scale at the input size | native: scale s at 1/2^s
+    pose_t_init: bool = True  # start the pose net's translation at the odometry's median step
+    pose_t_scale: float = 1.0  # translation output scale (monodepth2: 0.01, too slow for metric steps)
+    init_depth: float = 0.0  # > 0: start every disparity head at this depth (m); 0: monodepth2 (~0.2 m)
     width: int = 416
     height: int = 128
     scales: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
@@ -115,10 +138,20 @@ class EpisodeFrames:
                 trip[key].append(np.stack([t - s, t, t + s], 1))
         self._trip = {k: (np.concatenate(v) if v else np.zeros((0, 3), np.int64)) for k, v in trip.items()}
         self.fixed: FixedCamera | None = None
+        self.fixed_at: dict[int, FixedCamera] = {}  # scale -> camera at that scale's resolution
         if cfg.camera_mode == "calibrated":
             if not self.camera:
                 raise StageError(f"{path}: camera_mode calibrated needs the store's camera attribute")
             self.fixed = FixedCamera(self.camera, h, w)
+            self.fixed_at[0] = self.fixed
+            if cfg.photo_res == "native":
+                from exaug.pipeline.cameras import Camera
+
+                for s_ in cfg.scales:
+                    if s_:
+                        sw, sh = w // 2 ** s_, h // 2 ** s_
+                        m = Camera.from_manifest(self.camera).resize(sw, sh).to_manifest()
+                        self.fixed_at[s_] = FixedCamera(m, sh, sw)
 
     def triplets(self, split: str) -> np.ndarray:
         return self._trip[split]
@@ -154,10 +187,39 @@ def _color_jitter(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 class DepthModel(torch.nn.Module):
     def __init__(self, cfg: TrainConfig):
         super().__init__()
-        self.encoder = ResnetEncoder(18)
-        self.decoder = DepthDecoderLearnedCamera(self.encoder.num_ch_enc, cfg.scales, cfg.num_bins)
-        self.pose = PoseNet()
+        wm = arch_width(cfg.arch)
+        self.encoder = ResnetEncoder(18, width_mult=wm)
+        self.decoder = DepthDecoderLearnedCamera(self.encoder.num_ch_enc, cfg.scales, cfg.num_bins, width_mult=wm)
+        self.pose = PoseNet(width_mult=wm, t_scale=cfg.pose_t_scale)
         init_camera_head(self.decoder)
+        if cfg.init_depth > 0:
+            init_disparity(self.decoder, cfg.init_depth, cfg.min_depth, cfg.max_depth)
+
+
+def init_disparity(dec: DepthDecoderLearnedCamera, depth: float, min_depth: float, max_depth: float) -> None:
+    """Start the disparity heads at ``depth`` metres (bias = logit of its sigmoid disparity).
+
+    monodepth2's heads start at sigmoid 0.5, i.e. ~0.2 m with the 0.1-100 m range: long
+    trainings recover, a few hundred CPU steps do not.
+    """
+    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+    s = min(max((1.0 / depth - min_disp) / (max_disp - min_disp), 1e-4), 1 - 1e-4)
+    with torch.no_grad():
+        for sc in dec.scales:
+            conv = dec.layer(("dispconv", sc)).conv
+            conv.bias.fill_(math.log(s / (1 - s)))
+            conv.weight.mul_(0.1)
+
+
+def typical_step(data: list["EpisodeFrames"]) -> np.ndarray:
+    """(3,) median camera translation (m, optical frame) from t to t + stride over the training
+    triplets of all stores: what the pose net's translation starts at (``pose_t_init``)."""
+    ts = []
+    for d in data:
+        tr = d.triplets("train")
+        if len(tr):
+            ts.append(odometry_camera_motion(d.pose[tr[:, 1]], d.pose[tr[:, 2]], d.mount)[:, :3, 3])
+    return np.median(np.concatenate(ts), axis=0) if ts else np.zeros(3)
 
 
 def init_camera_head(dec: DepthDecoderLearnedCamera) -> None:
@@ -194,7 +256,10 @@ class Trainer:
             if not resume:
                 raise StageError(f"{ck_path} exists; pass --resume to continue it or choose another --out")
             state = load_checkpoint(ck_path)
-            saved = TrainConfig(**state["config"])
+            # Checkpoints from before these options were trained with monodepth2's settings.
+            old = {"arch": "resnet18", "photo_res": "full", "pose_t_init": False, "pose_t_scale": 0.01,
+                   "init_depth": 0.0}
+            saved = TrainConfig(**{**old, **state["config"]})
             # A resumed run keeps its model and data; only the length and logging may change.
             for k in ("steps", "epochs", "log_every", "val_every", "checkpoint_every", "val_frames"):
                 setattr(saved, k, getattr(cfg, k))
@@ -206,20 +271,32 @@ class Trainer:
             raise StageError("depth-train needs at least one --episodes store")
         if cfg.camera_mode not in ("learned", "calibrated"):
             raise StageError(f"camera_mode must be learned or calibrated, got {cfg.camera_mode!r}")
+        if cfg.arch not in ARCHS:
+            raise StageError(f"arch must be one of {', '.join(ARCHS)}, got {cfg.arch!r}")
+        if cfg.photo_res not in ("full", "native"):
+            raise StageError(f"photo_res must be full or native, got {cfg.photo_res!r}")
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.data = [EpisodeFrames(p, cfg) for p in cfg.episodes]
         if cfg.camera_mode == "calibrated":
             for d in self.data:
-                d.fixed.to(self.device)
+                for c in d.fixed_at.values():
+                    c.to(self.device)
         self.n_train = sum(len(d.triplets("train")) for d in self.data)
         if self.n_train == 0:
             raise StageError("no training triplets: episodes need at least 2*frame_stride+1 frames")
-        self.model = DepthModel(cfg).to(self.device)
+        self.model = DepthModel(cfg)
+        self.t_init = typical_step(self.data) if cfg.pose_t_init else np.zeros(3)
+        if cfg.pose_t_init and state is None:
+            self.model.pose.pose.init_translation(self.t_init)
+        self.model = self.model.to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.step = 0
         if state is not None:
+            if "optimizer" not in state:
+                raise StageError(f"{ck_path}: an exported inference checkpoint (no optimiser state) cannot be "
+                                 "resumed; resume from the training run's checkpoint.pt")
             self.model.encoder.load_state_dict(state["encoder"])
             self.model.decoder.load_state_dict(state["decoder"])
             self.model.pose.load_state_dict(state["pose"])
@@ -269,22 +346,45 @@ class Trainer:
             T_pred[fid], _, _ = m.pose(pair, invert=fid < 0)
         ploss = sum(pose_loss(T_pred[f], T_odo[f], cfg.pose_rot_weight) for f in (-1, 1)) / 2
         photo_total = torch.zeros((), device=dev)
+        native = cfg.photo_res == "native"
+        ident_full = None
         for s in cfg.scales:
             disp = outputs[("disp", s)]
-            disp_up = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False) if s else disp
-            _, depth = disp_to_depth(disp_up, cfg.min_depth, cfg.max_depth)
-            pts = cam.backproject(depth)  # (B, 3, HW) target optical frame
+            if native:
+                h, w = disp.shape[-2:]
+                imgs_s = {k: (F.interpolate(v, size=(h, w), mode="area") if s else v) for k, v in imgs.items()}
+                if cfg.camera_mode == "calibrated":
+                    cam_s = d.fixed_at[s]
+                else:
+                    cam_s = LearnedCamera(drops, widths, rng_, off, h, w) if s else cam
+                disp_s = disp
+            else:
+                h, w, imgs_s, cam_s = H, W, imgs, cam
+                disp_s = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False) if s else disp
+            _, depth = disp_to_depth(disp_s, cfg.min_depth, cfg.max_depth)
+            pts = cam_s.backproject(depth)  # (B, 3, hw) target optical frame
             warped, valid = [], []
             for fid in (-1, 1):
                 T = T_pred[fid]
                 p_src = T[:, :3, :3] @ pts + T[:, :3, 3:4]
-                uv, ok = cam.project(p_src)
-                grid = to_grid(uv, ok, H, W)
-                warped.append(warp(imgs[fid], grid))
-                inside = (grid.abs() <= 1.0).all(-1) & ok.reshape(-1, H, W)
+                uv, ok = cam_s.project(p_src)
+                grid = to_grid(uv, ok, h, w)
+                warped.append(warp(imgs_s[fid], grid))
+                inside = (grid.abs() <= 1.0).all(-1) & ok.reshape(-1, h, w)
                 valid.append(inside.unsqueeze(1))
-            photo, mask = min_reprojection_loss(warped, [imgs[-1], imgs[1]], imgs[0], cfg.automask, valid)
-            color_s = F.interpolate(imgs[0], size=disp.shape[-2:], mode="area") if s else imgs[0]
+            ident = None
+            if cfg.automask:
+                # The identity error depends on the images only: once per resolution.
+                if native or ident_full is None:
+                    ident = identity_error([imgs_s[-1], imgs_s[1]], imgs_s[0])
+                    if not native:
+                        ident_full = ident
+                else:
+                    ident = ident_full
+            photo, mask = min_reprojection_loss(warped, [imgs_s[-1], imgs_s[1]], imgs_s[0], cfg.automask, valid,
+                                                ident=ident)
+            color_s = imgs_s[0] if native else (F.interpolate(imgs[0], size=disp.shape[-2:], mode="area")
+                                                if s else imgs[0])
             smooth = smoothness_loss(disp, color_s)
             total = total + photo + cfg.smooth_weight * smooth / (2 ** s)
             photo_total = photo_total + photo
@@ -313,7 +413,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         cfg = self.cfg
         t0, frames0, step0 = time.perf_counter(), 0, self.step
-        last = {}
+        last, val, val_step = {}, {}, None
         while self.step < self.total_steps:
             last = self.train_step()
             frames0 += cfg.batch
@@ -326,11 +426,13 @@ class Trainer:
                           f"  pose {last['pose']:.4f}  |t| {last['t_pred']:.3f}/{last['t_odo']:.3f} m"
                           f"  {fps:.1f} frames/s")
             if cfg.val_every and self.step % cfg.val_every == 0:
-                self.validate()
+                val, val_step = self.validate(), self.step
             if self.step % cfg.checkpoint_every == 0:
                 self.save()
         self.save()
-        val = self.validate()
+        self.export()
+        if val_step != self.step:  # not just validated at this very step
+            val = self.validate()
         return {"steps": self.step, "trained_steps": self.step - step0, "last": last, "validation": val,
                 "frames_per_s": frames0 / max(time.perf_counter() - t0, 1e-9)}
 
@@ -381,6 +483,18 @@ class Trainer:
         tmp = path.with_suffix(".tmp")
         torch.save(state, tmp)
         tmp.replace(path)  # a kill mid-save never leaves a half checkpoint
+        return path
+
+    def export(self, path: str | Path | None = None) -> Path:
+        """Write the inference-only checkpoint (float16 depth encoder + decoder, config)."""
+        path = Path(path) if path is not None else self.out / MODEL
+        half = lambda sd: {k: (v.half() if v.is_floating_point() else v) for k, v in sd.items()}  # noqa: E731
+        state = {"format": "exaug.depth-checkpoint/1", "config": asdict(self.cfg), "step": self.step,
+                 "encoder": half(self.model.encoder.state_dict()), "decoder": half(self.model.decoder.state_dict()),
+                 "inference_only": True}
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
         return path
 
     def _log(self, rec: dict) -> None:

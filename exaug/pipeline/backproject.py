@@ -4,8 +4,9 @@ Frames and units: depth is z-depth in metres in the source camera's optical fram
 (x right, y down, z forward); clouds come out in the *robot* frame of the same
 frame (x forward, y left, z up, origin on the ground under the robot), metres,
 via ``Camera.mount`` (robot-from-optical).  A pixel gives no point when it is
-outside the lens (``camera.valid_mask()``), its ray has no z-depth (incidence
->= 90 deg), its depth is <= 0 or non-finite, or it is a *flying pixel*: a depth
+outside the lens (``camera.valid_mask()``), its ray is more than
+``MAX_INCIDENCE_DEG`` off the optical axis (z-depth is ill-conditioned there, see
+below), its depth is <= 0 or non-finite, or it is a *flying pixel*: a depth
 value stranded between two surfaces at a depth discontinuity (see
 :func:`flying_pixels`).
 
@@ -32,6 +33,13 @@ __all__ = [
 
 #: Collision height band of the robot cylinder (paper: h_min 0.2 m, h_s 0.45 m), metres.
 HEIGHT_BAND = (0.2, 0.65)
+
+#: Rays further off axis than this give no point.  A z-depth d at incidence theta is the
+#: range d / cos(theta): near 90 deg a depth value resampled from a neighbouring pixel (the
+#: working-size images are resized from the raw frames) lands the point far from where it
+#: was; seen on the 183-deg GS lens as points inside the robot's own body.  At 80 deg the
+#: range amplifies z-depth errors 5.8x; beyond, clouds were unusable.
+MAX_INCIDENCE_DEG = 80.0
 
 
 def cloud_radius(horizon_steps: int, v_max: float, rate: float, max_robot_radius: float = 1.0) -> float:
@@ -82,7 +90,7 @@ def robot_rays(camera: Camera, device=None) -> tuple[torch.Tensor, torch.Tensor,
     if key not in per:
         rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
         rz = rays[..., 2]
-        ok = ok & (rz > 1e-12)  # the same test as cameras.backproject: a z-depth exists
+        ok = ok & (rz > np.cos(np.radians(MAX_INCIDENCE_DEG)))
         z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
         T = camera.mount.to(device=rays.device, dtype=torch.float64)
         dirs = (z1 @ T[:3, :3].T).to(torch.float32)

@@ -26,7 +26,6 @@ configures both); it keeps, and fingerprints, only the ones that change clouds.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -175,7 +174,7 @@ class CloudStage(Stage):
     """episodes + depth -> exaug.clouds/1 (see the module docstring)."""
 
     name = "clouds"
-    version = "1"
+    version = "2"
     PARAMS = {k: RENDER_PARAMS[k] for k in CLOUD_KEYS}
 
     def __init__(self, out, inputs=None, params=None, config=None, label=None):
@@ -241,8 +240,7 @@ class CloudStage(Stage):
             "fingerprints": {"clouds": self.fingerprint(), "episodes": self.inputs["episodes"].fingerprint(),
                              "depth": self.inputs["depth"].fingerprint()},
             "fingerprint": self.fingerprint(),
-            "provenance": {"stage": self.name, "version": self.version, "params": self.params,
-                           "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+            "provenance": {"stage": self.name, "version": self.version, "params": self.params},
         }
         w = StoreWriter(final, CLOUDS_SCHEMA, attrs=json.loads(json.dumps(attrs)))
         write_ragged(w, P, (np.load(parts[k] / "clouds.npz") for k in parts))

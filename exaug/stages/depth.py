@@ -47,7 +47,9 @@ class DepthStage(Stage):
     version = "1"
     PARAMS = {
         "batch": Field("int", default=16, check=lambda x: None if x > 0 else f"a positive batch, got {x}"),
-        "flip": Field("bool", default=True),  # horizontal-flip averaging (the official inference)
+        # Horizontal-flip averaging: unset = on for exaug-official (what the released code does),
+        # off for selfsup (it doubles the cost for a small gain; the training flips its inputs).
+        "flip": Field("bool"),
         "block": Field("int", default=DEFAULT_SHARD_FRAMES,
                        check=lambda x: None if x > 0 and x % DEFAULT_SHARD_FRAMES == 0
                        else f"a positive multiple of {DEFAULT_SHARD_FRAMES}, got {x}"),
@@ -77,6 +79,11 @@ class DepthStage(Stage):
     def estimator(self) -> str:
         return self.config.get("estimator", "gt")
 
+    @property
+    def flip(self) -> bool:
+        f = self.params.get("flip")
+        return self.estimator == "exaug-official" if f is None else bool(f)
+
     def _store(self) -> EpisodeStore:
         return EpisodeStore(self.inputs["episodes"].path)
 
@@ -85,15 +92,15 @@ class DepthStage(Stage):
         from exaug.depthnet.official import WeightsError
 
         path = Path(self.inputs["checkpoint"].path)
-        key = (self.estimator, str(path.resolve()), self.inputs["checkpoint"].fingerprint(), self.params["flip"],
+        key = (self.estimator, str(path.resolve()), self.inputs["checkpoint"].fingerprint(), self.flip,
                self.device)
         if key not in _PREDICTORS:
             _PREDICTORS.clear()
             try:
                 if self.estimator == "selfsup":
-                    p = DepthPredictor.from_checkpoint(path, device=self.device, flip=self.params["flip"])
+                    p = DepthPredictor.from_checkpoint(path, device=self.device, flip=self.flip)
                 else:
-                    p = DepthPredictor.from_official(path, device=self.device, flip=self.params["flip"])
+                    p = DepthPredictor.from_official(path, device=self.device, flip=self.flip)
             except WeightsError:
                 raise
             except (OSError, ValueError, KeyError, RuntimeError) as e:
@@ -313,12 +320,13 @@ def depth_stage(episodes: Path, out: Path, estimator: str, checkpoint: Path | No
               help="exaug-official: folder with the authors' encoder.pth and depth.pth.")
 @click.option("--scale", type=float, help="Multiply depth by this (makes a non-metric estimate metric).")
 @click.option("--batch", type=int, default=16, show_default=True)
-@click.option("--no-flip", is_flag=True, help="Skip horizontal-flip averaging (2x faster).")
+@click.option("--flip/--no-flip", default=None,
+              help="Horizontal-flip averaging (2x the cost). Default: on for exaug-official, off for selfsup.")
 @click.option("--kitti-root", type=click.Path(path_type=Path), help="gt on KITTI: the dataset/ folder.")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda, or auto.")
 @click.option("--workers", type=int, default=1, show_default=True)
 @click.option("--on-error", type=click.Choice(["fail", "skip"]), default="fail", show_default=True)
-def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, no_flip, kitti_root, device,
+def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, flip, kitti_root, device,
               workers, on_error):
     """Estimate z-depth for every frame of an episode store."""
     from exaug.pipeline.cliutil import handle_errors
@@ -336,7 +344,9 @@ def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, n
                              + ("--checkpoint" if estimator == "selfsup" else "--weights-dir"))
         if ck is not None and not Path(ck).exists():
             raise StageError(f"{ck}: does not exist")
-        params = {"batch": batch, "flip": not no_flip}
+        params = {"batch": batch}
+        if flip is not None:
+            params["flip"] = flip
         if kitti_root is not None:
             params["kitti_root"] = str(kitti_root)
         stage = depth_stage(episodes, out, estimator, ck, scale, params)
@@ -361,4 +371,11 @@ def read_json(p: Path) -> dict:  # small helper for tests and tools
     return json.loads(Path(p).read_text())
 
 
-__all__ = ["DepthStage", "depth_cmd", "depth_stage", "ESTIMATORS", "InputError"]
+def bench(**kw) -> dict:
+    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`)."""
+    from exaug.depthnet.bench import bench as _bench
+
+    return _bench(**kw)
+
+
+__all__ = ["bench", "DepthStage", "depth_cmd", "depth_stage", "ESTIMATORS", "InputError"]

@@ -31,16 +31,30 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
     cfg = TrainConfig(episodes=[str(Path(p).resolve()) for p in episodes], width=int(w), height=int(h),
                       **{k: v for k, v in options.items() if v is not None})
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    import time
+
     trainer = Trainer(cfg, out, device=dev, resume=resume)
+    t0 = time.perf_counter()
     summary = trainer.run()
-    summary = {"config": asdict(trainer.cfg), "device": dev, **summary}
+    model = Path(out) / "model.pt"
+    summary = {"config": asdict(trainer.cfg), "device": dev, "threads": torch.get_num_threads(),
+               "wall_s": round(time.perf_counter() - t0, 1), "model": str(model),
+               "model_bytes": model.stat().st_size if model.is_file() else None,
+               "pose_t_init": [float(x) for x in trainer.t_init], **summary}
     (Path(out) / "train.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
 
 
 @click.command("depth-train")
-@click.option("--episodes", "episodes", type=click.Path(path_type=Path), multiple=True, required=True,
+@click.option("--episodes", "episodes", type=click.Path(path_type=Path), multiple=True,
               help="Episode store(s) (exaug.episodes/1); repeat to train on several datasets at once.")
+@click.option("--preset", type=click.Choice(["demo"]), default=None,
+              help="demo: the small network on out/demo/episodes/{gs,recon,kitti}.zarr (the embedded default), "
+                   "fixed seed and settings; OUT/model.pt is the shippable float16 checkpoint.")
+@click.option("--arch", type=click.Choice(["resnet18", "small"]), default=None,
+              help="resnet18: monodepth2's network (default); small: half-width (<= 20 MB, faster).")
+@click.option("--photo-res", type=click.Choice(["full", "native"]), default=None,
+              help="full: every scale's loss at the input size (default); native: scale s at 1/2^s (faster).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="Run folder (checkpoint.pt, log.jsonl).")
 @click.option("--epochs", type=int, default=None, help="Passes over the training triplets (default 1).")
 @click.option("--steps", type=int, default=None, help="Optimiser steps (overrides --epochs).")
@@ -54,17 +68,40 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
 @click.option("--seed", type=int, default=None)
 @click.option("--resume", is_flag=True, help="Continue the checkpoint in --out.")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda, or auto.")
-def depth_train_cmd(episodes, out, epochs, steps, batch, lr, camera_mode, pose_weight, frame_stride, val_every,
-                    seed, resume, device):
+@click.option("--threads", type=int, default=None,
+              help="CPU threads for torch (default: all cores; 1 on a busy shared machine).")
+def depth_train_cmd(episodes, preset, arch, photo_res, out, epochs, steps, batch, lr, camera_mode, pose_weight,
+                    frame_stride, val_every, seed, resume, device, threads):
     """Self-supervised depth + pose training with an odometry pose loss (metric depth)."""
     from exaug.pipeline.cliutil import handle_errors
 
     @handle_errors
     def run():
-        s = train_depth(list(episodes), out, resume=resume, device=device, epochs=epochs, steps=steps, batch=batch,
-                        lr=lr, camera_mode=camera_mode, pose_weight=pose_weight, frame_stride=frame_stride,
-                        val_every=val_every, seed=seed)
+        from exaug.depthnet.train import PRESET_EPISODES, PRESETS
+        from exaug.pipeline.errors import StageError
+
+        if threads:
+            import torch
+
+            torch.set_num_threads(int(threads))
+        eps = list(episodes)
+        opts = {}
+        if preset:
+            opts.update(PRESETS[preset])
+            if not eps:
+                eps = [Path(p) for p in PRESET_EPISODES[preset]]
+                missing = [str(p) for p in eps if not (p / "_stage.json").is_file()]
+                if missing:
+                    raise StageError(f"--preset {preset} trains on {', '.join(missing)}: not there (or unfinished); "
+                                     "make them with: exaug run manifests/runs/demo.yaml --only synth --only ingest")
+        if not eps:
+            raise StageError("depth-train needs --episodes (one or more stores) or --preset")
+        given = dict(arch=arch, photo_res=photo_res, epochs=epochs, steps=steps, batch=batch, lr=lr,
+                     camera_mode=camera_mode, pose_weight=pose_weight, frame_stride=frame_stride,
+                     val_every=val_every, seed=seed)
+        opts.update({k: v for k, v in given.items() if v is not None})  # explicit options override a preset
+        s = train_depth(eps, out, resume=resume, device=device, **opts)
         click.echo(f"trained {s['trained_steps']} steps (now {s['steps']}), {s['frames_per_s']:.1f} frames/s; "
-                   f"checkpoint: {Path(out) / 'checkpoint.pt'}")
+                   f"checkpoint: {Path(out) / 'checkpoint.pt'}; inference model (float16): {Path(out) / 'model.pt'}")
 
     run()

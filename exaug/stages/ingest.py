@@ -301,7 +301,9 @@ class IngestStage(Stage):
             "pair_window": (self.config.get("options") or {}).get("pair_window"),
             "episodes": episodes, "truth": truth_rel, "fingerprint": self.fingerprint(),
             "provenance": {"stage": self.name, "version": self.version, "format": self.config["format"],
-                           "source": str(self.src), "params": self.params,
+                           # relative to the store's folder, like `truth`: a moved run stays valid
+                           "source": os.path.relpath(self.src.resolve(), self.out.parent.resolve()),
+                           "params": self.params,
                            "native_camera": used[0][1].extra.get("native_camera") if used else self.config["camera"],
                            "camera_steps": used[0][1].extra.get("ops") if used else None},
         }

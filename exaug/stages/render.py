@@ -130,20 +130,28 @@ def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
 class RenderStage(Stage):
     """episodes + depth + clouds x target camera -> exaug.shard/1.
 
-    config: {"camera": target camera dict (validate_camera), "camera_name": str}.
+    config: {"camera": target camera dict (validate_camera), "camera_name": str}.  ``camera``
+    None renders the dataset's *source* camera at its own mount (the "raw images" of the
+    paper's ablations: geometry, clouds and store layout identical to every other shard).
+    Sources with one camera per episode (KITTI sequences of different calibrations) use
+    the first episode's camera for the whole shard.
     """
 
     name = "render"
-    version = "1"
+    version = "2"
     PARAMS = RENDER_PARAMS
 
     def _camera(self):
         from exaug.pipeline.cameras import Camera
 
+        return Camera.from_manifest(self._camera_dict())
+
+    def _camera_dict(self) -> dict:
         cam = self.config.get("camera")
-        if not cam:
-            raise StageError(f"{self.label}: config has no target camera")
-        return Camera.from_manifest(cam)
+        if cam:
+            return cam
+        es, ds = open_inputs(self)
+        return source_camera(es, ds, 0).to_manifest()
 
     def partitions(self) -> list[str]:
         from exaug.pipeline.stores import EpisodeStore
@@ -226,8 +234,8 @@ class RenderStage(Stage):
         if truth:
             truth = os.path.relpath((es.path.parent / truth).resolve(), self.out.parent.resolve())
         attrs = {
-            "camera": self.config["camera"],
-            "camera_name": self.config.get("camera_name") or self.config["camera"].get("name"),
+            "camera": self._camera_dict(),
+            "camera_name": self.config.get("camera_name") or self._camera_dict().get("name"),
             "dataset": es.attrs.get("dataset"), "format": es.attrs.get("format"), "rate": es.attrs.get("rate"),
             "robot": es.attrs.get("robot"), "pair_window": es.attrs.get("pair_window"),
             "source_camera": ds.attrs.get("camera") or es.attrs.get("camera"),
@@ -240,9 +248,7 @@ class RenderStage(Stage):
                        for k, v in self.inputs.items()},
             "fingerprint": self.fingerprint(),
             "fingerprints": {"shard": self.fingerprint(), **{k: v.fingerprint() for k, v in self.inputs.items()}},
-            "provenance": {"stage": self.name, "version": self.version, "params": self.params,
-                           "inputs": {k: str(v.path) for k, v in self.inputs.items()},
-                           "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
+            "provenance": {"stage": self.name, "version": self.version, "params": self.params},
         }
         return json.loads(json.dumps(attrs, default=str))
 

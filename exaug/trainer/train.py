@@ -48,6 +48,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -228,6 +229,10 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
             return out
     torch.manual_seed(cfg["seed"])
     device = _device(cfg["device"])
+    if device.type == "cpu":
+        # Loader workers take cores too; an oversubscribed OpenMP pool spins and runs
+        # several times slower than one thread (measured: 1.9 s vs 0.1 s a step on 2 cores).
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg["workers"]))
     model = build_policy(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
     step = 0
