@@ -21,12 +21,13 @@ import click
 
 #: part -> "module:function"; the order is the data flow's.
 BENCHES = {
+    "cameras": "exaug.pipeline.cameras:bench",
     "synth": "exaug.stages.synth:bench",
     "ingest": "exaug.stages.ingest:bench",
     "depth": "exaug.stages.depth:bench",
     "splat": "exaug.pipeline.splat:bench",
     "render": "exaug.stages.render:bench",
-    "trainer": "exaug.trainer.train:bench",
+    "trainer": "exaug.trainer.bench:bench",
 }
 
 

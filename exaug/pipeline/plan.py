@@ -93,7 +93,19 @@ def build_plan(run: RunManifest) -> Plan:
             _render(plan, run, ds.name, renders[ds.name], cam, cam["name"])
     if run.experiments:
         add_experiments(plan, run, renders)
+    add_pictures(plan, run)
     return plan
+
+
+def add_pictures(plan: Plan, run: RunManifest) -> None:
+    """Contact sheets of the target cameras' shards (OUT/pictures/<camera>__<dataset>.png)."""
+    from exaug.stages.pictures import PicturesStage
+
+    inputs = {}
+    for st in plan.stages:
+        if st.name == "render" and st.config.get("camera_name") in [c["name"] for c in run.target_cameras]:
+            inputs[f"{st.config['camera_name']}__{st.out.stem}"] = Input(st.out, producer=st)
+    plan.stages.append(PicturesStage(run.out / "pictures", inputs=inputs, label="pictures"))
 
 
 def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | None, name: str) -> Input:
@@ -212,7 +224,14 @@ def run_cmd(run_manifest, cameras, only, workers, on_error):
                 click.echo(skips)
     click.echo(f"\noutputs: {run.out}")
     for (cam, ds), path in plan.shards.items():
-        click.echo(f"  shards {cam:<20} {ds:<12} {path}")
+        if (path / "_stage.json").is_file():
+            click.echo(f"  shards    {cam:<20} {ds:<8} {path}")
+    pictures = run.out / "pictures"
+    if (pictures / "_stage.json").is_file():
+        click.echo(f"  pictures  {pictures}/*.png  (exaug inspect SHARD --frame K for any other frame)")
+    tables = run.out / "eval" / "tables.md"
+    if tables.is_file():
+        click.echo(f"  tables    {tables}  (and tables.json, conditioning.png)")
 
 
 @click.command("status")
