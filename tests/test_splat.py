@@ -34,9 +34,37 @@ def test_identity_grid_is_reproduced_exactly(method):
     uv = grid_uv(h, w, 2)
     # projection round-off (well under 1/512 px) must not matter
     uv = uv + (torch.rand_like(uv) - 0.5) * 1e-4
-    img, valid = splat(uv, torch.rand(2, h * w) + 1, colors, h, w, method=method)
+    # a surface (tilted plane, 5 % depth noise): the see-through test of the paper variant
+    # only blanks a pixel enclosed by a surface > 20 % nearer on both sides
+    depth = 2.0 + 0.05 * uv[..., 0] + 0.1 * torch.rand(2, h * w)
+    img, valid = splat(uv, depth, colors, h, w, method=method)
     assert valid.all()
     assert torch.equal(img, colors.view(2, h, w, 3).permute(0, 3, 1, 2))
+
+
+@pytest.mark.parametrize("backend", ["torch", "kernel"])
+def test_background_showing_through_a_sparse_surface_is_replaced(backend):
+    if backend == "kernel" and not _kernel_available():
+        pytest.skip("no C compiler for the splat kernel")
+    # A near wall (depth 1, colour 1) magnified: its points 3 px apart along rows, so the
+    # four corner images leave column gaps.  A far wall (depth 5, colour 0) behind it, dense,
+    # fills those gaps in the merge ("bleeding").  Right of u = 12 only the far wall.
+    H, W = 8, 20
+    near = [(float(u), float(v)) for v in range(H) for u in range(0, 13, 3)]
+    far = [(float(u), float(v)) for v in range(H) for u in range(W)]
+    uv = torch.tensor([near + far])
+    depth = torch.tensor([[1.0] * len(near) + [5.0] * len(far)])
+    col = torch.tensor([[[1.0]] * len(near) + [[0.0]] * len(far)])
+    plain, _ = splat(uv, depth, col, H, W, visibility_radius=0, backend=backend)
+    img, valid = splat(uv, depth, col, H, W, backend=backend)
+    assert plain[0, 0, :, 1].max() == 0.0  # the far wall shows through without the test
+    assert valid.all()
+    assert torch.all(img[0, 0, :, :13] == 1.0)  # gaps filled from the near wall
+    assert torch.all(img[0, 0, :, 13:] == 0.0)  # the far wall beside the silhouette stays
+    ref, rvalid = splat_reference(uv, depth, col, H, W)
+    assert np.array_equal(rvalid, valid.numpy()) and np.abs(ref - img.numpy()).max() < 1e-6
+    nearest, _ = splat(uv, depth, col, H, W, method="nearest", fill_holes=False, backend=backend)
+    assert nearest[0, 0, :, 1].max() == 0.0  # the nearest z-buffer stays plain
 
 
 def test_paper_blends_neighbours_within_tolerance_of_nearest():

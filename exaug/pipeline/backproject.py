@@ -28,7 +28,7 @@ from .cameras import Camera
 
 __all__ = [
     "flying_pixels", "robot_rays", "robot_points", "colored_cloud", "area_weights", "jgeo_cloud", "cloud_radius",
-    "HEIGHT_BAND",
+    "HEIGHT_BAND", "SKY_DEPTH",
 ]
 
 #: Collision height band of the robot cylinder (paper: h_min 0.2 m, h_s 0.45 m), metres.
@@ -40,6 +40,9 @@ HEIGHT_BAND = (0.2, 0.65)
 #: was; seen on the 183-deg GS lens as points inside the robot's own body.  At 80 deg the
 #: range amplifies z-depth errors 5.8x; beyond, clouds were unusable.
 MAX_INCIDENCE_DEG = 80.0
+
+#: z-depth (m) at which :func:`colored_cloud` places rays that hit nothing (sky), when asked.
+SKY_DEPTH = 1.0e4
 
 
 def cloud_radius(horizon_steps: int, v_max: float, rate: float, max_robot_radius: float = 1.0) -> float:
@@ -121,14 +124,29 @@ def robot_points(depth, camera: Camera, *, remove_flying: bool = True, rel_jump:
     return robot, valid
 
 
-def colored_cloud(depth, rgb, camera: Camera, **kw) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def colored_cloud(depth, rgb, camera: Camera, *, sky_depth: float | None = None,
+                  **kw) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Robot-frame coloured cloud of depth (..., H, W) [m] and RGB (..., H, W, 3) uint8.
 
     Returns points (..., H, W, 3) float32 [m] (NaN invalid), colors (..., H, W, 3)
     float32 on the 0-255 scale, valid (..., H, W) bool.  Keeping the pixel grid
     (rather than a flat list) lets :func:`area_weights` use grid neighbours.
+
+    ``sky_depth`` (m, e.g. :data:`SKY_DEPTH`): pixels inside the lens whose ray has a
+    z-depth but whose depth is NaN/inf (a ray that hit nothing: the sky of the
+    synthetic worlds' ground truth) become points at that z-depth instead of no
+    point, so view synthesis paints the sky behind everything, as it does with a
+    depth estimator that gives the sky a large depth.  At 10 km the parallax between
+    mounts is far below a pixel.  Never use these clouds for J_geo (``robot_points``).
     """
     pts, valid = robot_points(depth, camera, **kw)
+    if sky_depth is not None:
+        d = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.asarray(depth))
+        dirs, origin, ray_ok = robot_rays(camera, pts.device)
+        lens = camera.valid_mask().to(pts.device)
+        sky = ray_ok & lens & ~torch.isfinite(d.to(pts.device).float())
+        pts = torch.where(sky.unsqueeze(-1), torch.addcmul(origin, dirs, torch.tensor(float(sky_depth))), pts)
+        valid = valid | sky
     col = rgb if isinstance(rgb, torch.Tensor) else torch.as_tensor(np.asarray(rgb))
     if tuple(col.shape[:-1]) != tuple(pts.shape[:-1]) or col.shape[-1] != 3:
         raise ValueError(f"rgb must be (..., H, W, 3) matching depth {tuple(pts.shape[:-1])}, got {tuple(col.shape)}")

@@ -6,7 +6,8 @@ integers), their depth (the ordering key: z-depth for perspective and fisheye
 targets, range for an equirectangular one) and their colours, :func:`splat`
 produces the synthetic target image.
 
-``method="paper"`` is the appendix "Process of view synthesis" of the paper, exactly:
+``method="paper"`` is the appendix "Process of view synthesis" of the paper (steps
+1, 2, 3), plus one documented addition (step 2b):
 
 1. **Four intermediate images.**  Each point writes its colour into four images,
    one per corner of the pixel square around it: I_p1 at (ceil u, ceil v), I_p2 at
@@ -19,6 +20,26 @@ produces the synthetic target image.
    A point exactly on a pixel centre has all l_k = 0 and all four corners on that
    pixel; we give it w = 1 (the limit of the formula is ill-defined; 1 keeps it an
    ordinary contribution).
+2b. **See-through test (our addition; ``visibility_radius`` 0 turns it off).**
+   When the target magnifies a surface (a narrow field of view, or a camera nearer
+   the surface than the source), its points land more than one pixel apart and
+   the four corner images leave gaps in it; farther points behind the surface win
+   those gaps ("bleeding": the background shows through a foreground surface)
+   and, counted as filled, they also keep step 3 from running.  So after the
+   merge, with z_p the depth of the nearest of pixel p's four winners: p is made
+   blank when, along its row or along its column, *both* sides hold a merged
+   pixel within ``visibility_radius`` px (default 3) whose depth is below
+   z_p / (1 + ``visibility_tol``) (default 0.2), i.e. p is enclosed by a nearer
+   surface.  A true background pixel beside a silhouette has the nearer surface
+   on one side only and stays.  The depths tested are those of the merge (a blanked pixel
+   still counts as a side for its neighbours), so the result does not depend on
+   the order of evaluation.  Blanked pixels are filled by step 3 from the nearer
+   surface around them.  Measured on the synthetic worlds (``exaug.stages.fidelity``)
+   this is what lets the paper variant beat the nearest z-buffer for a
+   narrow-FoV target (RealSense from GS); the nearest variant has no such step.
+   (A depth tolerance inside the merge instead, blending only corner winners near
+   the nearest one, was tried and lost 1-3 dB: it removes the blend across
+   silhouettes that anti-aliases them.)
 3. **Hole filling.**  "Fill the blank pixels with a weighted sum of the closest
    four pixels, similar to eq. (wsum)".  Our reading: for a blank pixel, the
    closest four are the nearest *filled* pixel (filled by step 2, not by the fill
@@ -146,7 +167,8 @@ def _keys(depth: torch.Tensor) -> torch.Tensor:
 
 def splat(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, height: int, width: int,
           method: str = "paper", fill_holes: bool = True, *, max_fill_distance: int = 8,
-          fill_min_neighbours: int = 2, mask: torch.Tensor | None = None, backend: str = "auto",
+          fill_min_neighbours: int = 2, visibility_radius: int = 3, visibility_tol: float = 0.2,
+          mask: torch.Tensor | None = None, backend: str = "auto",
           ) -> tuple[torch.Tensor, torch.Tensor]:
     """Splat coloured points into (height, width) target images.
 
@@ -163,6 +185,9 @@ def splat(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, height: i
         fill_holes: fill blank pixels from the closest four filled pixels.
         max_fill_distance: farthest neighbour the fill looks at, px.
         fill_min_neighbours: directions (of 4) that must find a neighbour.
+        visibility_radius, visibility_tol: the see-through test of the paper
+            variant (module docstring, step 2b), px and relative depth; radius 0
+            turns it off.  Ignored by "nearest".
         mask: optional (H, W) or (B, H, W) bool, the target pixels that exist
             (e.g. inside a fisheye circle); the rest is never valid.
         backend: "torch" (any device), "kernel" (the compiled CPU kernel of
@@ -180,20 +205,29 @@ def splat(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, height: i
     if not colors.is_floating_point():
         colors = colors.float()
     B, N, C = colors.shape
+    vis_r = int(visibility_radius) if method == "paper" else 0
+    if vis_r < 0 or not visibility_tol >= 0:
+        raise ValueError(f"visibility_radius must be >= 0 and visibility_tol >= 0, got {visibility_radius}, "
+                         f"{visibility_tol}")
     if backend not in ("auto", "torch", "kernel"):
         raise ValueError(f"backend must be 'auto', 'torch' or 'kernel', got {backend!r}")
     if backend != "torch" and _use_kernel(uv, depth, colors, C, backend):
         from . import splat_kernel
 
         img, valid = splat_kernel.splat_cpu(uv, depth, colors, _weight_table("cpu"), H, W, method == "paper",
-                                            fill_holes, max_fill_distance, fill_min_neighbours)
+                                            fill_holes, max_fill_distance, fill_min_neighbours,
+                                            vis_r, _vis_factor(visibility_tol))
         return _apply_mask(img, valid, mask, B, H, W)
     step = max(1, CHUNK_POINTS // max(N, 1))
     imgs, vals = [], []
     for b0 in range(0, B, step):
         sl = slice(b0, min(B, b0 + step))
-        fn = _paper_chunk if method == "paper" else _nearest_chunk
-        img, val = fn(uv[sl], depth[sl], colors[sl], H, W)
+        if method == "paper":
+            img, val, zimg = _paper_chunk(uv[sl], depth[sl], colors[sl], H, W)
+            if vis_r > 0:
+                img, val = _hide_see_through(img, val, zimg, vis_r, _vis_factor(visibility_tol))
+        else:
+            img, val = _nearest_chunk(uv[sl], depth[sl], colors[sl], H, W)
         if fill_holes:
             img, val = _fill(img, val, max_fill_distance, fill_min_neighbours)
         imgs.append(img)
@@ -286,6 +320,7 @@ def _paper_chunk(uv, depth, colors, H, W):
     base = (torch.arange(b, device=dev, dtype=torch.int64) * N).view(b, 1, 1)
     num: list = [None] * C
     den = None
+    zmin = None
     for k, (su, sv) in enumerate(((0, 0), (1, 0), (0, 1), (1, 1))):
         # Corner k of a point in cell (v0, u0) of class (du, dv) lands on pixel
         # (v0 + sv*dv, u0 + su*du): pixel q reads cell q - (sv*dv, su*du).
@@ -295,6 +330,7 @@ def _paper_chunk(uv, depth, colors, H, W):
             ox = 2 - su * (c // 2)
             plane = P[:, c, oy:oy + H, ox:ox + W]
             zk = plane if zk is None else torch.minimum(zk, plane)
+        zmin = zk if zmin is None else torch.minimum(zmin, zk)
         gid = ((zk & _ID_MASK) + base).view(-1)
         wk = table[k].index_select(0, code.index_select(0, gid)).view(b, H, W).to(colors.dtype)
         for ch in range(C):
@@ -309,6 +345,39 @@ def _paper_chunk(uv, depth, colors, H, W):
     den.masked_fill_(~valid, 1.0)
     img = torch.stack(num, dim=1)
     img /= den.unsqueeze(1)
+    # the nearest winner's depth per pixel (+inf where no image has a winner)
+    zimg = (zmin >> 32).to(torch.int32).view(torch.float32)
+    return img, valid, zimg
+
+
+def _vis_factor(tol: float) -> float:
+    """1 + tol rounded to float32 (both backends multiply by exactly this value)."""
+    return float(np.float32(1.0 + float(tol)))
+
+
+def _hide_see_through(img, valid, zimg, r: int, factor: float):
+    """Step 2b: blank merged pixels whose depth exceeds ``factor`` times the nearest
+    merged depth on *both* sides along the row or along the column (offsets 1..r).
+    img (b, C, H, W), valid (b, H, W), zimg (b, H, W) float32 (+inf = blank)."""
+    b, H, W = zimg.shape
+    P = torch.nn.functional.pad(zimg.unsqueeze(1), (r, r, r, r), value=float("inf")).squeeze(1)
+    f = torch.tensor(factor, dtype=torch.float32, device=zimg.device)
+    hide = torch.zeros_like(valid)
+    for dy, dx in ((0, 1), (1, 0)):
+        sides = []
+        for sgn in (1, -1):
+            m = None
+            for s_ in range(1, r + 1):
+                oy, ox = r + sgn * s_ * dy, r + sgn * s_ * dx
+                sh = P[:, oy:oy + H, ox:ox + W]
+                m = sh if m is None else torch.minimum(m, sh)
+            sides.append(m * f)
+        hide |= (zimg > sides[0]) & (zimg > sides[1])
+    hide &= valid
+    if not bool(hide.any()):
+        return img, valid
+    valid = valid & ~hide
+    img = img * valid.unsqueeze(1)
     return img, valid
 
 
@@ -390,13 +459,15 @@ def _fill(img: torch.Tensor, valid: torch.Tensor, max_distance: int, min_neighbo
 
 
 def splat_reference(uv, depth, colors, height: int, width: int, method: str = "paper",
-                    fill_holes: bool = True, *, max_fill_distance: int = 8, fill_min_neighbours: int = 2):
+                    fill_holes: bool = True, *, max_fill_distance: int = 8, fill_min_neighbours: int = 2,
+                    visibility_radius: int = 3, visibility_tol: float = 0.2):
     """Same contract as :func:`splat` (numpy or torch in, numpy out: image (B, C, H, W)
     float64, valid (B, H, W) bool), one point and one pixel at a time.
 
     Coordinates are rounded to the same 1/256 px grid.  Points are written far
     to near (ties: higher index first, so the lower index ends on top),
-    overwriting, as the paper describes; the hole fill walks from
+    overwriting, as the paper describes; the see-through test (step 2b) compares
+    each merged pixel with its row and column neighbours; the hole fill walks from
     each blank pixel in the four axis directions.  For tests and as the speed
     baseline; it is slow by design.
     """
@@ -417,6 +488,7 @@ def splat_reference(uv, depth, colors, height: int, width: int, method: str = "p
             imgs = np.zeros((4, H, W, C))
             ws = np.zeros((4, H, W))
             vals = np.zeros((4, H, W), dtype=bool)
+            zs = np.zeros((4, H, W), dtype=np.float32)
         for i in order:
             d = float(depth[b, i])
             if not (d > 0 and math.isfinite(d)):
@@ -442,6 +514,7 @@ def splat_reference(uv, depth, colors, height: int, width: int, method: str = "p
             for k, (cu, cv) in enumerate(corners):
                 if 0 <= cu < W and 0 <= cv < H:
                     imgs[k, cv, cu] = colors[b, i]
+                    zs[k, cv, cu] = d
                     ws[k, cv, cu] = (L - ls[k]) / L if L > 0 else 1.0
                     vals[k, cv, cu] = True
         if method != "nearest":
@@ -452,6 +525,26 @@ def splat_reference(uv, depth, colors, height: int, width: int, method: str = "p
                     if val[y, x]:
                         wsum = sum(ws[k, y, x] for k in range(4) if vals[k, y, x])
                         img[y, x] = sum(ws[k, y, x] * imgs[k, y, x] for k in range(4) if vals[k, y, x]) / wsum
+            if visibility_radius > 0:
+                # step 2b: the nearest winner's depth per pixel, then the two-sided test
+                zpix = np.where(vals, zs, np.inf).min(0).astype(np.float32)
+                f = np.float32(_vis_factor(visibility_tol))
+                r = int(visibility_radius)
+                hide = np.zeros((H, W), dtype=bool)
+                for y in range(H):
+                    for x in range(W):
+                        if not val[y, x]:
+                            continue
+                        for dy, dx in ((0, 1), (1, 0)):
+                            sides = []
+                            for sgn in (1, -1):
+                                near = [zpix[y + sgn * s * dy, x + sgn * s * dx] for s in range(1, r + 1)
+                                        if 0 <= y + sgn * s * dy < H and 0 <= x + sgn * s * dx < W]
+                                sides.append(np.float32(min(near, default=np.inf)) * f)
+                            if zpix[y, x] > sides[0] and zpix[y, x] > sides[1]:
+                                hide[y, x] = True
+                val &= ~hide
+                img[hide] = 0
         if fill_holes and max_fill_distance > 0:
             src, srcv = img.copy(), val.copy()
             for y in range(H):
@@ -510,14 +603,21 @@ def _bench_inputs(B: int, src_hw=(128, 416), dst_hw=(128, 128), seed: int = 0, d
 
 
 def bench(batch: int = 64, repeats: int = 5, reference_frames: int = 1, device: str = "cpu",
-          threads: int | None = None) -> dict:
+          threads: int | None = 2) -> dict:
     """Frames/s of :func:`splat` for a 416x128 source -> 128x128 target, batched,
     hole filling included, measured in the same run: the paper algorithm and the
     nearest z-buffer, each with the compiled CPU kernel (when available) and with
     torch, and :func:`splat_reference` on ``reference_frames`` frames.  Medians of
-    ``repeats``; ``threads`` defaults to torch's intra-op thread count."""
+    ``repeats``.  ``threads`` (default 2, the target machine's cores; None = torch's
+    current count) is used for the headline figures; the kernel's paper variant is
+    also measured on 1 thread (``splat_paper_kernel_1thread_fps``) to show the
+    scaling.  ``load_average`` is the 1-minute load when the run started (the
+    figures are only comparable on an otherwise idle machine)."""
+    import os
+
     from . import splat_kernel
 
+    prev_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
     uv, d, c = _bench_inputs(batch, device=device)
@@ -535,7 +635,8 @@ def bench(batch: int = 64, repeats: int = 5, reference_frames: int = 1, device: 
         return float(np.median(ts))
 
     out = {"splat_batch": batch, "splat_device": device, "splat_threads": torch.get_num_threads(),
-           "splat_kernel_available": device == "cpu" and splat_kernel.available()}
+           "splat_kernel_available": device == "cpu" and splat_kernel.available(),
+           "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")}
     backends = ["torch"] + (["kernel"] if out["splat_kernel_available"] else [])
     with torch.no_grad():
         for be in backends:
@@ -543,6 +644,12 @@ def bench(batch: int = 64, repeats: int = 5, reference_frames: int = 1, device: 
                 splat(uv, d, c, 128, 128, method=m, backend=be)  # warm-up
                 t = timed(lambda m=m, be=be: splat(uv, d, c, 128, 128, method=m, backend=be), repeats)
                 out[f"splat_{m}_{be}_fps"] = batch / t
+        if out["splat_kernel_available"]:
+            nt = torch.get_num_threads()
+            torch.set_num_threads(1)
+            t = timed(lambda: splat(uv, d, c, 128, 128, method="paper", backend="kernel"), repeats)
+            out["splat_paper_kernel_1thread_fps"] = batch / t
+            torch.set_num_threads(nt)
         n = reference_frames
         t = timed(lambda: splat_reference(uv[:n], d[:n], c[:n], 128, 128), 1)
         out["splat_reference_fps"] = n / t
@@ -550,6 +657,7 @@ def bench(batch: int = 64, repeats: int = 5, reference_frames: int = 1, device: 
     out["splat_paper_fps"] = out[f"splat_paper_{best}_fps"]
     out["splat_nearest_fps"] = out[f"splat_nearest_{best}_fps"]
     out["splat_paper_vs_reference"] = out["splat_paper_fps"] / out["splat_reference_fps"]
+    torch.set_num_threads(prev_threads)
     return out
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 _SRC = r"""
+#include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -127,7 +128,7 @@ static void fill_frame(float *img, const uint8_t *valid0, uint8_t *valid, int C,
 /* uv (B,N,2) f32, depth (B,N) f32, colors (B,N,C) f32, table (4, S*S+1) f32 -> img (B,C,H,W), valid (B,H,W) */
 int exaug_splat(const float *uv, const float *depth, const float *colors, const float *table,
                 int B, int N, int C, int H, int W, int paper, int fill, int maxd, int minn,
-                float *img, uint8_t *valid, int threads) {
+                float *img, uint8_t *valid, int threads, int visr, float visf) {
     int Hp = H + 4, Wp = W + 4;
     int planes = paper ? 4 : 1;
     int err = 0;
@@ -143,7 +144,10 @@ int exaug_splat(const float *uv, const float *depth, const float *colors, const 
     float *w4 = (float *)malloc(sizeof(float) * 4 * (size_t)(N + 1));
     int32_t *scan = (int32_t *)malloc(sizeof(int32_t) * (size_t)4 * H * W);
     uint8_t *valid0 = (uint8_t *)malloc((size_t)H * W);
-    int ok_alloc = buf && rec && qu && qv && w4 && scan && valid0;
+    /* merged depth, padded by visr on each side with +inf (the see-through test) */
+    int Hz = H + 2 * visr, Wz = W + 2 * visr;
+    float *zimg = (float *)malloc(sizeof(float) * (size_t)Hz * Wz);
+    int ok_alloc = buf && rec && qu && qv && w4 && scan && valid0 && zimg;
     if (!ok_alloc) err = 1;
     for (int b = 0; b < B; b++) {
         if (!ok_alloc) continue;
@@ -202,9 +206,14 @@ int exaug_splat(const float *uv, const float *depth, const float *colors, const 
         if (paper) {
             static const int su_[4] = {0, 1, 0, 1}, sv_[4] = {0, 0, 1, 1};
             for (int j = 0; j < R; j++) rec[(size_t)N * R + j] = 0.0f;  /* the dummy */
+            uint32_t finf_bits = FINF;
+            float finf;
+            memcpy(&finf, &finf_bits, 4);
+            if (visr > 0) for (size_t j = 0; j < (size_t)Hz * Wz; j++) zimg[j] = finf;
             for (int y = 0; y < H; y++) for (int x = 0; x < W; x++) {
                 float num[16];
                 float den = 0.0f;
+                int64_t zmin = INT64_MAX;
                 for (int k = 0; k < 4; k++) {
                     int64_t z = INT64_MAX;
                     for (int c = 0; c < 4; c++) {
@@ -212,6 +221,7 @@ int exaug_splat(const float *uv, const float *depth, const float *colors, const 
                         int64_t v = buf[((size_t)c * Hp + y + oy) * Wp + x + ox];
                         if (v < z) z = v;
                     }
+                    if (z < zmin) zmin = z;
                     const float *r = rec + (size_t)(z & IDMASK) * R;
                     float w = r[k];
                     for (int ch = 0; ch < C; ch++) {
@@ -224,6 +234,36 @@ int exaug_splat(const float *uv, const float *depth, const float *colors, const 
                 float dd = ok ? den : 1.0f;
                 for (int ch = 0; ch < C; ch++) out[(size_t)ch * H * W + y * W + x] = num[ch] / dd;
                 vout[y * W + x] = (uint8_t)ok;
+                if (visr > 0) {
+                    int32_t zb = (int32_t)(zmin >> 32);
+                    float zf;
+                    memcpy(&zf, &zb, 4);
+                    zimg[(size_t)(y + visr) * Wz + x + visr] = zf;
+                }
+            }
+            if (visr > 0) {
+                /* see-through test (splat._hide_see_through): reads zimg only, writes valid/out */
+                for (int y = 0; y < H; y++) for (int x = 0; x < W; x++) {
+                    if (!vout[y * W + x]) continue;
+                    const float *zc = zimg + (size_t)(y + visr) * Wz + x + visr;
+                    float z0 = *zc;
+                    int hide = 0;
+                    for (int ax = 0; ax < 2 && !hide; ax++) {
+                        ptrdiff_t st = ax == 0 ? 1 : (ptrdiff_t)Wz;
+                        float a = finf, b = finf;
+                        for (int s = 1; s <= visr; s++) {
+                            float pa = zc[s * st], pb = zc[-s * st];
+                            a = pa < a ? pa : a;
+                            b = pb < b ? pb : b;
+                        }
+                        float fa = a * visf, fb = b * visf;
+                        hide = (z0 > fa) && (z0 > fb);
+                    }
+                    if (hide) {
+                        vout[y * W + x] = 0;
+                        for (int ch = 0; ch < C; ch++) out[(size_t)ch * H * W + y * W + x] = 0.0f;
+                    }
+                }
             }
         } else {
             for (int y = 0; y < H; y++) for (int x = 0; x < W; x++) {
@@ -240,7 +280,7 @@ int exaug_splat(const float *uv, const float *depth, const float *colors, const 
             fill_frame(out, valid0, vout, C, H, W, maxd, minn, scan);
         }
     }
-    free(buf); free(rec); free(qu); free(qv); free(w4); free(scan); free(valid0);
+    free(buf); free(rec); free(qu); free(qv); free(w4); free(scan); free(valid0); free(zimg);
     }
     return err;
 }
@@ -282,7 +322,8 @@ def _build() -> ctypes.CDLL | None:
     lib = ctypes.CDLL(str(so))
     f = lib.exaug_splat
     f.restype = ctypes.c_int
-    f.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int] * 9 + [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+    f.argtypes = ([ctypes.c_void_p] * 4 + [ctypes.c_int] * 9 + [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+                  + [ctypes.c_int, ctypes.c_float])
     return lib
 
 
@@ -302,9 +343,11 @@ def available() -> bool:
 
 
 def splat_cpu(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, table: torch.Tensor, H: int, W: int,
-              paper: bool, fill: bool, max_fill_distance: int, fill_min_neighbours: int):
+              paper: bool, fill: bool, max_fill_distance: int, fill_min_neighbours: int,
+              visibility_radius: int = 0, visibility_factor: float = 1.0):
     """Kernel call: float32 CPU tensors uv (B,N,2), depth (B,N), colors (B,N,C), table (4, S*S+1)
-    -> image (B,C,H,W) float32, valid (B,H,W) bool."""
+    -> image (B,C,H,W) float32, valid (B,H,W) bool.  ``visibility_radius`` > 0 runs the
+    paper variant's see-through test with ``visibility_factor`` = float32(1 + tol)."""
     B, N, C = colors.shape
     uv = uv.detach().to(torch.float32).contiguous()
     depth = depth.detach().to(torch.float32).contiguous()
@@ -320,7 +363,8 @@ def splat_cpu(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, table
             return 0
         return _LIB.exaug_splat(uv[a:b].data_ptr(), depth[a:b].data_ptr(), colors[a:b].data_ptr(),
                                 table.data_ptr(), b - a, N, C, H, W, int(paper), int(fill), int(max_fill_distance),
-                                int(fill_min_neighbours), img[a:b].data_ptr(), valid[a:b].data_ptr(), 1)
+                                int(fill_min_neighbours), img[a:b].data_ptr(), valid[a:b].data_ptr(), 1,
+                                int(visibility_radius) if paper else 0, float(visibility_factor))
 
     if threads == 1:
         errs = [run(0, B)]

@@ -52,6 +52,12 @@ RENDER_PARAMS: dict[str, Field] = {
     "method": Field("choice", default="paper", choices=("paper", "nearest")),
     "max_fill_distance": Field("int", default=8),
     "fill_min_neighbours": Field("int", default=2),
+    # the paper variant's see-through test (pipeline.splat step 2b); radius 0 = off
+    "visibility_radius": Field("int", default=3, check=lambda x: None if x >= 0 else "an integer >= 0"),
+    "visibility_tol": Field("float", default=0.2, check=lambda x: None if x >= 0 else "a number >= 0"),
+    # rays that hit nothing (NaN depth inside the lens: the sky of ground-truth depth)
+    # are splatted at backproject.SKY_DEPTH behind everything
+    "sky": Field("bool", default=True),
     "batch": Field("int", default=16, check=lambda x: None if x > 0 else "a positive integer"),
     # depth and back-projection
     "depth_scale": Field("float", check=lambda x: None if x > 0 else f"a positive number, got {x!r}"),

@@ -4,7 +4,8 @@ For a synthetic dataset (an episode store whose ``truth`` attribute points at th
 generator's ``_truth`` folder) and a target camera: at sampled frames, render the
 *source* view (image + z-depth) of the store's source camera in the true world,
 synthesise the target view from it exactly as the render stage does
-(back-projection, mount to mount, splat), render the *true* target view in the
+(back-projection with the sky at ``SKY_DEPTH``, mount to mount, splat with the
+render stage's defaults), render the *true* target view in the
 same world at the same pose, and compare over the pixels valid in both
 (synthesised, and inside the target lens): PSNR (dB, 8-bit peak) and SSIM
 (Gaussian window sigma 1.5 on each RGB channel, averaged over the compared pixels
@@ -73,7 +74,7 @@ def synthesise(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lens
     """One frame: {"true": (rgb, valid), method: (rgb, valid), "source": (rgb, zdepth)}."""
     import torch
 
-    from exaug.pipeline.backproject import colored_cloud
+    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
     from exaug.stages.render import render_frames, target_lenses
 
     rgb, z = world.render(src_cam, pose)
@@ -82,7 +83,8 @@ def synthesise(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lens
     out = {"source": (rgb, z), "true": (true_rgb, true_valid)}
     lenses = lenses or target_lenses(tgt_cam)
     with torch.no_grad():
-        pts, col, ok = colored_cloud(torch.from_numpy(z[None]), torch.from_numpy(rgb[None]), src_cam)
+        pts, col, ok = colored_cloud(torch.from_numpy(z[None]), torch.from_numpy(rgb[None]), src_cam,
+                                     sky_depth=SKY_DEPTH)
         for m in methods:
             im, v = render_frames(pts, col, ok, tgt_cam, m, lenses=lenses)
             out[m] = (im[0], v[0])

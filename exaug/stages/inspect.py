@@ -35,22 +35,27 @@ def _tile(img: np.ndarray, title: str, h: int = TILE_H) -> np.ndarray:
     interp = cv2.INTER_NEAREST if scale >= 1 else cv2.INTER_AREA
     t = cv2.resize(img, (w, h), interpolation=interp)
     bar = np.full((22, w, 3), 32, np.uint8)
-    cv2.putText(bar, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (235, 235, 235), 1, cv2.LINE_AA)
+    # shrink the font until the title fits the tile (narrow tiles: the top view)
+    fs = 0.45
+    while fs > 0.25 and cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, fs, 1)[0][0] > w - 8:
+        fs -= 0.05
+    cv2.putText(bar, title, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, fs, (235, 235, 235), 1, cv2.LINE_AA)
     return np.concatenate([bar, t], 0)
 
 
 def depth_colour(depth: np.ndarray) -> np.ndarray:
-    """z-depth (H, W) m -> RGB uint8 (inverse depth, turbo colour map stretched between its
-    2nd and 98th percentiles; black = no depth)."""
+    """z-depth (H, W) m -> RGB uint8 (log depth, turbo colour map, near = red, stretched
+    between its 10th and 95th percentiles; black = no depth)."""
     import cv2
 
     d = np.asarray(depth, np.float32)
     ok = np.isfinite(d) & (d > 0)
-    inv = np.zeros_like(d)
-    inv[ok] = 1.0 / d[ok]
-    # stretch between percentiles: z-depth of a >180 deg lens tends to 0 at its rim
-    lo, hi = (np.percentile(inv[ok], [2, 98]) if ok.any() else (0.0, 1.0))
-    g = np.clip((inv - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    ld = np.zeros_like(d)
+    ld[ok] = -np.log(d[ok])
+    # Percentiles, not min/max: the z-depth of a wide lens tends to 0 at its rim (a thin
+    # ring of huge inverse depth), which would flatten the whole interior into one colour.
+    lo, hi = (np.percentile(ld[ok], [10, 95]) if ok.any() else (0.0, 1.0))
+    g = np.clip((ld - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
     c = cv2.applyColorMap(g, cv2.COLORMAP_TURBO)[..., ::-1].copy()
     c[~ok] = 0
     return c

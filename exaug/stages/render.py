@@ -4,7 +4,10 @@ For each source frame: its depth (``exaug.depth/1``) and image (``exaug.episodes
 are back-projected into a coloured robot-frame cloud (``pipeline.backproject``),
 moved into the target camera's optical frame (both cameras on the same robot at
 the same pose: mount to mount), projected with the target model and splatted
-(``pipeline.splat``, the paper's four-corner merge + hole fill by default).  A
+(``pipeline.splat``, the paper's four-corner merge + hole fill by default).
+Source pixels whose ray hit nothing (NaN depth inside the lens: the sky of
+ground-truth depth) are splatted at ``backproject.SKY_DEPTH``, behind everything,
+unless ``sky: false``; without it the hole fill smears foreground into the sky.  A
 ``dual_fisheye`` target renders each lens separately into its half of the image.
 Points are ordered by range (distance to the target's optical centre), which
 is the z-buffer order along a ray and stays defined beyond 90 deg of incidence.
@@ -76,7 +79,8 @@ def target_lenses(camera):
 
 
 def render_frames(points, colors, valid, camera, method: str = "paper", fill_holes: bool = True,
-                  max_fill_distance: int = 8, fill_min_neighbours: int = 2, lenses=None):
+                  max_fill_distance: int = 8, fill_min_neighbours: int = 2, lenses=None,
+                  visibility_radius: int = 3, visibility_tol: float = 0.2):
     """Render robot-frame clouds into a target camera.
 
     Args:
@@ -85,6 +89,8 @@ def render_frames(points, colors, valid, camera, method: str = "paper", fill_hol
         valid: matching (B, H, W) / (B, N) bool.
         camera: the target ``Camera`` (its mount places it on the robot).
         lenses: ``target_lenses(camera)``, to reuse across calls.
+        visibility_radius, visibility_tol: the paper variant's see-through test
+            (``pipeline.splat``, step 2b).
     Returns:
         images (B, h, w, 3) uint8 numpy, valid (B, h, w) bool numpy.
     """
@@ -105,7 +111,8 @@ def render_frames(points, colors, valid, camera, method: str = "paper", fill_hol
         uv, vis = lens.project(P)
         key = torch.where(vis & ok, P.norm(dim=-1), torch.full_like(P[..., 0], float("nan")))
         img, v = splat(uv, key, col, h, w, method=method, fill_holes=fill_holes,
-                       max_fill_distance=max_fill_distance, fill_min_neighbours=fill_min_neighbours, mask=mask)
+                       max_fill_distance=max_fill_distance, fill_min_neighbours=fill_min_neighbours, mask=mask,
+                       visibility_radius=visibility_radius, visibility_tol=visibility_tol)
         out += img
         outv |= v
     imgs = out.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
@@ -138,7 +145,7 @@ class RenderStage(Stage):
     """
 
     name = "render"
-    version = "2"
+    version = "3"  # 3: sky splatted behind everything, the paper variant's see-through test
     PARAMS = RENDER_PARAMS
 
     def _camera(self):
@@ -162,7 +169,7 @@ class RenderStage(Stage):
     def process(self, key: str, work: Path) -> PartResult:
         import torch
 
-        from exaug.pipeline.backproject import colored_cloud
+        from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
 
         es, ds = open_inputs(self)
         scale = depth_scale(self, ds)
@@ -182,9 +189,12 @@ class RenderStage(Stage):
                     c1 = min(t, c0 + bs)
                     rgb = source_rgb(es, c0, c1, hw)
                     pts, col, ok = colored_cloud(torch.from_numpy(depth[c0 - a:c1 - a]), torch.from_numpy(rgb), cam,
-                                                 rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"])
+                                                 rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                                 sky_depth=SKY_DEPTH if p["sky"] else None)
                     im, v = render_frames(pts, col, ok, target, p["method"], True, p["max_fill_distance"],
-                                          p["fill_min_neighbours"], lenses=lenses)
+                                          p["fill_min_neighbours"], lenses=lenses,
+                                          visibility_radius=p["visibility_radius"],
+                                          visibility_tol=p["visibility_tol"])
                     images[c0 - a:c1 - a] = im
                     valid[c0 - a:c1 - a] = v
         np.savez(work / "render.npz", image=images, valid=valid)
@@ -342,7 +352,7 @@ def bench_render(batch: int = 16, repeats: int = 3) -> dict:
     fisheye source into each paper target camera, on a synthetic box-room depth."""
     import torch
 
-    from exaug.pipeline.backproject import colored_cloud
+    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
     from exaug.pipeline.cameras import Camera
     from exaug.pipeline.manifests import load_camera
 
@@ -362,7 +372,7 @@ def bench_render(batch: int = 16, repeats: int = 3) -> dict:
             lenses = target_lenses(cam)
 
             def once(cam=cam, lenses=lenses):
-                pts, col, ok = colored_cloud(depth, rgb, src)
+                pts, col, ok = colored_cloud(depth, rgb, src, sky_depth=SKY_DEPTH)
                 return render_frames(pts, col, ok, cam, "paper", lenses=lenses)
 
             once()
