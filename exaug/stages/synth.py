@@ -95,6 +95,26 @@ class SynthStage(Stage):
     def partitions(self) -> list[str]:
         return [f"episode-{e:04d}" for e in range(self.config["episodes"])]
 
+    def camera_grids(self) -> dict:
+        """The cameras' pixel rays as numpy (:func:`exaug.synth.writers.camera_grids`), built once.
+
+        Pickling the stage for a worker builds them here in the parent, so the workers render
+        without importing torch (seconds of start-up per process on a small machine).
+        """
+        if getattr(self, "_camera_grids", None) is None:
+            from exaug.synth.writers import camera_grids
+
+            self._camera_grids = camera_grids(self.config["dataset"], self.config["camera"], self.params["stereo"])
+        return self._camera_grids
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_camera_grids"] = self.camera_grids()
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+
     def process(self, key: str, work: Path) -> PartResult:
         from exaug.synth.writers import write_episode
 
@@ -102,7 +122,7 @@ class SynthStage(Stage):
         c = self.config
         t0 = time.perf_counter()
         meta = write_episode(c["dataset"], c["seed"], episode, c["frames"], c["camera"], c["robot"], work,
-                             stereo=self.params["stereo"], velodyne=self.params["velodyne"])
+                             stereo=self.params["stereo"], velodyne=self.params["velodyne"], grids=self.camera_grids())
         dt = time.perf_counter() - t0
         return PartResult(counts={"frames_in": 0, "frames_out": meta["frames"], "rays": meta["rays"]},
                           extra={"episode": {k: meta[k] for k in ("id", "source", "frames")},
@@ -198,12 +218,14 @@ def synth_cmd(dataset, out, seed, episodes, frames, camera, robot, no_stereo, no
 
 
 def bench() -> dict:
-    """Ray-cast throughput of the synth worlds (rays/s, median of 3) and one full KITTI frame's time."""
+    """Ray-cast throughput of the synth worlds (rays/s, median of 3), one full KITTI frame's time, and
+    the CPU seconds of one frame of each kind."""
     import statistics
 
     import numpy as np
 
     from exaug.pipeline.cameras import Camera
+    from exaug.synth.world import RayGrid
     from exaug.synth.worlds import generate, world_params
 
     figures = {}
@@ -225,4 +247,18 @@ def bench() -> dict:
     figures["synth_rays_per_s"] = round(statistics.median(rates))
     figures["synth_kitti_frame_s"] = round(statistics.median(frames), 4)
     figures["synth_rendered_rays_per_s"] = round(int(cam.valid_mask().sum()) / statistics.median(frames))
+    # CPU seconds of one rendered frame (ray cast + texturing + shading) of each kind through its
+    # source camera: holds on a loaded machine, where wall clock does not.
+    for kind in KINDS:
+        w, drv = (world, dr) if kind == "kitti" else generate(kind, 0, 0, world_params(kind, 10))
+        grid = RayGrid.of(Camera.from_manifest(default_camera(kind)))
+        poses = [(float(p[0]), float(p[1]), float(w.ground_z(p[:2])), float(p[2])) for p in drv.pose[3:6]]
+        w.render(grid, poses[0])  # warm the scene
+        cpu = []
+        for pose in poses:
+            c0 = time.process_time()
+            w.render(grid, pose)
+            cpu.append(time.process_time() - c0)
+        figures[f"synth_{kind}_frame_cpu_s"] = round(statistics.median(cpu), 4)
+        figures[f"synth_{kind}_rays_per_cpu_s"] = round(grid.n_valid / statistics.median(cpu))
     return figures

@@ -131,8 +131,14 @@ def albedo(p: np.ndarray, mat: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         v += (cell_noise(q, 1.1, 41 + m) - np.float32(0.5)) * np.float32(0.35)
         for size, salt, amp in ((0.33, 43, 0.45), (0.11, 31, 0.45), (0.045, 37, 0.4), (0.015, 11, 0.3)):
             f = _fade(fp, size)
-            if f.max() > 0:
+            # Only where the octave is visible (f > 0): elsewhere it adds exactly 0, so the
+            # result is the same as evaluating it everywhere.
+            # (A gather costs more than the octave itself, so only for a small visible part.)
+            on = np.flatnonzero(f) if f.max() > 0 else f[:0].astype(np.intp)
+            if 4 * len(on) >= len(f):
                 v += (cell_noise(q, size, salt + m) - np.float32(0.5)) * (np.float32(amp) * f)
+            elif len(on):
+                v[on] += (cell_noise(q[on], size, salt + m) - np.float32(0.5)) * (np.float32(amp) * f[on])
         if pat == "tiles":  # square tiles on the dominant plane, dark grout lines
             gx, gy = q[:, 0] / s, q[:, 1] / s
             tile = _hash(np.floor(gx).astype(np.int32), np.floor(gy).astype(np.int32), np.zeros(len(q), np.int32), 3 + m)
@@ -148,7 +154,7 @@ def albedo(p: np.ndarray, mat: np.ndarray, footprint: np.ndarray) -> np.ndarray:
             v += (_hash(band, band * 3, band * 7, 13 + m) - 0.5) * 0.8
             v += np.sin(q[:, 2] * 40.0 + np.sin(q[:, 0] * 9.0) * 2.0) * 0.25 * _fade(fp, 0.05)
         elif pat == "bark":
-            v += np.sin(np.arctan2(q[:, 1], q[:, 0]) * 0.0 + q[:, 2] * 30.0 + q[:, 0] * 60.0) * 0.3 * _fade(fp, 0.03)
+            v += np.sin(q[:, 2] * 30.0 + q[:, 0] * 60.0) * 0.3 * _fade(fp, 0.03)
             v += (cell_noise(q, 0.04, 17) - 0.5) * 0.7
         elif pat == "bricks":
             row = np.floor(q[:, 2] / (s * 0.3)).astype(np.int32)

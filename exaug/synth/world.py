@@ -47,6 +47,63 @@ def base_matrix(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
 
 
+class RayGrid:
+    """A camera's pixel rays as plain numpy, all :meth:`World.render` needs of a camera.
+
+    Built once per camera with the camera library (torch) by :meth:`of`; after that it is
+    picklable numpy only, so worker processes can render without importing torch.
+
+    Attributes:
+        idx: (n,) int64 flat indices (v * W + u) of the valid pixels.
+        rays: (n, 3) float32 unit rays in the optical frame.
+        zsign: (n,) float32 z component of each ray along its own lens axis (z-depth = t * zsign).
+        pixang: (n,) float32 angular size of a pixel (rad), for texture anti-aliasing.
+        mount: (4, 4) float64 robot-from-optical.
+        shape: (H, W); full: every pixel valid.
+    """
+
+    def __init__(self, idx, rays, zsign, pixang, mount, shape):
+        self.idx, self.rays, self.zsign, self.pixang = idx, rays, zsign, pixang
+        self.mount = np.asarray(mount, np.float64)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.full = len(idx) == self.shape[0] * self.shape[1]
+
+    @property
+    def n_valid(self) -> int:
+        return len(self.idx)
+
+    @classmethod
+    def of(cls, camera) -> "RayGrid":
+        """From an :class:`exaug.pipeline.cameras.Camera` (the only step that needs torch)."""
+        rays, valid = camera.ray_grid()
+        rays = rays.numpy().astype(np.float64)
+        valid = valid.numpy().copy()
+        H, W = camera.height, camera.width
+        # z-depth sign per pixel: the dual fisheye's rear lens looks along -z of the camera frame,
+        # and its pixels get z-depth along their own lens axis (see World.render()).
+        sign = np.ones((H, W))
+        if camera.model == "dual_fisheye":
+            p = camera.params
+            uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+            df = (uu - p["cx"]) ** 2 + (vv - p["cy"]) ** 2
+            dr = (uu - p["cx_rear"]) ** 2 + (vv - p["cy_rear"]) ** 2
+            sign = np.where(df <= dr, 1.0, -1.0)
+        # Angular size of a pixel, from the neighbouring rays (for texture anti-aliasing).
+        du = np.zeros((H, W))
+        du[:, :-1] = np.linalg.norm(rays[:, 1:] - rays[:, :-1], axis=-1)
+        du[:, -1] = du[:, -2] if W > 1 else 1e-3
+        dv = np.zeros((H, W))
+        dv[:-1] = np.linalg.norm(rays[1:] - rays[:-1], axis=-1)
+        dv[-1] = dv[-2] if H > 1 else 1e-3
+        pixang = np.minimum(np.maximum(du, dv), 0.05)
+        idx = np.flatnonzero(valid.ravel())
+        r = rays.reshape(-1, 3)[idx]
+        # z-depth = range * (ray z along the pixel's own lens axis)
+        zsign = (r[:, 2] * sign.ravel()[idx]).astype(np.float32)
+        return cls(idx, np.ascontiguousarray(r, np.float32), zsign, pixang.ravel()[idx].astype(np.float32),
+                   camera.mount.numpy().astype(np.float64), (H, W))
+
+
 @dataclass
 class World:
     """A procedural world.
@@ -115,17 +172,22 @@ class World:
         Returns t (N,) float32 range in m (inf = no hit), triangle index (N,) int64 into
         ``triangles`` (-1 = no hit), normals (N, 3) float32 (unoriented).
         """
-        o3d = _o3d()
-        scene, tri_index = self._scene(which)
         n = len(dirs)
         rays = np.empty((n, 6), np.float32)
         rays[:, :3] = origins  # (3,) broadcasts
         rays[:, 3:] = dirs
+        return self._cast_buffer(rays, which)
+
+    def _cast_buffer(self, rays: np.ndarray, which: str = "all"):
+        """:meth:`cast` of an open3d ray buffer (N, 6) float32 [origin, unit direction]."""
+        o3d = _o3d()
+        scene, tri_index = self._scene(which)
+        n = len(rays)
         if len(tri_index) == 0:
             return np.full(n, np.inf, np.float32), np.full(n, -1, np.int64), np.zeros((n, 3), np.float32)
-        out = scene.cast_rays(o3d.core.Tensor(rays), nthreads=_nthreads())
+        out = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_nthreads())
         t = out["t_hit"].numpy()
-        prim = out["primitive_ids"].numpy().astype(np.int64)
+        prim = out["primitive_ids"].numpy()
         hit = np.isfinite(t)
         tri = np.full(n, -1, np.int64)
         tri[hit] = tri_index[prim[hit]]
@@ -159,40 +221,14 @@ class World:
 
     # ------------------------------------------------------------------ rendering
 
-    def _rays_of(self, camera):
-        """Per camera (cached): pixel indices, unit rays in the optical frame, lens sign, pixel angle."""
+    def _rays_of(self, camera) -> "RayGrid":
+        """The camera's :class:`RayGrid` (cached per camera); a RayGrid is used as it is."""
+        if isinstance(camera, RayGrid):
+            return camera
         key = json.dumps(camera.to_manifest(), sort_keys=True, default=str)
-        if key in self._ray_cache:
-            return self._ray_cache[key]
-        rays, valid = camera.ray_grid()
-        rays = rays.numpy().astype(np.float64)
-        valid = valid.numpy().copy()
-        H, W = camera.height, camera.width
-        # z-depth sign per pixel: the dual fisheye's rear lens looks along -z of the camera frame,
-        # and its pixels get z-depth along their own lens axis (see render()).
-        sign = np.ones((H, W))
-        if camera.model == "dual_fisheye":
-            p = camera.params
-            uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-            df = (uu - p["cx"]) ** 2 + (vv - p["cy"]) ** 2
-            dr = (uu - p["cx_rear"]) ** 2 + (vv - p["cy_rear"]) ** 2
-            sign = np.where(df <= dr, 1.0, -1.0)
-        # Angular size of a pixel, from the neighbouring rays (for texture anti-aliasing).
-        du = np.zeros((H, W))
-        du[:, :-1] = np.linalg.norm(rays[:, 1:] - rays[:, :-1], axis=-1)
-        du[:, -1] = du[:, -2] if W > 1 else 1e-3
-        dv = np.zeros((H, W))
-        dv[:-1] = np.linalg.norm(rays[1:] - rays[:-1], axis=-1)
-        dv[-1] = dv[-2] if H > 1 else 1e-3
-        pixang = np.minimum(np.maximum(du, dv), 0.05)
-        idx = np.flatnonzero(valid.ravel())
-        r = rays.reshape(-1, 3)[idx]
-        # z-depth = range * (ray z along the pixel's own lens axis)
-        zsign = (r[:, 2] * sign.ravel()[idx]).astype(np.float32)
-        entry = (idx, np.ascontiguousarray(r, np.float32), zsign, pixang.ravel()[idx].astype(np.float32),
-                 camera.mount.numpy().astype(np.float64), (H, W))
-        self._ray_cache[key] = entry
-        return entry
+        if key not in self._ray_cache:
+            self._ray_cache[key] = RayGrid.of(camera)
+        return self._ray_cache[key]
 
     def base_pose(self, pose) -> np.ndarray:
         """[x, y, yaw] (z from the ground) or [x, y, z, yaw] -> world-from-base 4x4."""
@@ -216,19 +252,23 @@ class World:
         its own lens's axis: the front lens is the camera's optical frame, the rear lens is it
         turned by pi (``camera.lens("rear")``'s frame).
         """
-        idx, rays, zsign, pixang, mount, (H, W) = self._rays_of(camera)
-        T = self.base_pose(pose) @ mount
+        g = self._rays_of(camera)
+        H, W = g.shape
+        T = self.base_pose(pose) @ g.mount
         R, o = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
         # explicit 3x3 rotation (BLAS on (N, 3) @ (3, 3) is slower than three fused passes)
+        rays = g.rays
         dirs = rays[:, 0:1] * R[:, 0] + rays[:, 1:2] * R[:, 1] + rays[:, 2:3] * R[:, 2]
         t, tri, normals = self.cast(o, dirs)
-        colour = self.shade_hits(o, dirs, t, tri, normals, pixang)
-        rgb = np.zeros((H * W, 3), np.uint8)
-        rgb[idx] = colour
-        z = np.full(H * W, np.nan, np.float32)
-        zd = t * zsign  # t is inf for misses -> stays non-finite
+        colour = self.shade_hits(o, dirs, t, tri, normals, g.pixang)
+        zd = t * g.zsign  # t is inf for misses -> stays non-finite
         zd[~(zd > 0) | ~np.isfinite(zd)] = np.nan
-        z[idx] = zd
+        if g.full:  # every pixel valid (pinhole): no scatter
+            return colour.reshape(H, W, 3), zd.reshape(H, W)
+        rgb = np.zeros((H * W, 3), np.uint8)
+        rgb[g.idx] = colour
+        z = np.full(H * W, np.nan, np.float32)
+        z[g.idx] = zd
         return rgb.reshape(H, W, 3), z.reshape(H, W)
 
     def shade_hits(self, origin, dirs, t, tri, normals, pixang) -> np.ndarray:

@@ -27,10 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from exaug.pipeline import geometry as geo
-
 from . import textures as tx
-from .world import World, base_matrix
+from .world import RayGrid, World, base_matrix
 from .worlds import generate, world_params
 
 #: JPEG quality of the raw streams (Theta S USB stream, RECON ELP), PNG level of KITTI.
@@ -113,28 +111,44 @@ def _png(path: Path, rgb: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: dict, robot: dict | None,
-                  work: Path, stereo: bool = True, velodyne: bool = True) -> dict:
-    """Generate one episode and write its native files and truth under ``work`` (as under ``DIR``).
-
-    Returns {"id", "source", "frames", "rays", "rate", "world": counts}.
-    """
+def camera_grids(kind: str, camera_dict: dict, stereo: bool = True) -> dict:
+    """The :class:`RayGrid` of every camera an episode of ``kind`` renders through, by role
+    ("main"; RECON also "right" when ``stereo`` and "thermal").  Needs the camera library
+    (torch): built once in the parent process, then handed to the workers as plain numpy."""
     from exaug.pipeline.cameras import Camera
 
+    cam = Camera.from_manifest(camera_dict)
+    grids = {"main": RayGrid.of(cam)}
+    if kind == "recon":
+        if stereo:
+            grids["right"] = RayGrid.of(Camera.from_manifest(_right_camera(camera_dict)))
+        grids["thermal"] = RayGrid.of(cam.resize(32, 32))
+    return grids
+
+
+def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: dict, robot: dict | None,
+                  work: Path, stereo: bool = True, velodyne: bool = True, grids: dict | None = None) -> dict:
+    """Generate one episode and write its native files and truth under ``work`` (as under ``DIR``).
+
+    ``grids``: :func:`camera_grids` of ``camera_dict`` (computed here when None; passing them
+    keeps torch out of the calling process).
+    Returns {"id", "source", "frames", "rays", "rate", "world": counts}.
+    """
     work = Path(work)
+    if grids is None:
+        grids = camera_grids(kind, camera_dict, stereo)
     P = world_params(kind, frames, robot)
     world, dr = generate(kind, seed, episode, P)
-    cam = Camera.from_manifest(camera_dict)
+    cam = grids["main"]
     T = frames
     gz = world.ground_z(dr.pose[:, :2])
     eid, source = episode_id(episode), episode_source(kind, seed, episode)
     tdir = work / "_truth" / eid
     tdir.mkdir(parents=True, exist_ok=True)
-    depth = np.lib.format.open_memmap(tdir / "depth.npy", mode="w+", dtype=np.float16,
-                                      shape=(T, cam.height, cam.width))
+    depth = np.lib.format.open_memmap(tdir / "depth.npy", mode="w+", dtype=np.float16, shape=(T, *cam.shape))
     poses4 = [(float(p[0]), float(p[1]), float(z), float(p[2])) for p, z in zip(dr.pose, gz)]
     rays = 0
-    n_valid = int(cam.valid_mask().sum())
+    n_valid = cam.n_valid
     if kind == "gs":
         out = work / source
         out.mkdir(parents=True, exist_ok=True)
@@ -147,8 +161,7 @@ def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: 
             pickle.dump({"position": dr.pose[:, :2].astype(np.float64).copy(),
                          "yaw": dr.pose[:, 2].astype(np.float64).copy()}, fh, protocol=4)
     elif kind == "recon":
-        rays += _write_recon(world, dr, cam, camera_dict, poses4, gz, depth, work / source, P, stereo, seed,
-                             episode)
+        rays += _write_recon(world, dr, grids, poses4, gz, depth, work / source, P, stereo, seed, episode)
     elif kind == "kitti":
         rays += _write_kitti(world, dr, cam, poses4, depth, work, source, episode, velodyne)
     depth.flush()
@@ -168,17 +181,15 @@ def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: 
 # ----------------------------------------------------------------------------- RECON
 
 
-def _write_recon(world: World, dr, cam, camera_dict, poses4, gz, depth, path: Path, P, stereo, seed, episode):
+def _write_recon(world: World, dr, grids, poses4, gz, depth, path: Path, P, stereo, seed, episode):
     import h5py
-
-    from exaug.pipeline.cameras import Camera
 
     T = len(poses4)
     left, right, thermal, lidar = [], [], np.zeros((T, 32, 32)), np.zeros((T, 360))
-    cam_r = Camera.from_manifest(_right_camera(camera_dict)) if stereo else None
-    cam_t = cam.resize(32, 32)
+    cam, cam_t = grids["main"], grids["thermal"]
+    cam_r = grids.get("right") if stereo else None
     rays = 0
-    n_valid = int(cam.valid_mask().sum())
+    n_valid = cam.n_valid
     for i, pose in enumerate(poses4):
         rgb, z = world.render(cam, pose)
         depth[i] = z
@@ -253,8 +264,10 @@ def _write_recon(world: World, dr, cam, camera_dict, poses4, gz, depth, path: Pa
 
 def kitti_cam0_mount(cam) -> np.ndarray:
     """Robot-from-cam0 (4x4): the KITTI base sits on the road under camera 0 (the poses' camera),
-    so cam0 keeps the source camera's height and orientation with no horizontal offset."""
-    M = cam.mount.numpy().astype(np.float64).copy()
+    so cam0 keeps the source camera's height and orientation with no horizontal offset.
+    ``cam``: a Camera or a :class:`RayGrid`."""
+    M = cam.mount if isinstance(cam, RayGrid) else cam.mount.numpy()
+    M = np.array(M, np.float64)
     M[0, 3] = M[1, 3] = 0.0
     return M
 
@@ -265,7 +278,7 @@ def _write_kitti(world: World, dr, cam, poses4, depth, work: Path, source: str, 
     if velodyne:
         (seq / "velodyne").mkdir(parents=True, exist_ok=True)
     rays = 0
-    n_valid = int(cam.valid_mask().sum())
+    n_valid = cam.n_valid
     M0 = kitti_cam0_mount(cam)
     Tr = np.vstack([np.array(KITTI_00_CALIB["Tr"]).reshape(3, 4), [0, 0, 0, 1]])
     el = np.radians(VELO_ELEVATIONS_DEG)[:, None]
@@ -290,7 +303,10 @@ def _write_kitti(world: World, dr, cam, poses4, depth, work: Path, source: str, 
             pts[:, 3] = refl_table[world.tri_material[tri[keep]]]
             (seq / "velodyne" / f"{i:06d}.bin").write_bytes(pts.astype("<f4").tobytes())
             rays += len(vd)
-    inv0 = geo.invert_transform(cams0[0])
+    R0, t0 = cams0[0][:3, :3], cams0[0][:3, 3]
+    inv0 = np.eye(4)  # rigid inverse: R^T, -R^T t
+    inv0[:3, :3] = R0.T
+    inv0[:3, 3] = -(R0.T @ t0)
     lines = []
     for C in cams0:
         rel = inv0 @ C
