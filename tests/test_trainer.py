@@ -207,3 +207,48 @@ def test_fast_frame_reader_returns_what_zarr_returns(shards):
     a = ShardDataset([shards[1]], seed=4, cache_mb=0)[3]
     b = ShardDataset([shards[1]], seed=4, cache_mb=64)[3]
     assert torch.equal(a["image_c"], b["image_c"]) and torch.equal(a["image_g"], b["image_g"])
+
+
+def test_ply_reader_reads_binary_triangle_meshes(tmp_path):
+    from exaug.trainer.evaluate import read_ply_mesh
+
+    V = np.array([[0, 0, 0], [1, 0, 0.5], [0, 2, 1]], np.float32)
+    col = np.array([[255, 0, 0]] * 3, np.uint8)
+    head = ("ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+            "element face 1\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    vb = b"".join(V[i].tobytes() + col[i].tobytes() for i in range(3))
+    fb = np.uint8(3).tobytes() + np.array([2, 0, 1], "<i4").tobytes()
+    (tmp_path / "w.ply").write_bytes(head + vb + fb)
+    v, f = read_ply_mesh(tmp_path / "w.ply")
+    assert np.allclose(v, V) and f.tolist() == [[2, 0, 1]]
+
+
+def test_grid_query_finds_exactly_the_points_within_reach():
+    from exaug.trainer.evaluate import _Grid
+
+    pts = np.random.default_rng(0).uniform(-5, 5, (5000, 3))
+    g = _Grid(pts)
+    for x, y, r in ((0.3, -1.2, 1.7), (4.9, 4.9, 0.6), (-9, 0, 1.0), (0, 0, 20.0)):
+        got = g.near(x, y, r)
+        want = pts[np.hypot(pts[:, 0] - x, pts[:, 1] - y) < r]
+        assert sorted(map(tuple, got)) == sorted(map(tuple, want))
+
+
+def test_height_only_image_size_keeps_the_aspect_ratio(shards):
+    ds = ShardDataset([shards[1]], length=4, image_size=24)  # 48x40 store: w = 24 * 1.2 -> 32 (multiple of 8)
+    assert ds.image_size == (32, 24) and tuple(ds[0]["image_c"].shape) == (3, 24, 32)
+
+
+def test_conditioning_inputs_are_scaled_reach_and_turn():
+    # FCv sees r_s, w_l and the two output scales v_max dt N_s [m], w_l dt N_s [rad]: all O(1)
+    # for a KITTI car (v_max 12 m/s, dt 0.025 s), where raw v_max would swamp r_s.
+    torch.manual_seed(0)
+    p = Policy(n_steps=4, width=0.25, hidden=16, cond="scales").eval()
+    seen = []
+    p.fcv[0].register_forward_hook(lambda mod, inp, out: seen.append(inp[0][:, -4:].clone()))
+    one = torch.ones(2)
+    p.heads(torch.randn(2, p.z_dim), 0.3 * one, 1.5 * one, 12.0 * one, 0.025 * one)
+    assert torch.allclose(seen[0], torch.tensor([[0.3, 1.5, 1.2, 0.15]] * 2))
+    with pytest.raises(ValueError):
+        Policy(cond="bogus")

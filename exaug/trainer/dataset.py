@@ -239,7 +239,8 @@ class ShardDataset(Dataset):
     length: samples per epoch (default: frames in the split, all stores).
     split / holdout: see :func:`split_ranges`.
     image_size: (w, h) [px] the images are resized to (default: the first store's size),
-        so stores of different cameras can share a batch.
+        so stores of different cameras can share a batch; an int is the height h, with w
+        from the first store's aspect ratio (rounded to a multiple of 8 px).
     radius_range [m], w_limit_range [rad/s]: r_s and w_l are drawn uniformly from them,
         unless ``radius`` / ``w_limit`` fix them (evaluation of one robot).
     max_points: clouds larger than this are subsampled uniformly (J_geo divides by the
@@ -267,7 +268,11 @@ class ShardDataset(Dataset):
         self.seed = int(seed)
         self.length = int(length) if length else int(sum(len(ix.cand) + 1 for ix in usable))
         h, wd = self.index[0].image_shape[:2]
-        self.image_size = tuple(image_size) if image_size else (wd, h)
+        if isinstance(image_size, (int, np.integer)) and not isinstance(image_size, bool):
+            hh = int(image_size)
+            self.image_size = (max(8, int(round(hh * wd / h / 8)) * 8), hh)
+        else:
+            self.image_size = tuple(int(x) for x in image_size) if image_size else (wd, h)
         self.radius_range, self.w_limit_range = tuple(radius_range), tuple(w_limit_range)
         self.radius, self.w_limit = radius, w_limit
         self.max_points = int(max_points)

@@ -143,7 +143,7 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
         c["run"] = rel(c["run"])
         c.setdefault("radii", [0.1, 0.4, 0.7, 1.0])
         c.setdefault("w_limits", [0.5, 1.0, 1.5])
-        c.setdefault("samples", 64)
+        c.setdefault("samples", 128)
         c.setdefault("plots", 3)
     return cfg
 
@@ -152,9 +152,97 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
 # The true scene
 
 
+#: Sampled world meshes shared by every TruthScenes of a process (the two tables of a run
+#: evaluate the same worlds): (ply path, mtime, density, zlo, zhi) -> points (M, 3).
+_WORLD_CACHE: dict = {}
+#: Grid cell [m] of the spatial index over a world's points.
+GRID_CELL = 0.5
+
+
+def read_ply_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) float64 and triangles (F, 3) int64 of a triangle-mesh PLY file.
+
+    Binary little-endian files with scalar vertex properties and a ``list uchar int|uint``
+    face element of triangles (what ``exaug synth`` writes) are parsed with numpy; anything
+    else goes through open3d (whose import alone costs seconds).
+    """
+    types = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "<i2", "ushort": "<u2",
+             "int16": "<i2", "uint16": "<u2", "int": "<i4", "uint": "<u4", "int32": "<i4", "uint32": "<u4",
+             "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+    try:
+        with open(path, "rb") as fh:
+            head = b""
+            while not head.endswith(b"end_header\n"):
+                line = fh.readline()
+                if not line or len(head) > 65536:
+                    raise ValueError("no end_header")
+                head += line
+            body = fh.read()
+        lines = head.decode("ascii").splitlines()
+        if "format binary_little_endian 1.0" not in lines:
+            raise ValueError("not binary little endian")
+        elems, cur = [], None
+        for ln in lines:
+            t = ln.split()
+            if t[:1] == ["element"]:
+                cur = {"name": t[1], "n": int(t[2]), "props": []}
+                elems.append(cur)
+            elif t[:1] == ["property"]:
+                cur["props"].append(t[1:])
+        if [e["name"] for e in elems] != ["vertex", "face"]:
+            raise ValueError("elements other than vertex, face")
+        ve, fe = elems
+        vdt = np.dtype([(p[1], types[p[0]]) for p in ve["props"]])
+        V = np.frombuffer(body, vdt, count=ve["n"])
+        (fp,) = fe["props"]
+        if fp[0] != "list" or fp[1] not in ("uchar", "uint8") or fp[2] not in ("int", "uint", "int32", "uint32"):
+            raise ValueError("face list of another type")
+        fdt = np.dtype([("n", "u1"), ("i", types[fp[2]], (3,))])
+        F = np.frombuffer(body, fdt, count=fe["n"], offset=ve["n"] * vdt.itemsize)
+        if fe["n"] and (F["n"] != 3).any():
+            raise ValueError("non-triangle faces")
+        xyz = np.stack([V["x"], V["y"], V["z"]], axis=1).astype(np.float64)
+        return xyz, F["i"].astype(np.int64)
+    except (ValueError, KeyError, TypeError):
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.triangles, np.int64)
+
+
+class _Grid:
+    """Points (M, 3) bucketed into GRID_CELL squares on the ground plane: the points near a
+    pose in time proportional to the cells searched, not to M."""
+
+    def __init__(self, pts: np.ndarray):
+        self.cell = np.floor(pts[:, :2] / GRID_CELL).astype(np.int64) if len(pts) else np.zeros((0, 2), np.int64)
+        self.lo = self.cell.min(0) if len(pts) else np.zeros(2, np.int64)
+        c = self.cell - self.lo
+        self.nx = int(c[:, 0].max()) + 1 if len(pts) else 1
+        key = c[:, 0] + self.nx * c[:, 1]
+        order = np.argsort(key, kind="stable")
+        self.pts, self.key = pts[order], key[order]
+
+    def near(self, x: float, y: float, reach: float) -> np.ndarray:
+        if not len(self.pts):
+            return self.pts
+        c0 = np.floor((np.array([x, y]) - reach) / GRID_CELL).astype(np.int64) - self.lo
+        c1 = np.floor((np.array([x, y]) + reach) / GRID_CELL).astype(np.int64) - self.lo
+        c0[0], c1[0] = max(c0[0], 0), min(c1[0], self.nx - 1)
+        if c0[0] > c1[0] or c1[1] < 0:
+            return self.pts[:0]
+        parts = []
+        for cy in range(max(c0[1], 0), c1[1] + 1):
+            a, b = np.searchsorted(self.key, [c0[0] + self.nx * cy, c1[0] + self.nx * cy + 1])
+            parts.append(self.pts[a:b])
+        q = np.concatenate(parts) if parts else self.pts[:0]
+        return q[np.hypot(q[:, 0] - x, q[:, 1] - y) < reach]
+
+
 class TruthScenes:
     """True obstacle geometry per evaluation sample: world-mesh surface points near I_c's pose,
-    in I_c's robot frame (z above the ground under the robot).  None where a shard has no truth."""
+    in I_c's robot frame (z above the ground under the robot; only points in the body height
+    band are kept, the others can never be inside the cylinder).  None where a shard has no truth."""
 
     def __init__(self, shard_paths: list[Path], density: float, band=HEIGHT_BAND):
         self.paths = [Path(p) for p in shard_paths]
@@ -189,18 +277,22 @@ class TruthScenes:
             ply = d / "world.ply"
             if not ply.is_file():
                 raise InputError(ply, "the true world mesh of the episode (the synth stage writes it)")
-            import open3d as o3d
-
-            mesh = o3d.io.read_triangle_mesh(str(ply))
-            V = np.asarray(mesh.vertices, np.float64)
-            F = np.asarray(mesh.triangles, np.int64)
             gz = np.load(d / "ground_z.npy").astype(np.float64) if (d / "ground_z.npy").is_file() else np.zeros(1)
-            self._world[key] = (sample_mesh(V, F, self.density, float(np.nanmin(gz)) + self.band[0] - 0.05,
-                                            float(np.nanmax(gz)) + self.band[1] + 0.05), gz)
+            zlo = float(np.nanmin(gz)) + self.band[0] - 0.05
+            zhi = float(np.nanmax(gz)) + self.band[1] + 0.05
+            ck = (str(ply), ply.stat().st_mtime_ns, float(self.density), zlo, zhi)
+            if ck not in _WORLD_CACHE:
+                V, F = read_ply_mesh(ply)
+                pts = sample_mesh(V, F, self.density, zlo, zhi)
+                pts = pts[(pts[:, 2] >= zlo) & (pts[:, 2] <= zhi)]
+                _WORLD_CACHE.clear() if len(_WORLD_CACHE) > 64 else None
+                _WORLD_CACHE[ck] = _Grid(pts)
+            self._world[key] = (_WORLD_CACHE[ck], gz)
         return self._world[key]
 
     def points(self, s: int, frame: int, reach: float) -> np.ndarray:
-        """(P, 3) true surface points within ``reach`` m of frame's robot, in its robot frame."""
+        """(P, 3) true surface points within ``reach`` m of frame's robot, in its robot frame,
+        with band[0] <= z <= band[1] above the ground under the robot."""
         key = (s, int(frame), round(float(reach), 2))
         if key not in self._near:
             if len(self._near) > 4096:
@@ -210,15 +302,16 @@ class TruthScenes:
 
     def _points(self, s: int, frame: int, reach: float) -> np.ndarray:
         m = self.meta[s]
-        pts, gz = self._world_points(s, int(m["episode"][frame]))
+        grid, gz = self._world_points(s, int(m["episode"][frame]))
         pose = m["pose"][frame]
-        near = np.hypot(pts[:, 0] - pose[0], pts[:, 1] - pose[1]) < reach
-        q = pts[near]
+        q = grid.near(pose[0], pose[1], reach)
         rel = relative_pose(pose, np.concatenate([q[:, :2], np.zeros((len(q), 1))], axis=1))
         sf = int(m["source_frame"][frame])
         ground = gz[min(sf, len(gz) - 1)] if len(gz) else 0.0
         ground = 0.0 if not np.isfinite(ground) else ground
-        return np.concatenate([rel[:, :2], q[:, 2:3] - ground], axis=1).astype(np.float32)
+        z = q[:, 2:3] - ground
+        out = np.concatenate([rel[:, :2], z], axis=1).astype(np.float32)
+        return out[(z[:, 0] >= self.band[0]) & (z[:, 0] <= self.band[1])]
 
 
 def sample_mesh(V: np.ndarray, F: np.ndarray, density: float, zlo: float, zhi: float) -> np.ndarray:
@@ -228,7 +321,8 @@ def sample_mesh(V: np.ndarray, F: np.ndarray, density: float, zlo: float, zhi: f
         return np.zeros((0, 3))
     tri = V[F]
     zmin, zmax = tri[..., 2].min(1), tri[..., 2].max(1)
-    tri = tri[(zmax >= zlo) & (zmin <= zhi)]
+    keep = (zmax >= zlo) & (zmin <= zhi)
+    tri = tri[keep]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     n = np.minimum(np.ceil(area * density).astype(np.int64), 200000)
     rng = np.random.default_rng(0)
@@ -238,7 +332,7 @@ def sample_mesh(V: np.ndarray, F: np.ndarray, density: float, zlo: float, zhi: f
     a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
     t = tri[idx]
     p = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
-    return np.concatenate([p, V[np.unique(F)]])  # vertices too: thin objects keep their corners
+    return np.concatenate([p, V[np.unique(F[keep])]])  # vertices too: thin objects keep their corners
 
 
 def check_points(out: dict) -> torch.Tensor:
@@ -268,23 +362,50 @@ def eval_dataset(cfg: dict, image_size, n_steps: int) -> ShardDataset:
                         radius=cfg["robot"]["radius"], w_limit=cfg["robot"]["w_max"])
 
 
-def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, collect: bool = False) -> dict:
-    """Metrics of one method ({label, run} or {label, kind: random}) on the evaluation set."""
+def eval_batches(cfg: dict, image_size, n_steps: int, truth: TruthScenes | None, cache: dict | None = None):
+    """The evaluation set as collated batches, each with its true-scene points (``truth_points``
+    (B, P, 3), ``truth_valid`` (B, P)) when every sample's shard has truth.  The set depends on
+    the image size and N_s only, so methods that share them share one read (``cache``)."""
+    key = (tuple(image_size) if image_size else None, int(n_steps))
+    if cache is not None and key in cache:
+        return cache[key]
+    ds = eval_dataset(cfg, image_size, n_steps)
+    loader = DataLoader(ds, batch_size=cfg["batch_size"], shuffle=False, collate_fn=collate,
+                        num_workers=cfg["workers"])
+    batches = []
+    for batch in loader:
+        if truth is not None:
+            s_idx, f_idx = batch["source"].tolist(), batch["frame_c"].tolist()
+            if all(truth.available(s) for s in s_idx):
+                # Farthest any policy can get: v_max * dt * N_s, plus the radius and a margin.
+                reach = (batch["v_max"] * batch["dt"] * n_steps + batch["radius"] + 0.1).tolist()
+                tp, tv = _pad([truth.points(s, f, rr) for s, f, rr in zip(s_idx, f_idx, reach)])
+                batch["truth_points"], batch["truth_valid"] = tp, tv
+        batches.append(batch)
+    res = (len(ds), batches)
+    if cache is not None:
+        cache[key] = res
+    return res
+
+
+def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, collect: bool = False,
+                    cache: dict | None = None) -> dict:
+    """Metrics of one method ({label, run} or {label, kind: random}) on the evaluation set.
+
+    ``cache``: a dict shared by the methods of one evaluation (see :func:`eval_batches`)."""
     device = torch.device(cfg["device"])
     if method.get("kind") == "random":
         model, tcfg = None, {"n_steps": 8, "image_size": None}
     else:
         model, tcfg = load_policy(method["run"], device)
         tcfg = {"n_steps": model.n_steps, "image_size": tcfg.get("image_size")}
-    ds = eval_dataset(cfg, tcfg["image_size"], tcfg["n_steps"])
-    loader = DataLoader(ds, batch_size=cfg["batch_size"], shuffle=False, collate_fn=collate,
-                        num_workers=cfg["workers"])
+    n_samples, batches = eval_batches(cfg, tcfg["image_size"], tcfg["n_steps"], truth, cache)
     w = cfg["weights"]
     acc = {k: [] for k in ("arrive", "err", "free", "free_cloud", "pta", "pta_true", "j", "j_dagger", "pose", "geo",
-                           "diff", "trav")}
+                           "diff", "trav", "source")}
     k_batch = 0
-    for batch in loader:
-        with torch.no_grad():
+    for batch in batches:
+        with torch.inference_mode():
             if model is None:
                 out = random_policy(batch, tcfg["n_steps"], seed=cfg["seed"] + k_batch)
             else:
@@ -298,22 +419,17 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, collect:
         thr = torch.clamp(cfg["pga_rel"] * torch.linalg.norm(goal[:, :2], dim=1), min=cfg["pga_abs"])
         acc["arrive"].append((err <= thr).float())
         acc["err"].append(err)
+        acc["source"].append(batch["source"])
         cp = check_points({"vel": out["vel"], "dt": batch["dt"]})
         r = batch["radius"]
         m_cloud, _ = cylinder_mask(cp, batch["cloud_points"], batch["cloud_valid"], r)
         free_cloud = ~m_cloud.any(dim=(1, 2))
         acc["free_cloud"].append(free_cloud.float())
         free, trav_true = free_cloud.clone(), None
-        if truth is not None:
-            s_idx, f_idx = batch["source"].tolist(), batch["frame_c"].tolist()
-            if all(truth.available(s) for s in s_idx):
-                # Farthest any policy can get: v_max * dt * N_s, plus the radius and a margin.
-                reach = (batch["v_max"] * batch["dt"] * cp.shape[1] / 2 + r + 0.1).tolist()
-                clouds = [truth.points(s, f, rr) for s, f, rr in zip(s_idx, f_idx, reach)]
-                tp, tv = _pad(clouds)
-                m_true, _ = cylinder_mask(cp, tp, tv, r)
-                free = ~m_true.any(dim=(1, 2))
-                trav_true = (~m_true[:, 1::2].any(dim=2)).float()  # at the waypoints (odd check points)
+        if "truth_points" in batch:
+            m_true, _ = cylinder_mask(cp, batch["truth_points"], batch["truth_valid"], r)
+            free = ~m_true.any(dim=(1, 2))
+            trav_true = (~m_true[:, 1::2].any(dim=2)).float()  # at the waypoints (odd check points)
         acc["free"].append(free.float())
         if out.get("trav") is not None:
             pred = out["trav"] > 0.5
@@ -329,7 +445,15 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, collect:
     def mean(k):
         return float(cat[k].mean()) if cat[k] is not None and len(cat[k]) else None
 
-    res = {"label": method["label"], "run": method.get("run"), "samples": len(ds),
+    # Per evaluation shard (dataset): where a method wins or loses.
+    names = [Path(x["path"]).stem for x in cfg["shards"]]
+    by_ds = {}
+    for i, name in enumerate(names):
+        sel = cat["source"] == i
+        if sel.any():
+            by_ds[name] = {"samples": int(sel.sum()), "pga": float(cat["arrive"][sel].mean()),
+                           "pcf": float(cat["free"][sel].mean()), "goal_error_m": float(cat["err"][sel].mean())}
+    res = {"label": method["label"], "run": method.get("run"), "samples": n_samples, "by_dataset": by_ds,
            "pga": mean("arrive"), "pcf": mean("free"), "pta": mean("pta"), "pta_true": mean("pta_true"),
            "j": mean("j"), "j_dagger": mean("j_dagger"), "pcf_cloud": mean("free_cloud"),
            "goal_error_m": mean("err"), "terms": {k: mean(k) for k in ("pose", "geo", "diff", "trav")},
@@ -370,12 +494,19 @@ def conditioning(cfg: dict, out_dir: Path) -> dict:
         d = torch.where(band[:, None, :], d, torch.full_like(d, float("inf")))
         return d.amin(dim=(1, 2))
 
-    clear = [float(clearance(o["waypoints"])[has].mean()) if has.any() else None for o in by_r]
+    # Only samples where the radius can matter: with the smallest r_s the path passes within the
+    # largest r_s of an obstacle (elsewhere J_geo is 0 for every r_s of the sweep, and a policy
+    # that keeps its path there is right to).  Clearance over all samples is reported too.
+    c_all = [clearance(o["waypoints"]) for o in by_r]
+    contested = has & (c_all[0] < max(radii))
+    clear = [float(c[contested].mean()) if contested.any() else None for c in c_all]
+    clear_all = [float(c[has].mean()) if has.any() else None for c in c_all]
     turning = [float((o["vel"][..., 1].abs() * batch["dt"][:, None]).sum(1).mean()) for o in by_w]
     lateral = [float(o["waypoints"][:, -1, 1].abs().mean()) for o in by_w]
     res = {
         "run": c["run"], "samples": B, "samples_with_cloud": int(has.sum()),
-        "radii": radii, "clearance_m": clear,
+        "samples_contested": int(contested.sum()),
+        "radii": radii, "clearance_m": clear, "clearance_all_m": clear_all,
         "clearance_gain_m": (clear[-1] - clear[0]) if clear[0] is not None else None,
         # "Increases": never drops by more than 1 mm along the sweep and gains at least 1 cm overall.
         "clearance_increases_with_radius": bool(clear[0] is not None and all(
@@ -384,8 +515,10 @@ def conditioning(cfg: dict, out_dir: Path) -> dict:
         "turning_decreases_with_lower_w_limit": bool(all(b >= a - 1e-3 for a, b in zip(turning, turning[1:]))
                                                      and turning[-1] - turning[0] >= 0.01),
         "definitions": {
-            "clearance_m": "mean over samples (with in-band cloud points) of the smallest horizontal distance "
-                           "from any waypoint to I_c's cloud, at w_l = the robot's w_max",
+            "clearance_m": "mean over contested samples (those whose path at the smallest r_s passes within the "
+                           "largest r_s of an in-band point of I_c's cloud) of the smallest horizontal distance "
+                           "from any waypoint to the cloud, at w_l = the robot's w_max; clearance_all_m: the same "
+                           "over every sample with in-band points",
             "turning_rad": "mean over samples of sum_i |w_i| dt (total absolute heading change), at r_s = the "
                            "robot radius",
         },
@@ -440,7 +573,10 @@ def render_tables(result: dict) -> str:
         lines += ["", "## Robot conditioning", "",
                   "| r_s (m) | " + " | ".join(f"{r:.2f}" for r in c["radii"]) + " |",
                   "|---|" + "---|" * len(c["radii"]),
-                  "| clearance (m) | " + " | ".join(_fmt(x) for x in c["clearance_m"]) + " |", "",
+                  f"| clearance (m), {c.get('samples_contested', '?')} contested samples | "
+                  + " | ".join(_fmt(x) for x in c["clearance_m"]) + " |",
+                  f"| clearance (m), all {c['samples_with_cloud']} samples with obstacles | "
+                  + " | ".join(_fmt(x) for x in c.get("clearance_all_m", [None] * len(c["radii"]))) + " |", "",
                   "| w_l (rad/s) | " + " | ".join(f"{w:.2f}" for w in c["w_limits"]) + " |",
                   "|---|" + "---|" * len(c["w_limits"]),
                   "| turning (rad) | " + " | ".join(_fmt(x) for x in c["turning_rad"]) + " |", "",
@@ -469,11 +605,12 @@ def evaluate(config: dict, base: Path | None = None) -> dict:
     truth = TruthScenes(paths, cfg["mesh_density"])
     any_truth = any(truth.available(i) for i in range(len(paths)))
     truth = truth if any_truth else None
-    table_a = [evaluate_method(cfg, m, truth) for m in cfg["methods"]]
+    cache: dict = {}
+    table_a = [evaluate_method(cfg, m, truth, cache=cache) for m in cfg["methods"]]
     table_c = []
     for m in cfg["dataset_ablation"]:
         label = "+".join(m["datasets"])
-        r = evaluate_method(cfg, {"label": label, "run": m["run"]}, truth)
+        r = evaluate_method(cfg, {"label": label, "run": m["run"]}, truth, cache=cache)
         r["datasets"] = list(m["datasets"])
         table_c.append(r)
     result = {

@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import torch
 
-from .geometry import points_in_waypoint_frames
-
 #: Default weights (w_g, w_d, w_t) of the paper (Sec. IV-A).
 DEFAULT_WEIGHTS = {"w_g": 5e3, "w_d": 0.025, "w_t": 0.25}
 #: Robot body height band above the ground [m]: h_min = 0.2 masks the ground, h_s = 0.45.
@@ -62,12 +60,19 @@ def cylinder_mask(waypoints: torch.Tensor, points: torch.Tensor, valid: torch.Te
     (padding is False); radius (B,) r_s [m].  Returns ``(m, d)``: m (B, N, P) bool = valid and
     d < r_s and band[0] <= z <= band[1]; d (B, N, P) the horizontal distance [m] from waypoint k
     to the point, eq. (3).
+
+    d_k = |(Q_k^X, Q_k^Y)| with Q_k = T_sk Q_s: a planar rigid motion keeps horizontal
+    distances and heights, so d_k is computed from the waypoint's position directly (the
+    same value and gradient as rotating every point into every waypoint frame, without the
+    (B, N, P, 3) intermediate that dominated the cost).
     """
-    q = points_in_waypoint_frames(points, waypoints)
+    dx = points[:, None, :, 0] - waypoints[:, :, None, 0]
+    dy = points[:, None, :, 1] - waypoints[:, :, None, 1]
     # The epsilon keeps the gradient of sqrt finite for a point exactly at a waypoint.
-    d = torch.sqrt(q[..., 0] ** 2 + q[..., 1] ** 2 + 1e-12)
-    z = q[..., 2]
-    m = valid[:, None, :] & (d < radius[:, None, None]) & (z >= band[0]) & (z <= band[1])
+    d = torch.sqrt(dx * dx + dy * dy + 1e-12)
+    z = points[..., 2]
+    inside = valid & (z >= band[0]) & (z <= band[1])
+    m = inside[:, None, :] & (d < radius[:, None, None])
     return m, d
 
 

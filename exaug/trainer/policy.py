@@ -7,11 +7,14 @@
 
 Velocity limits: v = v_max (tanh(a) + 1) / 2 in [0, v_max], w = w_l tanh(b), |w| <= w_l.
 
-``c`` = [v_max, dt] is the one addition to the paper's inputs: the policy is trained on
-several datasets at once whose robots drive at different speeds and whose step times
-differ (GS and RECON at ~3 Hz with N_p = 12, KITTI at 10 Hz with N_p = 2), so the metric
-length of a step, v * dt, is not visible in the images alone.  At inference a robot passes
-its own v_max and the dt it executes commands at.
+``c`` is the one addition to the paper's inputs: the policy is trained on several datasets
+at once whose robots drive at different speeds and whose step times differ (GS and RECON at
+~3 Hz with N_p = 12, KITTI at 10 Hz with N_p = 2), so the metric length of a step, v * dt,
+is not visible in the images alone.  At inference a robot passes its own v_max and the dt it
+executes commands at.  The policy sees them as the two scales its outputs are multiplied
+by: c = [v_max dt N_s (the farthest reach, m), w_l dt N_s (the largest heading change,
+rad)], both O(1) for every dataset; raw [v_max, dt] (v_max = 12 m/s for KITTI next to
+r_s <= 1 m) swamped the r_s input of FCv (``cond="raw"``, kept to load older checkpoints).
 
 The CNN ends in a global average pool, so any input size works (128x128 targets, 128x256
 spherical ones, small images for tests).  FCt sees the waypoints detached: the
@@ -32,11 +35,15 @@ CNN_LAYERS = ((32, 2), (32, 1), (64, 2), (64, 1), (128, 2), (128, 1), (256, 2), 
 class Policy(nn.Module):
     """pi_theta.  ``forward`` returns ``vel`` (B, N_s, 2), ``waypoints`` (B, N_s, 3), ``trav`` (B, N_s)."""
 
-    def __init__(self, n_steps: int = 8, width: float = 1.0, hidden: int = 256, predict_trav: bool = True):
+    def __init__(self, n_steps: int = 8, width: float = 1.0, hidden: int = 256, predict_trav: bool = True,
+                 cond: str = "raw"):
         super().__init__()
+        if cond not in ("raw", "scales"):
+            raise ValueError(f"cond must be 'raw' or 'scales', got {cond!r}")
         self.n_steps = int(n_steps)
+        self.cond = cond
         self.config = {"n_steps": self.n_steps, "width": float(width), "hidden": int(hidden),
-                       "predict_trav": bool(predict_trav)}
+                       "predict_trav": bool(predict_trav), "cond": cond}
         layers, c_in = [], 6
         for c, stride in CNN_LAYERS:
             c = max(int(round(c * width)), 4)
@@ -68,7 +75,11 @@ class Policy(nn.Module):
         """FCv, integration and FCt on a given embedding z (B, z_dim): lets callers vary the
         robot parameters without re-running the CNN."""
         B = z.shape[0]
-        cond = torch.stack([radius, w_limit, v_max, dt], dim=1).to(z.dtype)
+        if self.cond == "scales":
+            cond = torch.stack([radius, w_limit, v_max * dt * self.n_steps, w_limit * dt * self.n_steps], dim=1)
+        else:
+            cond = torch.stack([radius, w_limit, v_max, dt], dim=1)
+        cond = cond.to(z.dtype)
         a = self.fcv(torch.cat([z, cond], dim=1)).view(B, self.n_steps, 2)
         v = v_max[:, None] * 0.5 * (torch.tanh(a[..., 0]) + 1.0)
         w = w_limit[:, None] * torch.tanh(a[..., 1])

@@ -12,8 +12,9 @@ Train config (YAML file, or a dict for :func:`train`); paths relative to the fil
     lr: 1.0e-3                      # Adam
     seed: 0
     n_steps: 8                      # N_s velocity commands per prediction
-    image_size: [128, 128]          # (w, h) px; null = the first store's size
-    model: {width: 1.0, hidden: 256}
+    image_size: [128, 128]          # (w, h) px; or h alone (px): w keeps the first store's aspect
+                                    # (a 256x128 spherical view is not squashed); null = its size
+    model: {width: 1.0, hidden: 256, cond: scales}   # cond: how v_max, dt reach FCv (policy.py)
     weights: {w_g: 5.0e+3, w_d: 0.025, w_t: 0.25}
     radius_range: [0.0, 1.0]        # r_s ~ U, m
     w_limit_range: [0.5, 1.5]       # w_l ~ U, rad/s
@@ -68,7 +69,7 @@ from .policy import Policy, policy_inputs
 VARIANTS = ("full", "no-geo", "no-aug", "imitation")
 DEFAULTS = {
     "name": None, "out": None, "variant": "full", "shards": None, "steps": 2000, "batch_size": 32, "lr": 1e-3,
-    "seed": 0, "n_steps": 8, "image_size": None, "model": {"width": 1.0, "hidden": 256},
+    "seed": 0, "n_steps": 8, "image_size": None, "model": {"width": 1.0, "hidden": 256, "cond": "scales"},
     "weights": dict(DEFAULT_WEIGHTS), "radius_range": [0.0, 1.0], "w_limit_range": [0.5, 1.5], "holdout": 0.2,
     "max_points": 4096, "workers": 2, "device": "auto", "checkpoint_every": 500, "log_every": 25,
 }
@@ -117,7 +118,10 @@ def resolve_config(config: dict, base: Path | None = None, file=None) -> dict:
         if not (isinstance(r, (list, tuple)) and len(r) == 2 and 0 <= float(r[0]) <= float(r[1])):
             raise ManifestError(file, k, f"expected [lo, hi] with 0 <= lo <= hi, got {r!r}")
         cfg[k] = [float(r[0]), float(r[1])]
-    if cfg["image_size"] is not None:
+    if isinstance(cfg["image_size"], int) and not isinstance(cfg["image_size"], bool):
+        if cfg["image_size"] < 8:
+            raise ManifestError(file, "image_size", f"expected a height of at least 8 px, got {cfg['image_size']}")
+    elif cfg["image_size"] is not None:
         s = cfg["image_size"]
         if not (isinstance(s, (list, tuple)) and len(s) == 2 and all(int(x) >= 8 for x in s)):
             raise ManifestError(file, "image_size", f"expected [w, h] of at least 8 px, got {s!r}")
@@ -204,7 +208,7 @@ def loss_terms(model: Policy, batch: dict, cfg: dict, device) -> dict:
 
 def build_policy(cfg: dict) -> Policy:
     return Policy(n_steps=cfg["n_steps"], width=float(cfg["model"]["width"]), hidden=int(cfg["model"]["hidden"]),
-                  predict_trav=cfg["variant"] != "imitation")
+                  predict_trav=cfg["variant"] != "imitation", cond=str(cfg["model"].get("cond", "scales")))
 
 
 def train(config: dict, run_dir: str | Path | None = None, base: Path | None = None, progress: bool = True) -> Path:
@@ -248,6 +252,7 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
     B = cfg["batch_size"]
     ds = make_dataset(cfg, length=cfg["steps"] * B)
+    input_size = list(ds.image_size)  # (w, h) the policy sees: evaluation resizes to it
     loader = DataLoader(ds, batch_size=B, sampler=_StreamSampler(step * B, cfg["steps"] * B), collate_fn=collate,
                         num_workers=cfg["workers"], persistent_workers=False, drop_last=False,
                         prefetch_factor=4 if cfg["workers"] else None, pin_memory=device.type == "cuda")
@@ -279,12 +284,12 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
             metrics.flush()
             t_log, n_log = now, 0
         if step % cfg["checkpoint_every"] == 0 or step == cfg["steps"]:
-            _save_checkpoint(ck_dir, model, opt, cfg, step)
+            _save_checkpoint(ck_dir, model, opt, cfg, step, input_size)
     bar.close()
     metrics.close()
     seconds = time.perf_counter() - t0
-    torch.save({"config": cfg, "policy_config": model.config, "model": model.state_dict(), "step": step},
-               out / "model.pt")
+    torch.save({"config": cfg, "policy_config": model.config, "model": model.state_dict(), "step": step,
+                "input_size": input_size}, out / "model.pt")
     summary.write_text(json.dumps({
         "name": cfg["name"], "variant": cfg["variant"], "steps": step, "learning_key": learning_key(cfg),
         "seconds": seconds, "steps_per_s": (step - start_step) / max(seconds, 1e-9), "final": last,
@@ -292,10 +297,10 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     return out
 
 
-def _save_checkpoint(ck_dir: Path, model, opt, cfg, step) -> None:
+def _save_checkpoint(ck_dir: Path, model, opt, cfg, step, input_size=None) -> None:
     ck_dir.mkdir(exist_ok=True)
     state = {"config": cfg, "policy_config": model.config, "model": model.state_dict(),
-             "optimizer": opt.state_dict(), "step": step}
+             "optimizer": opt.state_dict(), "step": step, "input_size": input_size}
     tmp = ck_dir / "latest.pt.tmp"
     torch.save(state, tmp)
     torch.save(state, ck_dir / f"step_{step:07d}.pt")
@@ -314,7 +319,10 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
     model = Policy.from_config(ck["policy_config"]).to(device)
     model.load_state_dict(ck["model"])
     model.eval()
-    return model, ck["config"]
+    cfg = dict(ck["config"])
+    if ck.get("input_size"):
+        cfg["image_size"] = list(ck["input_size"])  # the resolved (w, h), also for a height-only setting
+    return model, cfg
 
 
 @click.command("train")

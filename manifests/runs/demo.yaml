@@ -13,7 +13,7 @@ target_cameras:
 depth:
   estimator: gt
 params:
-  train: {steps: 200, batch_size: 16, image_size: [64, 64], model: {width: 0.5, hidden: 128}, workers: 1,
+  train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 1,
           checkpoint_every: 100}
 # The paper's offline comparison on held-out episodes, seen by held-out cameras on a held-out
 # robot (the Vizbot role): Table I[a] (spherical), Table I[c] (narrow FoV), Fig. 6.
