@@ -35,10 +35,19 @@ test: setup
 demo: setup
 	$(EXAUG) run $(RUN) --workers $(WORKERS)
 
-# A new target camera: depth and clouds are reused, only render runs.
+# A new target camera: depth and clouds are reused (cache hits), only render runs.
+# The experiments (training, evaluation) are not rerun for it.
 shards: setup
 	@[ -n "$(CAMERA)" ] || { echo "usage: make shards CAMERA=manifests/cameras/NEW.yaml [RUN=...]"; exit 2; }
-	$(EXAUG) run $(RUN) --workers $(WORKERS) --camera $(CAMERA)
+	$(EXAUG) run $(RUN) --workers $(WORKERS) --camera $(CAMERA) \
+	  --only synth --only ingest --only depth --only clouds --only render --only pictures
+
+# The self-supervised depth model of the embedded default (small network, fixed seed):
+# needs the demo's episode stores, then trains; OUT/model.pt is the float16 checkpoint
+# that manifests/runs/demo_selfsup.yaml renders from.
+depth-train: setup
+	$(EXAUG) run $(RUN) --workers $(WORKERS) --only synth --only ingest
+	$(EXAUG) depth-train --preset demo --out out/depth-train
 
 bench: setup
 	$(BIN)/python -m exaug.bench --out bench.json

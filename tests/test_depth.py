@@ -263,14 +263,15 @@ def test_train_checkpoint_resume_and_selfsup_store(tmp_path):
 
     eps = make_episode_store(tmp_path / "ep.zarr")
     run = tmp_path / "run"
-    res = Trainer(_cfg(eps), run, stream=None).run()
+    # The small architecture keeps this fast; resnet18 training runs in the calibrated test.
+    res = Trainer(_cfg(eps, arch="small"), run, stream=None).run()
     assert res["steps"] == 2 and np.isfinite(res["last"]["loss"]) and res["frames_per_s"] > 0
     assert str(eps) in res["validation"]  # held-out episode with truth was evaluated
     ck = load_checkpoint(run / "checkpoint.pt")
     assert ck["step"] == 2 and ck["config"]["width"] == W and ck["config"]["pose_weight"] > 0
     with pytest.raises(StageError, match="--resume"):
         Trainer(_cfg(eps), run, stream=None)
-    res2 = Trainer(_cfg(eps, steps=3), run, resume=True, stream=None).run()
+    res2 = Trainer(_cfg(eps, steps=3), run, resume=True, stream=None).run()  # arch comes from the checkpoint
     assert res2["steps"] == 3 and res2["trained_steps"] == 1
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert any("frames_per_s" in r for r in log) and any("validation" in r for r in log)
