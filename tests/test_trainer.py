@@ -252,3 +252,54 @@ def test_conditioning_inputs_are_scaled_reach_and_turn():
     assert torch.allclose(seen[0], torch.tensor([[0.3, 1.5, 1.2, 0.15]] * 2))
     with pytest.raises(ValueError):
         Policy(cond="bogus")
+
+
+def _ramp_world(path, slope, box_at=None):
+    """Overwrite a truth world with a ground ramp z = slope * x (a heightfield over the whole
+    drive) and optionally one 0.4 m cube standing on the ramp at box_at = (x, y)."""
+    import open3d as o3d
+
+    xs, ys = np.linspace(-10, 30, 81), np.linspace(-20, 20, 81)
+    X, Y = np.meshgrid(xs, ys, indexing="xy")
+    V = np.stack([X.ravel(), Y.ravel(), slope * X.ravel()], axis=1)
+    n = len(xs)
+    tris = []
+    for j in range(len(ys) - 1):
+        for i in range(n - 1):
+            a, b, c, d = j * n + i, j * n + i + 1, (j + 1) * n + i, (j + 1) * n + i + 1
+            tris += [[a, b, d], [a, d, c]]
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(np.array(tris)))
+    if box_at is not None:
+        b = o3d.geometry.TriangleMesh.create_box(0.4, 0.4, 1.0)
+        b.translate((box_at[0] - 0.2, box_at[1] - 0.2, slope * (box_at[0] - 0.2) - 0.05))
+        mesh += b
+    o3d.io.write_triangle_mesh(str(path), mesh)
+
+
+def test_recorded_path_on_a_slope_is_collision_free(tmp_path):
+    # The robot drives up a 15 % ramp (0.5 m of climb over the drive) with nothing else in the
+    # world: the recorded path is collision-free by construction.  The body band must be
+    # measured from the local ground, not from the ground under the robot at I_c (then the
+    # ramp ahead rises into the band and the recorded path "collides").  A cube standing on
+    # the ramp beside a later pose must still be found.
+    from exaug.pipeline.stores import ShardStore
+
+    shard = write_synthetic_shard(tmp_path / "ramp.zarr", dataset="recon", episodes=1, frames=20, size=(32, 32),
+                                  rate=3.0, speed=0.6, pair_window=12, seed=3, boxes=())
+    pose = np.asarray(ShardStore(shard).data["pose"][:])
+    slope = 0.15
+    box = (pose[15, 0] - 0.65 * np.sin(pose[15, 2]), pose[15, 1] + 0.65 * np.cos(pose[15, 2]))
+    _ramp_world(tmp_path / "_truth_ramp" / "ep000" / "world.ply", slope, box_at=box)
+    np.save(tmp_path / "_truth_ramp" / "ep000" / "ground_z.npy", (slope * pose[:, 0]).astype(np.float32))
+    truth = TruthScenes([shard], density=400.0)
+    f = 2
+    wp = torch.from_numpy(relative_pose(pose[f], pose[f + 1:f + 17])).float()[None]  # the recorded path
+    assert slope * (pose[f + 16, 0] - pose[f, 0]) > 0.3  # the ramp climbs past the band floor
+    pts = torch.from_numpy(truth.points(0, f, reach=8.0))[None]
+    valid = torch.ones(pts.shape[:2], dtype=torch.bool)
+    m, _ = cylinder_mask(wp, pts, valid, torch.tensor([0.35]))
+    assert not m.any(), "the recorded path on the ramp was counted as a collision"
+    # the cube beside pose 15 (near face 0.45 m from the path): hit with r = 0.6, clear with 0.35
+    k = 15 - f - 1
+    assert cylinder_mask(wp[:, k:k + 1], pts, valid, torch.tensor([0.6]))[0].any()
+    assert not cylinder_mask(wp[:, k:k + 1], pts, valid, torch.tensor([0.35]))[0].any()

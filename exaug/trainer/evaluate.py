@@ -15,9 +15,14 @@ recorded ones, so they must stay reachable).
   (the start pose is not checked: the robot is there already).  The scene is the true
   world mesh of the synthetic dataset when the shard names one (``truth`` attribute:
   ``<truth>/<truth_id>/world.ply`` in the episode's odometry frame, robot pose from
-  ``data/pose``, ground height from ``ground_z.npy``), sampled at ``mesh_density`` points
-  per m^2 (0.05 m spacing by default: contacts shallower than ~0.035 m can be missed);
-  otherwise I_c's estimated J_geo cloud.  ``pcf_source`` says which.
+  ``data/pose``), sampled at ``mesh_density`` points per m^2 (0.05 m spacing by default:
+  contacts shallower than ~0.035 m can be missed); otherwise I_c's estimated J_geo cloud.
+  ``pcf_source`` says which.  On the true mesh the body band is measured from the *local*
+  ground, not from the ground under the robot at I_c: a surface point's height is its z
+  minus the lowest mesh point within ~GROUND_CELL of it (the terrain under it), so a path
+  that climbs a slope or crosses a hollow is not taken for a collision with the terrain.
+  (Over a cylinder of r_s <= 1 m on a gentle slope the ground under a point and the ground
+  under the robot differ by slope * r_s, well inside the 0.2 m band floor.)
 * **PTA** (predicted traversability accuracy): fraction of (sample, waypoint) entries where
   ``t_i > 0.5`` equals t_gt_i (t_gt from I_c's cloud and the same cylinder, as in training).
   ``pta_true`` uses the true mesh instead.  Methods without a traversability head: none.
@@ -157,6 +162,11 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
 _WORLD_CACHE: dict = {}
 #: Grid cell [m] of the spatial index over a world's points.
 GRID_CELL = 0.5
+#: Cell [m] of the local-ground map: a point's ground is the lowest mesh point in its cell and
+#: the 8 around it (within 1.5 cells, ~0.3 m).
+GROUND_CELL = 0.2
+#: Mesh sampling density [points / m^2] of the local-ground map (0.1 m spacing, ~4 per cell).
+GROUND_DENSITY = 100.0
 
 
 def read_ply_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -239,10 +249,52 @@ class _Grid:
         return q[np.hypot(q[:, 0] - x, q[:, 1] - y) < reach]
 
 
+class GroundMap:
+    """Local ground height of a world mesh: the lowest mesh point in each GROUND_CELL square
+    and its 8 neighbours (the terrain under anything standing there; the ground surface runs
+    under obstacles in the synthetic worlds, so an obstacle's own cell still finds it)."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, cell: float = GROUND_CELL, density: float = GROUND_DENSITY):
+        pts = sample_mesh(V, F, density, -np.inf, np.inf) if len(F) else np.asarray(V, np.float64).reshape(-1, 3)
+        self.cell = cell
+        if not len(pts):
+            self.keys, self.zmin = np.zeros(0, np.int64), np.zeros(0)
+            return
+        c = np.floor(pts[:, :2] / cell).astype(np.int64)
+        self.lo = c.min(0) - 1
+        c = c - self.lo
+        self.nx = int(c[:, 0].max()) + 3
+        key = c[:, 0] + self.nx * c[:, 1]
+        order = np.argsort(key, kind="stable")
+        key, z = key[order], pts[order, 2]
+        self.keys, start = np.unique(key, return_index=True)
+        self.zmin = np.minimum.reduceat(z, start)
+
+    def ground(self, xy: np.ndarray) -> np.ndarray:
+        """(M,) ground height [m] under planar points xy (M, 2); NaN where no mesh is near."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        out = np.full(len(xy), np.inf)
+        if not len(self.keys):
+            return np.full(len(xy), np.nan)
+        c = np.floor(xy / self.cell).astype(np.int64) - self.lo
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                cx, cy = c[:, 0] + dx, c[:, 1] + dy
+                inside = (cx >= 0) & (cx < self.nx) & (cy >= 0)
+                k = np.where(inside, cx + self.nx * cy, -1)
+                i = np.clip(np.searchsorted(self.keys, k), 0, len(self.keys) - 1)
+                hit = inside & (self.keys[i] == k)
+                out = np.where(hit, np.minimum(out, self.zmin[i]), out)
+        out[~np.isfinite(out)] = np.nan
+        return out
+
+
 class TruthScenes:
     """True obstacle geometry per evaluation sample: world-mesh surface points near I_c's pose,
-    in I_c's robot frame (z above the ground under the robot; only points in the body height
-    band are kept, the others can never be inside the cylinder).  None where a shard has no truth."""
+    in I_c's robot frame, z = height above the local ground under the point (:class:`GroundMap`;
+    only points in the body height band are kept, the others can never be inside the cylinder).
+    Where no mesh lies under a point its height is taken above the ground under the robot at
+    I_c (``ground_z.npy``).  None where a shard has no truth."""
 
     def __init__(self, shard_paths: list[Path], density: float, band=HEIGHT_BAND):
         self.paths = [Path(p) for p in shard_paths]
@@ -278,21 +330,23 @@ class TruthScenes:
             if not ply.is_file():
                 raise InputError(ply, "the true world mesh of the episode (the synth stage writes it)")
             gz = np.load(d / "ground_z.npy").astype(np.float64) if (d / "ground_z.npy").is_file() else np.zeros(1)
-            zlo = float(np.nanmin(gz)) + self.band[0] - 0.05
-            zhi = float(np.nanmax(gz)) + self.band[1] + 0.05
-            ck = (str(ply), ply.stat().st_mtime_ns, float(self.density), zlo, zhi)
+            ck = (str(ply), ply.stat().st_mtime_ns, float(self.density), tuple(self.band))
             if ck not in _WORLD_CACHE:
                 V, F = read_ply_mesh(ply)
-                pts = sample_mesh(V, F, self.density, zlo, zhi)
-                pts = pts[(pts[:, 2] >= zlo) & (pts[:, 2] <= zhi)]
+                ground = GroundMap(V, F)
+                g_lo = np.nanmin(ground.zmin) if len(ground.zmin) else 0.0
+                g_hi = np.nanmax(ground.zmin) if len(ground.zmin) else 0.0
+                pts = sample_mesh(V, F, self.density, g_lo + self.band[0] - 0.05, g_hi + self.band[1] + 0.05)
+                pts = pts[(pts[:, 2] >= g_lo + self.band[0] - 0.05) & (pts[:, 2] <= g_hi + self.band[1] + 0.05)]
                 _WORLD_CACHE.clear() if len(_WORLD_CACHE) > 64 else None
-                _WORLD_CACHE[ck] = _Grid(pts)
-            self._world[key] = (_WORLD_CACHE[ck], gz)
+                # the local ground is looked up only for the points near a queried pose (cheap)
+                _WORLD_CACHE[ck] = (_Grid(pts), ground)
+            self._world[key] = (*_WORLD_CACHE[ck], gz)
         return self._world[key]
 
     def points(self, s: int, frame: int, reach: float) -> np.ndarray:
         """(P, 3) true surface points within ``reach`` m of frame's robot, in its robot frame,
-        with band[0] <= z <= band[1] above the ground under the robot."""
+        with z the height above the local ground, band[0] <= z <= band[1]."""
         key = (s, int(frame), round(float(reach), 2))
         if key not in self._near:
             if len(self._near) > 4096:
@@ -302,14 +356,17 @@ class TruthScenes:
 
     def _points(self, s: int, frame: int, reach: float) -> np.ndarray:
         m = self.meta[s]
-        grid, gz = self._world_points(s, int(m["episode"][frame]))
+        grid, ground_map, gz = self._world_points(s, int(m["episode"][frame]))
         pose = m["pose"][frame]
         q = grid.near(pose[0], pose[1], reach)
         rel = relative_pose(pose, np.concatenate([q[:, :2], np.zeros((len(q), 1))], axis=1))
         sf = int(m["source_frame"][frame])
         ground = gz[min(sf, len(gz) - 1)] if len(gz) else 0.0
         ground = 0.0 if not np.isfinite(ground) else ground
-        z = q[:, 2:3] - ground
+        # Height above the local ground under each point; where no mesh lies under a point,
+        # above the ground under the robot at I_c.
+        local = ground_map.ground(q[:, :2])
+        z = (q[:, 2] - np.where(np.isfinite(local), local, ground))[:, None]
         out = np.concatenate([rel[:, :2], z], axis=1).astype(np.float32)
         return out[(z[:, 0] >= self.band[0]) & (z[:, 0] <= self.band[1])]
 
@@ -588,8 +645,8 @@ def render_tables(result: dict) -> str:
 
 DEFINITIONS = (
     "PGA = fraction of samples whose last waypoint is within max(pga_abs, pga_rel*|p_gt|) of the goal position; "
-    "PCF = fraction whose robot cylinder (r_s, 0.2-0.65 m) touches no scene point at any waypoint or mid-command "
-    "pose (true mesh where the shard has truth, else I_c's cloud); PTA = fraction of waypoints where t_i > 0.5 "
+    "PCF = fraction whose robot cylinder (r_s, 0.2-0.65 m above the local ground) touches no scene point at any "
+    "waypoint or mid-command pose (true mesh where the shard has truth, else I_c's cloud); PTA = fraction of waypoints where t_i > 0.5 "
     "agrees with t_gt from I_c's cloud; J = J_pose + w_g J_geo + w_d J_diff + w_t J_trav, J† without J_trav "
     "(w = 5e3, 0.025, 0.25)."
 )

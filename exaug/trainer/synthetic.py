@@ -46,7 +46,7 @@ def box_surface_points(boxes, spacing: float = 0.05) -> tuple[np.ndarray, np.nda
             xs, ys = cx + x0 + t * (x1 - x0), cy + y0 + t * (y1 - y0)
             X, Z = np.meshgrid(np.arange(n), zs, indexing="ij")
             pts.append(np.stack([xs[X.ravel()], ys[X.ravel()], Z.ravel()], axis=1))
-    p = np.concatenate(pts).astype(np.float32)
+    p = np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32)  # no boxes: an empty world
     return p, np.full(len(p), spacing * spacing, np.float32)
 
 
