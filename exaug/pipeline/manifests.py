@@ -443,11 +443,14 @@ EXPERIMENTS_SCHEMA = {
     "table_c": Field("mapping"),
     "conditioning": Field("mapping"),
     "evaluate": Field("mapping", default={}),  # settings passed to the evaluator (samples, seed, ...)
+    # sampling weight per dataset name in every policy's mixture (default 1)
+    "dataset_weights": Field("mapping", default={}),
 }
 TABLE_A_SCHEMA = {
     "train_camera": Field("str", required=True),  # name of one of the run's target cameras
     "eval_camera": Field("path", required=True),  # held-out camera manifest
     "imitation_datasets": Field("list[str]", default=["gs"]),  # the paper's IL uses raw GS images
+    "steps": Field("int", check=_positive),  # optimiser steps of the Table I[a] policies (default params.train)
 }
 ALL_SUBSETS = [["gs", "recon", "kitti"], ["gs", "recon"], ["gs", "kitti"], ["recon", "kitti"],
                ["gs"], ["recon"], ["kitti"]]
@@ -499,6 +502,12 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
                     raise ManifestError(run_file, f"experiments.{key}", f"expected dataset names of the run "
                                         f"({', '.join(dataset_names)}), got {name!r}")
         e[key] = t
+    for name, w in (e["dataset_weights"] or {}).items():
+        if name not in dataset_names:
+            raise ManifestError(run_file, f"experiments.dataset_weights.{name}",
+                                f"expected a dataset name of the run ({', '.join(dataset_names)})")
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or w <= 0:
+            raise ManifestError(run_file, f"experiments.dataset_weights.{name}", f"expected a positive number, got {w!r}")
     if e["conditioning"] is not None:
         e["conditioning"] = validate(e["conditioning"], CONDITIONING_SCHEMA, run_file, base,
                                      "experiments.conditioning.")

@@ -145,14 +145,20 @@ def add_experiments(plan: Plan, run: RunManifest, renders: dict) -> None:
     settings = train_settings(run)
     policies: dict[str, Stage] = {}
 
-    def policy(name: str, variant: str, camera: str, datasets: list[str]) -> str:
+    ds_weights = ex.get("dataset_weights") or {}
+
+    def policy(name: str, variant: str, camera: str, datasets: list[str], steps: int | None = None) -> str:
         if name not in policies:
-            inputs = {}
+            inputs, weights = {}, {}
             for ds in datasets:
                 cam = next((c for c in run.target_cameras if c["name"] == camera), None)
                 inputs[f"shard:{camera}/{ds}"] = _render(plan, run, ds, renders[ds], cam, camera)
-            st = TrainStage(run.out / "train" / name, inputs=inputs,
-                            config={"variant": variant, "train": settings}, label=f"train:{name}")
+                if ds in ds_weights:
+                    weights[f"shard:{camera}/{ds}"] = float(ds_weights[ds])
+            cfg = {"variant": variant, "train": dict(settings, **({"steps": steps} if steps else {}))}
+            if weights:
+                cfg["weights"] = weights
+            st = TrainStage(run.out / "train" / name, inputs=inputs, config=cfg, label=f"train:{name}")
             plan.stages.append(st)
             policies[name] = st
         return name
@@ -164,14 +170,15 @@ def add_experiments(plan: Plan, run: RunManifest, renders: dict) -> None:
     if ex.get("table_a"):
         a = ex["table_a"]
         cam_a = a["eval_camera"]["name"]
+        n = a.get("steps")  # the four compared policies train equally long
         methods = [
             {"label": "Random", "kind": "random"},
             {"label": "Imitation Learning",
-             "policy": policy("imitation", "imitation", "source", a["imitation_datasets"])},
-            {"label": "ExAug wo data aug.", "policy": policy("no-aug", "no-aug", "source", all_ds)},
+             "policy": policy("imitation", "imitation", "source", a["imitation_datasets"], n)},
+            {"label": "ExAug wo data aug.", "policy": policy("no-aug", "no-aug", "source", all_ds, n)},
             {"label": "ExAug wo geo. loss", "policy": policy(f"no-geo-{a['train_camera']}", "no-geo",
-                                                             a["train_camera"], all_ds)},
-            {"label": "ExAug (full)", "policy": policy(f"full-{a['train_camera']}", "full", a["train_camera"], all_ds)},
+                                                             a["train_camera"], all_ds, n)},
+            {"label": "ExAug (full)", "policy": policy(f"full-{a['train_camera']}", "full", a["train_camera"], all_ds, n)},
         ]
         for ds in all_ds:
             eval_inputs[f"eval_a:{ds}"] = _render(plan, run, ds, renders[ds], a["eval_camera"], cam_a)
