@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 from exaug.pipeline.runner import PartResult, Stage
 
@@ -110,7 +109,3 @@ class EvaluateStage(Stage):
             if not p.name.startswith("_"):
                 shutil.move(str(p), final / p.name)
         return {}
-
-
-def tables_markdown(out: Path) -> str:
-    return (Path(out) / "tables.md").read_text()
