@@ -256,3 +256,18 @@ def test_cli_exit_codes_and_skip_listing(tmp_path):
     assert r.exit_code == 0, r.output
     assert "skipped" in r.output and "frame 3" in r.output
     assert EpisodeStore(tmp_path / "r.zarr").n_frames == N - 1
+
+
+def test_a_source_with_nothing_to_ingest_fails_instead_of_writing_an_empty_store(tmp_path):
+    """Only pose-less KITTI sequences (like 11-21): exit 1 naming why, and no store."""
+    from click.testing import CliRunner
+
+    from exaug.cli import main
+
+    (tmp_path / "kitti" / "sequences" / "14" / "image_2").mkdir(parents=True)
+    out = tmp_path / "ep.zarr"
+    res = CliRunner().invoke(main, ["ingest", "--format", "kitti", "--src", str(tmp_path / "kitti"),
+                                    "--out", str(out), "--on-error", "skip"])
+    assert res.exit_code == 1
+    assert "nothing to ingest" in res.output and "poses/14.txt" in res.output
+    assert not out.exists()

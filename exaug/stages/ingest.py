@@ -129,7 +129,12 @@ class IngestStage(Stage):
         return self._listing
 
     def partitions(self) -> list[str]:
-        return [r.key for r in self.listing()[0]]
+        refs, refused = self.listing()
+        if not refs:
+            # An empty store that "succeeded" would hide the problem from every later stage.
+            why = "; ".join(f"{r['file']}: {r['reason']}" for r in refused) or f"no {self.config['format']} sources found"
+            raise StageError(f"{self.src}: nothing to ingest ({why})")
+        return [r.key for r in refs]
 
     def _reader_config(self) -> dict:
         return {"camera": self.config["camera"], "rate": self.config.get("rate"),
