@@ -13,16 +13,13 @@ z-depth in metres, pixels with centres at integers (u along the width):
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
+from exaug.pipeline import geometry as geo
+
 EPS = 1e-7
 
-# Optical frame (x right, y down, z forward) axes expressed in the camera body frame
-# (x forward, y left, z up): the columns of R_body_optical.
-R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
@@ -201,37 +198,16 @@ def manifest_drops(manifest: dict) -> tuple[np.ndarray, np.ndarray]:
 # Mount and planar odometry -> camera motion
 
 
-def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) (REP 103)."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
 def robot_from_optical(mount: dict | None) -> np.ndarray:
     """4x4 robot-from-optical transform of a manifest mount {xyz, rpy} (camera body frame)."""
     mount = mount or {}
-    xyz = mount.get("xyz", [0.0, 0.0, 0.0])
-    rpy = mount.get("rpy", [0.0, 0.0, 0.0])
-    T = np.eye(4)
-    T[:3, :3] = rpy_to_matrix(*rpy) @ R_BODY_OPTICAL
-    T[:3, 3] = xyz
-    return T
+    R = geo.rpy_to_matrix(np.asarray(mount.get("rpy", [0.0, 0.0, 0.0]), dtype=np.float64)) @ geo.BODY_FROM_OPTICAL
+    return geo.make_transform(R, np.asarray(mount.get("xyz", [0.0, 0.0, 0.0]), dtype=np.float64))
 
 
 def planar_to_matrix(pose: np.ndarray) -> np.ndarray:
     """(..., 3) [x, y, yaw] -> (..., 4, 4) odometry-from-robot."""
-    pose = np.asarray(pose, dtype=np.float64)
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    T = np.zeros(pose.shape[:-1] + (4, 4))
-    T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s, s, c
-    T[..., 2, 2] = T[..., 3, 3] = 1.0
-    T[..., 0, 3], T[..., 1, 3] = pose[..., 0], pose[..., 1]
-    return T
+    return geo.se2_to_matrix(np.asarray(pose, dtype=np.float64))
 
 
 def odometry_camera_motion(pose_target: np.ndarray, pose_source: np.ndarray, mount: dict | None) -> np.ndarray:
