@@ -21,7 +21,6 @@ from exaug.pipeline import geometry as geo
 EPS = 1e-7
 
 
-
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
     """(H, W) u and v coordinates (pixel centres at integers)."""
     v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype),
