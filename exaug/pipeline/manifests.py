@@ -462,6 +462,10 @@ TABLE_C_SCHEMA = {
 CONDITIONING_SCHEMA = {
     "radii": Field("list[float]", default=[0.1, 0.4, 0.7, 1.0]),
     "w_limits": Field("list[float]", default=[0.5, 1.0, 1.5]),
+    # Probe a full-ExAug policy of its own (default: Table I[a]'s): more steps and a mixture that
+    # favours the dataset whose scenes put obstacles inside large cylinders (J_geo teaches r_s).
+    "steps": Field("int", check=_positive),
+    "dataset_weights": Field("mapping"),
 }
 
 #: Stage names whose params a run manifest may set.

@@ -147,14 +147,16 @@ def add_experiments(plan: Plan, run: RunManifest, renders: dict) -> None:
 
     ds_weights = ex.get("dataset_weights") or {}
 
-    def policy(name: str, variant: str, camera: str, datasets: list[str], steps: int | None = None) -> str:
+    def policy(name: str, variant: str, camera: str, datasets: list[str], steps: int | None = None,
+               dataset_weights: dict | None = None) -> str:
         if name not in policies:
             inputs, weights = {}, {}
+            dw = ds_weights if dataset_weights is None else dataset_weights
             for ds in datasets:
                 cam = next((c for c in run.target_cameras if c["name"] == camera), None)
                 inputs[f"shard:{camera}/{ds}"] = _render(plan, run, ds, renders[ds], cam, camera)
-                if ds in ds_weights:
-                    weights[f"shard:{camera}/{ds}"] = float(ds_weights[ds])
+                if ds in dw:
+                    weights[f"shard:{camera}/{ds}"] = float(dw[ds])
             cfg = {"variant": variant, "train": dict(settings, **({"steps": steps} if steps else {}))}
             if weights:
                 cfg["weights"] = weights
@@ -183,7 +185,12 @@ def add_experiments(plan: Plan, run: RunManifest, renders: dict) -> None:
         for ds in all_ds:
             eval_inputs[f"eval_a:{ds}"] = _render(plan, run, ds, renders[ds], a["eval_camera"], cam_a)
         if ex.get("conditioning"):
-            cond = dict(ex["conditioning"], policy=f"full-{a['train_camera']}")
+            c = ex["conditioning"]
+            probe = f"full-{a['train_camera']}"
+            if c.get("steps") or c.get("dataset_weights"):
+                probe = policy(f"full-{a['train_camera']}-conditioning", "full", a["train_camera"], all_ds,
+                               c.get("steps") or n, c.get("dataset_weights"))
+            cond = {"radii": c["radii"], "w_limits": c["w_limits"], "policy": probe}
     if ex.get("table_c"):
         c = ex["table_c"]
         cam_c = c["eval_camera"]["name"]

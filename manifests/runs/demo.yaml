@@ -21,7 +21,10 @@ experiments:
   robot: ../robots/vizbot.yaml
   table_a: {train_camera: theta_s_spherical, eval_camera: ../cameras/vizbot_spherical.yaml, steps: 400}
   table_c: {train_camera: realsense_d435i, eval_camera: ../cameras/vizbot_realsense.yaml}
-  conditioning: {radii: [0.1, 0.4, 0.7, 1.0], w_limits: [0.5, 1.0, 1.5]}
+  # Fig. 6 probes a full-ExAug policy trained longer on a GS-heavy mixture: GS's corridors are
+  # where cloud points fall inside large cylinders, the only signal that teaches r_s.
+  conditioning: {radii: [0.1, 0.4, 0.7, 1.0], w_limits: [0.5, 1.0, 1.5], steps: 900,
+                 dataset_weights: {gs: 1.0, recon: 0.3, kitti: 0.2}}
   evaluate: {samples: 256}
   # KITTI's metre-scale goals at 12 m/s dominate J_pose; the paper gives no mixing weights.
   dataset_weights: {kitti: 0.3}
