@@ -685,15 +685,10 @@ def evaluate(config: dict, base: Path | None = None) -> dict:
 
 
 def load_eval_config(path: str | Path) -> dict:
-    import yaml
+    from exaug.pipeline.manifests import read_yaml  # one YAML reader: errors with line and column
 
     path = Path(path).resolve()
-    if not path.is_file():
-        raise ManifestError(path, None, "expected an existing evaluation config")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ManifestError(path, None, f"not valid YAML: {e}") from None
+    raw = read_yaml(path)
     return resolve_eval_config(raw, path.parent, path)
 
 

@@ -135,15 +135,10 @@ def resolve_config(config: dict, base: Path | None = None, file=None) -> dict:
 def load_config(path: str | Path) -> dict:
     """A train config file, or a run manifest (``exaug run``'s YAML: its ``params.train`` with the
     shards of its first target camera, ``OUT/shards/<camera>/<dataset>.zarr``)."""
-    import yaml
+    from exaug.pipeline.manifests import read_yaml  # one YAML reader: errors with line and column
 
     path = Path(path).resolve()
-    if not path.is_file():
-        raise ManifestError(path, None, "expected an existing train config or run manifest")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ManifestError(path, None, f"not valid YAML: {e}") from None
+    raw = read_yaml(path)
     if isinstance(raw, dict) and "datasets" in raw and "target_cameras" in raw:
         from exaug.pipeline.manifests import load_run
 
