@@ -135,3 +135,35 @@ def test_true_depth_is_aligned(ingested):
     np.testing.assert_array_equal(np.isnan(d), np.isnan(expect))
     np.testing.assert_array_equal(d[~np.isnan(d)], expect[~np.isnan(expect)])
     assert math.isfinite(float(np.nanmedian(d)))
+
+
+def test_true_depth_and_odometry_warp_a_neighbour_onto_the_frame(ingested):
+    """The convention chain depth-train rests on (ingested poses, camera mount, working-size
+    camera, odometry_camera_motion, reproject): warping frame t+2 into frame t through the
+    true depth and the odometry reproduces frame t much better than not warping it.
+
+    Planar odometry has no heave: the camera rides the terrain (RECON's is not flat), so the
+    true ground height change is added here, as depth-train's residual pose net learns to."""
+    import torch
+
+    from exaug.depthnet.camera import FixedCamera, odometry_camera_motion
+    from exaug.depthnet.losses import photometric_error, reproject
+
+    kind, src_dir, _camera, _outcome, s = ingested
+    cam = s.attrs["camera"]
+    t, src = 1, 3
+    rgb = torch.from_numpy(np.asarray(s.data["rgb"][[t, src]])).permute(0, 3, 1, 2).float() / 255
+    depth = np.nan_to_num(np.asarray(s.depth_true(t), np.float32), nan=1e3)  # sky: at infinity
+    pose = np.asarray(s.data["pose"][:], np.float64)
+    T = torch.from_numpy(odometry_camera_motion(pose[[t]], pose[[src]], cam.get("mount"))).float()
+    ground = np.load(src_dir / "_truth" / s.attrs["episodes"][0]["truth_id"] / "ground_z.npy")
+    sf = s.data["source_frame"][:]
+    T[0, 1, 3] += float(ground[sf[src]] - ground[sf[t]])  # optical y points down: a higher camera sees it lower
+    fixed = FixedCamera(cam, *rgb.shape[2:])
+    warped, valid = reproject(rgb[1:], torch.from_numpy(depth)[None, None], T, fixed)
+    inv_warped, _ = reproject(rgb[1:], torch.from_numpy(depth)[None, None], torch.linalg.inv(T), fixed)
+    m = valid[0, 0]
+    assert m.float().mean() > 0.3
+    err = lambda x: float(photometric_error(x, rgb[:1])[0, 0][m].mean())  # noqa: E731
+    assert err(warped) < 0.7 * err(rgb[1:])
+    assert err(warped) < 0.7 * err(inv_warped)  # the motion's direction matters, not just smoothing

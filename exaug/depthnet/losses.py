@@ -9,20 +9,31 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .camera import to_grid
+
+
+def box3(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, H + 2, W + 2) -> (B, C, H, W): the 3x3 mean, as nn.AvgPool2d(3, 1).
+
+    Two separable passes of shifted adds: on CPU, avg_pool2d and its backward were a
+    fifth of a depth-train step; these adds cost a few percent.
+    """
+    r = x[:, :, :-2] + x[:, :, 1:-1] + x[:, :, 2:]
+    return (r[..., :-2] + r[..., 1:-1] + r[..., 2:]) * (1.0 / 9.0)
+
 
 class SSIM(nn.Module):
     """Per-pixel structural dissimilarity (1 - SSIM) / 2 over 3x3 windows, in [0, 1]."""
 
     def __init__(self):
         super().__init__()
-        self.pool = nn.AvgPool2d(3, 1)
         self.pad = nn.ReflectionPad2d(1)
         self.C1, self.C2 = 0.01 ** 2, 0.03 ** 2
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         c = x.shape[1]
         # One padded pooling pass over the five statistics' inputs (fewer, larger kernels).
-        stats = self.pool(self.pad(torch.cat([x, y, x * x, y * y, x * y], 1)))
+        stats = box3(self.pad(torch.cat([x, y, x * x, y * y, x * y], 1)))
         mu_x, mu_y, sxx, syy, sxy = torch.split(stats, c, 1)
         sigma_x = sxx - mu_x ** 2
         sigma_y = syy - mu_y ** 2
@@ -109,3 +120,24 @@ def pose_loss(T_pred: torch.Tensor, T_odo: torch.Tensor, rot_weight: float = 1.0
 
 def warp(source: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+
+def reproject(source: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Resample a source frame into the target view through the target's depth.
+
+    source: (B, C, h, w) image; depth: (B, 1, h, w) target z-depth (m); T: (B, 4, 4)
+    source-from-target camera motion (optical frames, m: what the pose net and
+    :func:`~exaug.depthnet.camera.odometry_camera_motion` return); camera: a
+    ``FixedCamera`` / ``LearnedCamera`` at h x w.  Returns the warped source (B, C, h, w)
+    and (B, 1, h, w) bool: the target pixel has a ray (inside a fisheye's image circle)
+    and its point lands in front of, and inside, the source camera.
+    """
+    b, _, h, w = depth.shape
+    pts = camera.backproject(depth)  # (B, 3, h*w) target optical frame
+    uv, ok = camera.project(T[:, :3, :3] @ pts + T[:, :3, 3:4])
+    grid = to_grid(uv, ok, h, w)
+    valid = (grid.abs() <= 1.0).all(-1) & ok.reshape(b, h, w)
+    rays = getattr(camera, "valid_pixels", None)
+    if rays is not None:
+        valid = valid & rays
+    return warp(source, grid), valid.unsqueeze(1)
