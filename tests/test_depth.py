@@ -18,7 +18,7 @@ from exaug.depthnet.camera import (
 )
 from exaug.depthnet.decoder import DepthDecoderLearnedCamera, disp_to_depth
 from exaug.depthnet.losses import SSIM, min_reprojection_loss
-from exaug.depthnet.metrics import DepthEvaluator, compute_errors, depth_quality
+from exaug.depthnet.metrics import DepthEvaluator, compute_errors, depth_quality, run_pairs
 from exaug.depthnet.official import WeightsError, load_official, save_official_layout
 from exaug.depthnet.resnet import ResnetEncoder
 from exaug.pipeline.errors import StageError
@@ -392,7 +392,7 @@ def test_pose_translation_starts_at_the_odometry_step(tmp_path):
     eps = make_episode_store(tmp_path / "ep.zarr")  # drives 0.2 m forward per frame
     tr = Trainer(_cfg(eps, arch="small"), tmp_path / "run", stream=None)
     assert np.allclose(tr.t_init, [0.0, 0.0, -0.2], atol=1e-9)  # the scene comes 0.2 m closer
-    d, rows = tr.sample()
+    [(d, rows)] = tr.sample()  # one store: one group
     x = torch.from_numpy(d.rgb[rows[:, [1, 2]]]).permute(0, 1, 4, 2, 3).float().div(255.0)
     with torch.no_grad():
         T, _, t = tr.model.pose(x.reshape(x.shape[0], 6, H, W))
@@ -437,6 +437,66 @@ def test_depth_train_preset_demo_says_how_to_make_its_stores(tmp_path, monkeypat
 
     monkeypatch.chdir(tmp_path)  # no out/demo/episodes here
     r = CliRunner().invoke(depth_train_cmd, ["--preset", "demo", "--out", str(tmp_path / "run")])
-    assert r.exit_code == 1 and "out/demo/episodes/gs.zarr" in r.output and "manifests/runs/demo.yaml" in r.output
+    assert r.exit_code == 1 and "out/depth_train/episodes/gs.zarr" in r.output and "runs/depth_train.yaml" in r.output
     r = CliRunner().invoke(depth_train_cmd, ["--out", str(tmp_path / "run")])
     assert r.exit_code == 1 and "--episodes" in r.output
+
+
+def test_batches_mix_the_stores(tmp_path):
+    """BatchNorm sees the dataset mixture in training that its running statistics hold at inference."""
+    from exaug.depthnet.train import Trainer
+
+    a = make_episode_store(tmp_path / "a.zarr")
+    b = make_episode_store(tmp_path / "b.zarr", frames=12)
+    tr = Trainer(_cfg(a, episodes=[str(a), str(b)], batch=6, arch="small"), tmp_path / "run", stream=None)
+    batches = [tr.sample() for _ in range(20)]
+    assert all(sum(len(rows) for _, rows in g) == 6 for g in batches)
+    assert any(len(g) == 2 for g in batches)
+    for g in batches:
+        for d, rows in g:
+            assert {tuple(r) for r in rows} <= {tuple(r) for r in d.triplets("train")}
+    out = tr.losses(batches[0])
+    assert np.isfinite(float(out["loss"].detach()))
+
+
+def test_target_baseline_picks_each_stores_stride(tmp_path):
+    from exaug.depthnet.train import EpisodeFrames
+
+    eps = make_episode_store(tmp_path / "ep.zarr")  # 0.2 m per frame
+    assert EpisodeFrames(eps, _cfg(eps)).stride == 1
+    d = EpisodeFrames(eps, _cfg(eps, target_baseline=0.6))
+    assert d.stride == 3
+    assert (np.diff(d.triplets("train"), axis=1) == 3).all()
+    assert EpisodeFrames(eps, _cfg(eps, target_baseline=0.6, frame_stride=4)).stride == 4  # a minimum
+
+
+@pytest.mark.parametrize("source", ["odometry", "residual"])
+def test_odometry_pose_sources_train_metric_depth_stores(tmp_path, source):
+    from exaug.depthnet.train import Trainer
+    from exaug.stages.depth import depth_stage
+
+    eps = make_episode_store(tmp_path / "demo" / "episodes" / "tiny.zarr")
+    run = tmp_path / "run"
+    tr = Trainer(_cfg(eps, arch="small", camera_mode="calibrated", pose_source=source, steps=1), run, stream=None)
+    out = tr.losses(tr.sample(), train=False)
+    # odometry warps with the odometry itself; residual starts there (identity correction).
+    assert out["t_pred"] == pytest.approx(out["t_odo"], abs=0.02)
+    assert out["pose"] < (1e-9 if source == "odometry" else 0.05)
+    tr.run()
+    store = tmp_path / "demo" / "depth" / "tiny" / "selfsup.zarr"  # where exaug run puts it
+    run_stage(depth_stage(eps, store, "selfsup", run / "model.pt", params={"batch": 4}), progress=False)
+    attrs = DepthStore(store).attrs
+    assert attrs["metric"] is True and "metric odometry" in attrs["scale_source"]
+    # The quality table of a run folder finds it (python -m exaug.depthnet.metrics --run, make bench).
+    pairs = run_pairs(tmp_path / "demo")
+    assert pairs == {"tiny/selfsup": (store, eps)}
+    q = depth_quality(pairs)
+    assert q["results"]["tiny/selfsup"]["frames"] == 8 and "| tiny/selfsup | metric | 8 |" in q["markdown"]
+
+
+def test_unknown_pose_source_is_refused(tmp_path):
+    from exaug.depthnet.train import Trainer
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    with pytest.raises(StageError, match="pose_source must be one of net, odometry, residual"):
+        Trainer(_cfg(eps, pose_source="gps"), tmp_path / "run", stream=None)

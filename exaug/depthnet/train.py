@@ -41,9 +41,9 @@ import torch.nn.functional as F
 
 from exaug.pipeline.errors import StageError
 
-from .camera import FixedCamera, LearnedCamera, odometry_camera_motion, to_grid
+from .camera import FixedCamera, LearnedCamera, odometry_camera_motion
 from .decoder import DepthDecoderLearnedCamera, disp_to_depth
-from .losses import identity_error, min_reprojection_loss, pose_loss, smoothness_loss, warp
+from .losses import identity_error, min_reprojection_loss, pose_loss, reproject, smoothness_loss
 from .metrics import DepthEvaluator, episode_splits
 from .posenet import PoseNet
 from .resnet import ARCHS, ResnetEncoder, arch_width
@@ -51,17 +51,20 @@ from .resnet import ARCHS, ResnetEncoder, arch_width
 CHECKPOINT = "checkpoint.pt"
 MODEL = "model.pt"
 LOG = "log.jsonl"
+POSE_SOURCES = ("net", "odometry", "residual")
 
-#: Named training set-ups.  ``demo``: the small architecture on the embedded synthetic
-#: worlds (``out/demo/episodes/{gs,recon,kitti}.zarr``), calibrated cameras, per-scale
-#: native-resolution losses - minutes on 2 CPU cores, a <= 20 MB ``model.pt``.
+#: Named training set-ups.  ``demo``: the small architecture on more worlds of the embedded
+#: generators (``out/depth_train/episodes/{gs,recon,kitti}.zarr``, manifests/runs/depth_train.yaml),
+#: calibrated cameras, per-scale native-resolution losses, odometry + learned correction as
+#: the warp's motion, mixed-dataset batches: about 30 min on 2 CPU cores, a <= 20 MB ``model.pt``.
 PRESETS = {
     "demo": {"arch": "small", "photo_res": "native", "camera_mode": "calibrated", "batch": 4, "lr": 3e-4,
-             "init_depth": 5.0,
-             "steps": 300, "seed": 0, "val_every": 100, "log_every": 10, "checkpoint_every": 100},
+             "lr_decay_at": 0.8, "init_depth": 5.0, "pose_source": "residual", "pose_weight": 0.1,
+             "target_baseline": 0.3,
+             "steps": 2000, "seed": 0, "val_every": 250, "log_every": 10, "checkpoint_every": 100},
 }
-PRESET_EPISODES = {"demo": ["out/demo/episodes/gs.zarr", "out/demo/episodes/recon.zarr",
-                            "out/demo/episodes/kitti.zarr"]}
+PRESET_EPISODES = {"demo": ["out/depth_train/episodes/gs.zarr", "out/depth_train/episodes/recon.zarr",
+                            "out/depth_train/episodes/kitti.zarr"]}
 
 
 @dataclass
@@ -81,8 +84,18 @@ class TrainConfig:
     min_depth: float = 0.1
     max_depth: float = 100.0
     frame_stride: int = 1  # neighbours are t - stride, t + stride
+    # > 0: per store, the stride whose median odometry step is nearest this baseline (m), so slow
+    # robots (GS: 0.12 m/frame) still give the warp parallax; frame_stride is then a minimum.
+    target_baseline: float = 0.0
+    # net: warp with the pose net's motion (monodepth2; the odometry only enters the pose loss);
+    # odometry: warp with the episodes' planar odometry (metric by construction, no pose net;
+    # right on flat ground with accurate odometry); residual: odometry composed with a pose-net
+    # correction that starts at identity, for what planar odometry misses (terrain heave and
+    # pitch: RECON's off-road paths), held near the odometry by the pose loss.
+    pose_source: str = "net"
     batch: int = 8
     lr: float = 1e-4
+    lr_decay_at: float = 0.0  # > 0: lr x 0.1 from this fraction of the run's steps on (monodepth2: 15/20)
     steps: int = 0  # 0: use epochs
     epochs: int = 1
     pose_weight: float = 1.0
@@ -125,7 +138,7 @@ class EpisodeFrames:
         self.depth_true = self.store.data["depth_true"] if "depth_true" in self.store.data else None
         self.camera = dict(self.store.attrs.get("camera") or {})
         self.mount = self.camera.get("mount")
-        s = cfg.frame_stride
+        self.stride = s = self._stride(cfg)
         splits = episode_splits(self.store)
         self.split_frames = {"train": [], "val": []}
         trip = {"train": [], "val": []}
@@ -152,6 +165,19 @@ class EpisodeFrames:
                         sw, sh = w // 2 ** s_, h // 2 ** s_
                         m = Camera.from_manifest(self.camera).resize(sw, sh).to_manifest()
                         self.fixed_at[s_] = FixedCamera(m, sh, sw)
+
+    def _stride(self, cfg: TrainConfig) -> int:
+        """Neighbour offset for this store: ``frame_stride``, or the one nearest ``target_baseline``."""
+        if cfg.target_baseline <= 0:
+            return cfg.frame_stride
+        steps = []
+        for e in range(self.store.n_episodes):
+            a, b = self.store.episode_bounds(e)
+            steps.append(np.linalg.norm(np.diff(self.pose[a:b, :2], axis=0), axis=1))
+        step = float(np.median(np.concatenate(steps))) if steps and sum(map(len, steps)) else 0.0
+        if step <= 0:
+            return cfg.frame_stride
+        return max(cfg.frame_stride, int(round(cfg.target_baseline / step)))
 
     def triplets(self, split: str) -> np.ndarray:
         return self._trip[split]
@@ -275,6 +301,8 @@ class Trainer:
             raise StageError(f"arch must be one of {', '.join(ARCHS)}, got {cfg.arch!r}")
         if cfg.photo_res not in ("full", "native"):
             raise StageError(f"photo_res must be full or native, got {cfg.photo_res!r}")
+        if cfg.pose_source not in POSE_SOURCES:
+            raise StageError(f"pose_source must be one of {', '.join(POSE_SOURCES)}, got {cfg.pose_source!r}")
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -287,9 +315,10 @@ class Trainer:
         if self.n_train == 0:
             raise StageError("no training triplets: episodes need at least 2*frame_stride+1 frames")
         self.model = DepthModel(cfg)
-        self.t_init = typical_step(self.data) if cfg.pose_t_init else np.zeros(3)
-        if cfg.pose_t_init and state is None:
-            self.model.pose.pose.init_translation(self.t_init)
+        residual = cfg.pose_source == "residual"
+        self.t_init = typical_step(self.data) if cfg.pose_t_init and not residual else np.zeros(3)
+        if (cfg.pose_t_init or residual) and state is None:
+            self.model.pose.pose.init_translation(self.t_init)  # residual: the identity correction
         self.model = self.model.to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.step = 0
@@ -308,21 +337,36 @@ class Trainer:
 
     # --- one step ------------------------------------------------------------
 
-    def sample(self):
-        """A batch from one store (chosen in proportion to its training triplets)."""
-        sizes = np.array([len(d.triplets("train")) for d in self.data], dtype=np.float64)
-        di = int(self.rng.choice(len(self.data), p=sizes / sizes.sum()))
-        d = self.data[di]
-        trip = d.triplets("train")
-        rows = trip[self.rng.integers(0, len(trip), self.cfg.batch)]
-        return d, rows
+    def sample(self) -> list[tuple["EpisodeFrames", np.ndarray]]:
+        """One batch as (store, (n, 3) triplet rows) groups.
 
-    def losses(self, d: EpisodeFrames, rows: np.ndarray, train: bool = True) -> dict:
+        Each sample picks its store in proportion to the stores' training triplets, so a
+        batch mixes datasets: BatchNorm's batch statistics are then the mixture its running
+        statistics (used at inference) average over.  One store per batch trains every
+        dataset under its own statistics and infers all of them under the mixture's.
+        """
+        sizes = np.array([len(d.triplets("train")) for d in self.data], dtype=np.float64)
+        picks = self.rng.choice(len(self.data), size=self.cfg.batch, p=sizes / sizes.sum())
+        groups = []
+        for di in range(len(self.data)):
+            n = int((picks == di).sum())
+            if n:
+                trip = self.data[di].triplets("train")
+                groups.append((self.data[di], trip[self.rng.integers(0, len(trip), n)]))
+        return groups
+
+    def losses(self, groups: list[tuple["EpisodeFrames", np.ndarray]], train: bool = True) -> dict:
+        """Total loss and diagnostics of one batch (see :meth:`sample` for ``groups``)."""
         cfg, dev = self.cfg, self.device
-        imgs = {fid: _to_tensor(d.rgb[rows[:, j]], dev) for j, fid in enumerate((-1, 0, 1))}
-        T_odo = {fid: torch.from_numpy(odometry_camera_motion(d.pose[rows[:, 1]], d.pose[rows[:, j]],
-                                                               d.mount)).float().to(dev)
+        cat = lambda xs: torch.cat(xs, 0) if len(xs) > 1 else xs[0]  # noqa: E731
+        imgs = {fid: cat([_to_tensor(d.rgb[rows[:, j]], dev) for d, rows in groups])
+                for j, fid in enumerate((-1, 0, 1))}
+        T_odo = {fid: cat([torch.from_numpy(odometry_camera_motion(d.pose[rows[:, 1]], d.pose[rows[:, j]],
+                                                                   d.mount)).float().to(dev) for d, rows in groups])
                  for j, fid in ((0, -1), (2, 1))}
+        # Batch slices of the groups: each calibrated store projects its own samples.
+        bounds = np.cumsum([0] + [len(rows) for _, rows in groups])
+        spans = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
         flip = train and cfg.flip_aug and cfg.camera_mode == "learned" and bool(self.rng.random() < 0.5)
         if flip:
             imgs = {k: torch.flip(v, [3]) for k, v in imgs.items()}
@@ -337,14 +381,25 @@ class Trainer:
         m = self.model
         outputs, drops, widths, rng_, off = m.decoder(m.encoder(aug[0]))
         H, W = cfg.height, cfg.width
-        cam = d.fixed if cfg.camera_mode == "calibrated" else LearnedCamera(drops, widths, rng_, off, H, W)
+        if cfg.pose_source == "odometry":
+            T_pred = T_odo
+            ploss = torch.zeros((), device=dev)
+        else:
+            T_pred = {}
+            for fid in (-1, 1):
+                pair = torch.cat([aug[fid], aug[0]] if fid < 0 else [aug[0], aug[fid]], 1)
+                T_pred[fid], _, _ = m.pose(pair, invert=fid < 0)
+                if cfg.pose_source == "residual":
+                    T_pred[fid] = T_pred[fid] @ T_odo[fid]
+            ploss = sum(pose_loss(T_pred[f], T_odo[f], cfg.pose_rot_weight) for f in (-1, 1)) / 2
+
+        def cameras(s: int, h: int, w: int) -> list[tuple[slice, object]]:
+            if cfg.camera_mode == "calibrated":
+                return [(sp, d.fixed_at[s] if native else d.fixed) for sp, (d, _) in zip(spans, groups)]
+            return [(slice(None), LearnedCamera(drops, widths, rng_, off, h, w))]
+
         total = torch.zeros((), device=dev)
         out = {}
-        T_pred = {}
-        for fid in (-1, 1):
-            pair = torch.cat([aug[fid], aug[0]] if fid < 0 else [aug[0], aug[fid]], 1)
-            T_pred[fid], _, _ = m.pose(pair, invert=fid < 0)
-        ploss = sum(pose_loss(T_pred[f], T_odo[f], cfg.pose_rot_weight) for f in (-1, 1)) / 2
         photo_total = torch.zeros((), device=dev)
         native = cfg.photo_res == "native"
         ident_full = None
@@ -353,25 +408,21 @@ class Trainer:
             if native:
                 h, w = disp.shape[-2:]
                 imgs_s = {k: (F.interpolate(v, size=(h, w), mode="area") if s else v) for k, v in imgs.items()}
-                if cfg.camera_mode == "calibrated":
-                    cam_s = d.fixed_at[s]
-                else:
-                    cam_s = LearnedCamera(drops, widths, rng_, off, h, w) if s else cam
                 disp_s = disp
             else:
-                h, w, imgs_s, cam_s = H, W, imgs, cam
+                h, w, imgs_s = H, W, imgs
                 disp_s = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False) if s else disp
             _, depth = disp_to_depth(disp_s, cfg.min_depth, cfg.max_depth)
-            pts = cam_s.backproject(depth)  # (B, 3, hw) target optical frame
             warped, valid = [], []
             for fid in (-1, 1):
                 T = T_pred[fid]
-                p_src = T[:, :3, :3] @ pts + T[:, :3, 3:4]
-                uv, ok = cam_s.project(p_src)
-                grid = to_grid(uv, ok, h, w)
-                warped.append(warp(imgs_s[fid], grid))
-                inside = (grid.abs() <= 1.0).all(-1) & ok.reshape(-1, h, w)
-                valid.append(inside.unsqueeze(1))
+                wp, vl = [], []
+                for sp, cam_s in cameras(s, h, w):
+                    wp_, vl_ = reproject(imgs_s[fid][sp], depth[sp], T[sp], cam_s)
+                    wp.append(wp_)
+                    vl.append(vl_)
+                warped.append(cat(wp))
+                valid.append(cat(vl))
             ident = None
             if cfg.automask:
                 # The identity error depends on the images only: once per resolution.
@@ -396,10 +447,17 @@ class Trainer:
                    t_odo=float(T_odo[1][:, :3, 3].norm(dim=1).mean()))
         return out
 
+    def lr_at(self, step: int) -> float:
+        """The learning rate of optimiser step ``step`` (a function of the step: resumes need no state)."""
+        cfg = self.cfg
+        decayed = cfg.lr_decay_at > 0 and step >= cfg.lr_decay_at * self.total_steps
+        return cfg.lr * (0.1 if decayed else 1.0)
+
     def train_step(self) -> dict:
         self.model.train()
-        d, rows = self.sample()
-        out = self.losses(d, rows, train=True)
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr_at(self.step)
+        out = self.losses(self.sample(), train=True)
         self.opt.zero_grad(set_to_none=True)
         out["loss"].backward()
         self.opt.step()

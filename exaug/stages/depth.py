@@ -187,10 +187,16 @@ class DepthStage(Stage):
             if est == "selfsup":
                 cfg = self._predictor().checkpoint["config"]
                 use_learned = cfg.get("camera_mode", "learned") == "learned"
-                metric = cfg.get("pose_weight", 0) > 0
-                src = (f"odometry pose loss during depth-train (weight {cfg.get('pose_weight')}, "
-                       f"{Path(self.inputs['checkpoint'].path).name})" if metric else
-                       "none: the checkpoint was trained without the odometry pose loss")
+                name = Path(self.inputs["checkpoint"].path).name
+                if cfg.get("pose_source", "net") == "odometry":
+                    metric, src = True, f"depth-train warped with the episodes' metric odometry ({name})"
+                elif cfg.get("pose_source") == "residual":
+                    metric, src = True, ("depth-train warped with the episodes' metric odometry and a learned "
+                                         f"correction held to it (pose weight {cfg.get('pose_weight')}, {name})")
+                else:
+                    metric = cfg.get("pose_weight", 0) > 0
+                    src = (f"odometry pose loss during depth-train (weight {cfg.get('pose_weight')}, {name})"
+                           if metric else "none: the checkpoint was trained without the odometry pose loss")
             else:
                 use_learned = True
                 metric = True
@@ -371,11 +377,24 @@ def read_json(p: Path) -> dict:  # small helper for tests and tools
     return json.loads(Path(p).read_text())
 
 
-def bench(**kw) -> dict:
-    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`)."""
+def bench(run_out: str | Path = "out/demo", **kw) -> dict:
+    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`), and the
+    quality table of the run's estimated depth against truth (held-out episodes) when a
+    finished ``make demo`` left it estimated-depth stores."""
     from exaug.depthnet.bench import bench as _bench
+    from exaug.depthnet.metrics import depth_quality, run_pairs
 
-    return _bench(**kw)
+    out = _bench(**kw)
+    pairs = run_pairs(run_out)
+    if pairs:
+        q = depth_quality(pairs)
+        out["tables"] = {"quality": q["markdown"]}
+        for label, res in q["results"].items():
+            for kind in ("metric", "median"):
+                for k in ("abs_rel", "a1"):
+                    if res.get(kind):
+                        out[f"quality_{label.replace('/', '_')}_{kind}_{k}"] = round(res[kind][k], 3)
+    return out
 
 
 __all__ = ["bench", "DepthStage", "depth_cmd", "depth_stage", "ESTIMATORS", "InputError"]

@@ -49,7 +49,8 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
 @click.option("--episodes", "episodes", type=click.Path(path_type=Path), multiple=True,
               help="Episode store(s) (exaug.episodes/1); repeat to train on several datasets at once.")
 @click.option("--preset", type=click.Choice(["demo"]), default=None,
-              help="demo: the small network on out/demo/episodes/{gs,recon,kitti}.zarr (the embedded default), "
+              help="demo: the small network on out/depth_train/episodes/{gs,recon,kitti}.zarr (more worlds of the "
+                   "embedded default's generators), "
                    "fixed seed and settings; OUT/model.pt is the shippable float16 checkpoint.")
 @click.option("--arch", type=click.Choice(["resnet18", "small"]), default=None,
               help="resnet18: monodepth2's network (default); small: half-width (<= 20 MB, faster).")
@@ -64,6 +65,13 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
               help="learned: the Depth360 camera head (default); calibrated: the store's camera.")
 @click.option("--pose-weight", type=float, default=None, help="Weight of the odometry pose loss (default 1; 0 = no metric scale).")
 @click.option("--frame-stride", type=int, default=None, help="Neighbour frames at t +- stride (default 1).")
+@click.option("--target-baseline", type=float, default=None,
+              help="Per store, the stride whose median odometry step is nearest this many metres "
+                   "(slow robots get parallax; --frame-stride is then a minimum). Default 0: off.")
+@click.option("--pose-source", type=click.Choice(["net", "odometry", "residual"]), default=None,
+              help="Motion the warp uses. net: the pose net, odometry only in the pose loss (monodepth2 + "
+                   "ExAug, default); odometry: the planar odometry itself (flat ground, accurate odometry); "
+                   "residual: odometry times a learned correction for what planar odometry misses (terrain).")
 @click.option("--val-every", type=int, default=None, help="Validate every N steps (default: at the end).")
 @click.option("--seed", type=int, default=None)
 @click.option("--resume", is_flag=True, help="Continue the checkpoint in --out.")
@@ -71,7 +79,7 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
 @click.option("--threads", type=int, default=None,
               help="CPU threads for torch (default: all cores; 1 on a busy shared machine).")
 def depth_train_cmd(episodes, preset, arch, photo_res, out, epochs, steps, batch, lr, camera_mode, pose_weight,
-                    frame_stride, val_every, seed, resume, device, threads):
+                    frame_stride, target_baseline, pose_source, val_every, seed, resume, device, threads):
     """Self-supervised depth + pose training with an odometry pose loss (metric depth)."""
     from exaug.pipeline.cliutil import handle_errors
 
@@ -93,12 +101,12 @@ def depth_train_cmd(episodes, preset, arch, photo_res, out, epochs, steps, batch
                 missing = [str(p) for p in eps if not (p / "_stage.json").is_file()]
                 if missing:
                     raise StageError(f"--preset {preset} trains on {', '.join(missing)}: not there (or unfinished); "
-                                     "make them with: exaug run manifests/runs/demo.yaml --only synth --only ingest")
+                                     "make them with: exaug run manifests/runs/depth_train.yaml --only synth --only ingest")
         if not eps:
             raise StageError("depth-train needs --episodes (one or more stores) or --preset")
         given = dict(arch=arch, photo_res=photo_res, epochs=epochs, steps=steps, batch=batch, lr=lr,
                      camera_mode=camera_mode, pose_weight=pose_weight, frame_stride=frame_stride,
-                     val_every=val_every, seed=seed)
+                     target_baseline=target_baseline, pose_source=pose_source, val_every=val_every, seed=seed)
         opts.update({k: v for k, v in given.items() if v is not None})  # explicit options override a preset
         s = train_depth(eps, out, resume=resume, device=device, **opts)
         click.echo(f"trained {s['trained_steps']} steps (now {s['steps']}), {s['frames_per_s']:.1f} frames/s; "
