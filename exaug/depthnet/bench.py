@@ -85,8 +85,11 @@ def bench(batch: int = 16, repeats: int = 3, train_batch: int = 4, train_steps: 
                 out["depth_compile_s"] = None if p.compile_s is None else round(p.compile_s, 1)
                 out["depth_compile_error"] = p.compile_error
             out[f"depth_infer_fps{tag}{suffix}"] = round(fps, 2)
-    out.update(_train_bench(train_batch, train_steps, dev, "depth_train_fps",
-                            dict(arch="small", photo_res="native", camera_mode="calibrated")))
+    from .train import PRESETS
+
+    demo = {k: v for k, v in PRESETS["demo"].items()
+            if k in ("arch", "photo_res", "camera_mode", "pose_source", "pose_weight", "init_depth", "target_baseline")}
+    out.update(_train_bench(train_batch, train_steps, dev, "depth_train_fps", demo))
     if train_full:
         out.update(_train_bench(2, 1, dev, "depth_train_fps_resnet18", {}))
     return out

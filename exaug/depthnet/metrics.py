@@ -11,6 +11,8 @@ median(truth)/median(prediction) (how monocular methods without scale are judged
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -133,6 +135,24 @@ def depth_quality(pairs: dict[str, tuple], min_depth: float = 0.1, max_depth: fl
     return {"results": results, "markdown": quality_table(results)}
 
 
+def run_pairs(run_out: str | Path, estimators: tuple[str, ...] = ("selfsup", "exaug-official")) -> dict[str, tuple]:
+    """``{"DATASET/ESTIMATOR": (depth store, episode store)}`` of a run folder (``exaug run``'s
+    ``OUT/depth/<dataset>/<estimator>.zarr`` beside ``OUT/episodes/<dataset>.zarr``), for the
+    finished depth stores of estimated depth whose episodes carry true depth."""
+    from exaug.pipeline.stores import EpisodeStore
+
+    run_out = Path(run_out)
+    pairs = {}
+    for dpath in sorted(run_out.glob("depth/*/*.zarr")):
+        ds_name, est = dpath.parent.name, dpath.stem
+        epath = run_out / "episodes" / f"{ds_name}.zarr"
+        if est not in estimators or not (dpath / "_stage.json").is_file() or not (epath / "_stage.json").is_file():
+            continue
+        if EpisodeStore(epath).has_depth_true:
+            pairs[f"{ds_name}/{est}"] = (dpath, epath)
+    return pairs
+
+
 def episode_splits(store) -> list[str]:
     """"train" or "val" per episode: episodes marked with a split other than train are held out;
     when no episode is marked and there are several, the last one is held out (so a quality
@@ -160,11 +180,14 @@ def main(argv=None) -> int:  # pragma: no cover - thin CLI
     import json
 
     ap = argparse.ArgumentParser(description="Depth quality against data/depth_true (held-out episodes).")
-    ap.add_argument("pairs", nargs="+", help="LABEL=DEPTH_STORE:EPISODE_STORE")
+    ap.add_argument("pairs", nargs="*", help="LABEL=DEPTH_STORE:EPISODE_STORE")
+    ap.add_argument("--run", help="a run folder (out/demo): every estimated-depth store in it with truth")
     ap.add_argument("--max-depth", type=float, default=80.0)
     ap.add_argument("--json", help="also write the results here")
     a = ap.parse_args(argv)
-    pairs = {}
+    pairs = dict(run_pairs(a.run)) if a.run else {}
+    if not pairs and not a.pairs:
+        ap.error(f"no estimated-depth stores with truth under {a.run}/depth" if a.run else "give pairs or --run")
     for item in a.pairs:
         label, _, rest = item.partition("=")
         dpath, _, epath = rest.partition(":")
