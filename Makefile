@@ -43,11 +43,15 @@ shards: setup
 	  --only synth --only ingest --only depth --only clouds --only render --only pictures
 
 # The self-supervised depth model of the embedded default (small network, fixed seed):
-# needs the demo's episode stores, then trains; OUT/model.pt is the float16 checkpoint
-# that manifests/runs/demo_selfsup.yaml renders from.
+# synthesises other worlds of the demo's generators (manifests/runs/depth_train.yaml), then
+# trains (about 30 min on 2 cores; a killed run continues, `make clean` starts over); its
+# float16 out/depth-train/model.pt replaces the shipped models/depth_demo.pt that make demo
+# renders from.
 depth-train: setup
-	$(EXAUG) run $(RUN) --workers $(WORKERS) --only synth --only ingest
-	$(EXAUG) depth-train --preset demo --out out/depth-train
+	$(EXAUG) run manifests/runs/depth_train.yaml --workers $(WORKERS) --only synth --only ingest
+	$(EXAUG) depth-train --preset demo --out out/depth-train \
+	  $$( [ -f out/depth-train/checkpoint.pt ] && echo --resume )  # a killed run continues
+	mkdir -p models && cp out/depth-train/model.pt models/depth_demo.pt
 
 bench: setup
 	$(BIN)/python -m exaug.bench --out bench.json

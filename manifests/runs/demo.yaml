@@ -1,5 +1,7 @@
 # The embedded default: three synthetic worlds in the native formats of GS, RECON and KITTI,
-# ingested, given depth, and rendered for the paper's three target cameras.
+# ingested, given estimated depth, and rendered for the paper's three target cameras.
+# The depth is the shipped self-supervised checkpoint (models/depth_demo.pt, remade by
+# `make depth-train`); demo_gt.yaml is this run on the worlds' true depth.
 name: demo
 out: ../../out/demo
 datasets:
@@ -11,7 +13,8 @@ target_cameras:
   - ../cameras/elp_fisheye.yaml
   - ../cameras/theta_s_spherical.yaml
 depth:
-  estimator: gt
+  estimator: selfsup
+  checkpoint: ../../models/depth_demo.pt
 params:
   train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 1,
           checkpoint_every: 100}
