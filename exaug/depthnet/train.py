@@ -15,6 +15,12 @@ Per step, for a batch of target frames t with neighbours t-1, t+1 (same episode)
 * + ``pose_weight`` x L1 between predicted and odometry camera motions (planar
   relative pose of ``data/pose`` through the camera mount): this is what makes the
   depth metric;
+* the warp's motion (``pose_source``): ``net`` the pose net's (above, monodepth2 +
+  ExAug's pose loss); ``odometry`` the odometry itself (no pose net); ``residual`` the
+  odometry composed with a pose-net correction that starts at identity (terrain heave
+  and pitch that planar odometry lacks), held to the odometry by the pose loss;
+* a batch mixes the stores (each sample picks one in proportion to its triplets), and
+  ``target_baseline`` sets each store's neighbour stride from its odometry step;
 * camera: ``learned`` (Depth360 head, per image) or ``calibrated`` (the episode
   store's camera, fixed).
 
