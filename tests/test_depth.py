@@ -500,3 +500,32 @@ def test_unknown_pose_source_is_refused(tmp_path):
     eps = make_episode_store(tmp_path / "ep.zarr")
     with pytest.raises(StageError, match="pose_source must be one of net, odometry, residual"):
         Trainer(_cfg(eps, pose_source="gps"), tmp_path / "run", stream=None)
+
+
+def test_resume_refuses_a_checkpoint_trained_with_other_settings(tmp_path):
+    """make depth-train resumes whatever out/depth-train holds: a stale run must not be shipped."""
+    from exaug.stages.depth_train import train_depth
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    run = tmp_path / "run"
+    opts = dict(arch="small", batch=2, steps=1, log_every=1, val_frames=4, pose_source="net")
+    train_depth([eps], run, device="cpu", **opts)
+    with pytest.raises(StageError, match=r"pose_source='net'.*asks for pose_source='residual'.*another --out"):
+        train_depth([eps], run, resume=True, device="cpu", **{**opts, "steps": 2, "pose_source": "residual"})
+    other = make_episode_store(tmp_path / "other.zarr")
+    with pytest.raises(StageError, match="episodes="):
+        train_depth([other], run, resume=True, device="cpu", **{**opts, "steps": 2})
+    s = train_depth([eps], run, resume=True, device="cpu", **{**opts, "steps": 2})  # same settings, longer
+    assert s["steps"] == 2 and s["trained_steps"] == 1
+
+
+def test_residual_pose_source_without_the_pose_loss_is_not_metric(tmp_path):
+    from exaug.depthnet.train import Trainer
+    from exaug.stages.depth import depth_stage
+
+    eps = make_episode_store(tmp_path / "ep.zarr")
+    Trainer(_cfg(eps, arch="small", pose_source="residual", pose_weight=0.0, steps=1), tmp_path / "run",
+            stream=None).run()
+    store = tmp_path / "d.zarr"
+    run_stage(depth_stage(eps, store, "selfsup", tmp_path / "run" / "model.pt", params={"batch": 4}), progress=False)
+    assert DepthStore(store).attrs["metric"] is False

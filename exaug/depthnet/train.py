@@ -58,6 +58,8 @@ CHECKPOINT = "checkpoint.pt"
 MODEL = "model.pt"
 LOG = "log.jsonl"
 POSE_SOURCES = ("net", "odometry", "residual")
+#: What a resumed run may change: its length and its logging.
+RESUMABLE = ("steps", "epochs", "log_every", "val_every", "checkpoint_every", "val_frames")
 
 #: Named training set-ups.  ``demo``: the small architecture on more worlds of the embedded
 #: generators (``out/depth_train/episodes/{gs,recon,kitti}.zarr``, manifests/runs/depth_train.yaml),
@@ -278,7 +280,9 @@ class Trainer:
     """Owns the data, the model, the optimiser and the log of one ``depth-train`` run."""
 
     def __init__(self, cfg: TrainConfig, out: str | Path, device: str = "cpu", resume: bool = False,
-                 stream=sys.stderr):
+                 stream=sys.stderr, require: dict | None = None):
+        """``require``: config values the caller asked for explicitly (a preset, options); a
+        resumed checkpoint trained with other values is refused instead of silently kept."""
         self.out = Path(out)
         self.device = torch.device(device)
         self.stream = stream
@@ -293,7 +297,15 @@ class Trainer:
                    "init_depth": 0.0}
             saved = TrainConfig(**{**old, **state["config"]})
             # A resumed run keeps its model and data; only the length and logging may change.
-            for k in ("steps", "epochs", "log_every", "val_every", "checkpoint_every", "val_frames"):
+            differ = {k: (getattr(saved, k), v) for k, v in (require or {}).items()
+                      if k not in RESUMABLE and hasattr(saved, k) and getattr(saved, k) != v}
+            if differ:
+                raise StageError(f"{ck_path} was trained with "
+                                 + ", ".join(f"{k}={a!r}" for k, (a, _) in differ.items()) + "; this run asks for "
+                                 + ", ".join(f"{k}={b!r}" for k, (_, b) in differ.items())
+                                 + ": resume it without those options, or start over in another --out "
+                                 "(make depth-train: make clean)")
+            for k in RESUMABLE:
                 setattr(saved, k, getattr(cfg, k))
             cfg = saved
         elif resume:
@@ -319,7 +331,8 @@ class Trainer:
                     c.to(self.device)
         self.n_train = sum(len(d.triplets("train")) for d in self.data)
         if self.n_train == 0:
-            raise StageError("no training triplets: episodes need at least 2*frame_stride+1 frames")
+            strides = ", ".join(f"{d.path.name}: {d.stride}" for d in self.data)
+            raise StageError(f"no training triplets: training episodes need at least 2*stride+1 frames (stride {strides})")
         self.model = DepthModel(cfg)
         residual = cfg.pose_source == "residual"
         self.t_init = typical_step(self.data) if cfg.pose_t_init and not residual else np.zeros(3)

@@ -48,7 +48,7 @@ class DepthStage(Stage):
     PARAMS = {
         "batch": Field("int", default=16, check=lambda x: None if x > 0 else f"a positive batch, got {x}"),
         # Horizontal-flip averaging: unset = on for exaug-official (what the released code does),
-        # off for selfsup (it doubles the cost for a small gain; the training flips its inputs).
+        # off for selfsup (it doubles the cost for a small gain; learned-camera training flips its inputs).
         "flip": Field("bool"),
         "block": Field("int", default=DEFAULT_SHARD_FRAMES,
                        check=lambda x: None if x > 0 and x % DEFAULT_SHARD_FRAMES == 0
@@ -191,8 +191,11 @@ class DepthStage(Stage):
                 if cfg.get("pose_source", "net") == "odometry":
                     metric, src = True, f"depth-train warped with the episodes' metric odometry ({name})"
                 elif cfg.get("pose_source") == "residual":
-                    metric, src = True, ("depth-train warped with the episodes' metric odometry and a learned "
-                                         f"correction held to it (pose weight {cfg.get('pose_weight')}, {name})")
+                    # Without the pose loss nothing holds the correction (and so the scale) to the odometry.
+                    metric = cfg.get("pose_weight", 0) > 0
+                    src = (("depth-train warped with the episodes' metric odometry and a learned correction held "
+                            f"to it (pose weight {cfg.get('pose_weight')}, {name})") if metric else
+                           "none: a residual pose net trained without the pose loss can drift from the odometry's scale")
                 else:
                     metric = cfg.get("pose_weight", 0) > 0
                     src = (f"odometry pose loss during depth-train (weight {cfg.get('pose_weight')}, {name})"

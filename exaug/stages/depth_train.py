@@ -33,7 +33,9 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
     import time
 
-    trainer = Trainer(cfg, out, device=dev, resume=resume)
+    # What the caller asked for must match a resumed checkpoint (a stale preset run is refused).
+    require = {"episodes": cfg.episodes, **{k: v for k, v in options.items() if v is not None}}
+    trainer = Trainer(cfg, out, device=dev, resume=resume, require=require)
     t0 = time.perf_counter()
     summary = trainer.run()
     model = Path(out) / "model.pt"
