@@ -368,6 +368,7 @@ def test_small_arch_trains_exports_under_20_mb_and_serves(tmp_path):
     assert model.stat().st_size <= 20_000_000
     ck = load_checkpoint(model)
     assert ck["inference_only"] and "optimizer" not in ck and "pose" not in ck
+    assert ck["config"]["episodes"] == ["../ep.zarr"]  # no absolute paths in a shippable file
     assert all(v.dtype == torch.float16 for v in ck["encoder"].values() if v.is_floating_point())
     p = DepthPredictor.from_checkpoint(model)
     assert p.encoder.num_ch_enc == [32, 32, 64, 128, 256]

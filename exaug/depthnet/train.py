@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -292,6 +293,9 @@ class Trainer:
             if not resume:
                 raise StageError(f"{ck_path} exists; pass --resume to continue it or choose another --out")
             state = load_checkpoint(ck_path)
+            if "optimizer" not in state:
+                raise StageError(f"{ck_path}: an exported inference checkpoint (no optimiser state) cannot be "
+                                 "resumed; resume from the training run's checkpoint.pt")
             # Checkpoints from before these options were trained with monodepth2's settings.
             old = {"arch": "resnet18", "photo_res": "full", "pose_t_init": False, "pose_t_scale": 0.01,
                    "init_depth": 0.0}
@@ -342,9 +346,6 @@ class Trainer:
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.step = 0
         if state is not None:
-            if "optimizer" not in state:
-                raise StageError(f"{ck_path}: an exported inference checkpoint (no optimiser state) cannot be "
-                                 "resumed; resume from the training run's checkpoint.pt")
             self.model.encoder.load_state_dict(state["encoder"])
             self.model.decoder.load_state_dict(state["decoder"])
             self.model.pose.load_state_dict(state["pose"])
@@ -566,7 +567,10 @@ class Trainer:
         """Write the inference-only checkpoint (float16 depth encoder + decoder, config)."""
         path = Path(path) if path is not None else self.out / MODEL
         half = lambda sd: {k: (v.half() if v.is_floating_point() else v) for k, v in sd.items()}  # noqa: E731
-        state = {"format": "exaug.depth-checkpoint/1", "config": asdict(self.cfg), "step": self.step,
+        # Episode paths relative to the model's folder: a shippable file holds no absolute paths,
+        # so the same training gives the same bytes in any checkout.
+        config = {**asdict(self.cfg), "episodes": [os.path.relpath(p, path.resolve().parent) for p in self.cfg.episodes]}
+        state = {"format": "exaug.depth-checkpoint/1", "config": config, "step": self.step,
                  "encoder": half(self.model.encoder.state_dict()), "decoder": half(self.model.decoder.state_dict()),
                  "inference_only": True}
         tmp = path.with_suffix(".tmp")
