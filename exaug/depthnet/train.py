@@ -179,11 +179,10 @@ class EpisodeFrames:
         """Neighbour offset for this store: ``frame_stride``, or the one nearest ``target_baseline``."""
         if cfg.target_baseline <= 0:
             return cfg.frame_stride
-        steps = []
-        for e in range(self.store.n_episodes):
-            a, b = self.store.episode_bounds(e)
-            steps.append(np.linalg.norm(np.diff(self.pose[a:b, :2], axis=0), axis=1))
-        step = float(np.median(np.concatenate(steps))) if steps and sum(map(len, steps)) else 0.0
+        steps = np.concatenate([np.zeros(0)] + [
+            np.linalg.norm(np.diff(self.pose[slice(*self.store.episode_bounds(e)), :2], axis=0), axis=1)
+            for e in range(self.store.n_episodes)])
+        step = float(np.median(steps)) if len(steps) else 0.0
         if step <= 0:
             return cfg.frame_stride
         return max(cfg.frame_stride, int(round(cfg.target_baseline / step)))
@@ -433,11 +432,12 @@ class Trainer:
                 h, w, imgs_s = H, W, imgs
                 disp_s = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False) if s else disp
             _, depth = disp_to_depth(disp_s, cfg.min_depth, cfg.max_depth)
+            cams = cameras(s, h, w)  # once per scale: both sources share the target's camera
             warped, valid = [], []
             for fid in (-1, 1):
                 T = T_pred[fid]
                 wp, vl = [], []
-                for sp, cam_s in cameras(s, h, w):
+                for sp, cam_s in cams:
                     wp_, vl_ = reproject(imgs_s[fid][sp], depth[sp], T[sp], cam_s)
                     wp.append(wp_)
                     vl.append(vl_)

@@ -42,6 +42,24 @@ ESTIMATORS = ("gt", "selfsup", "exaug-official")
 _PREDICTORS: dict = {}
 
 
+def _selfsup_scale(cfg: dict, name: str) -> tuple[bool, str]:
+    """(metric, how) of a depth-train checkpoint's depth, from its training config.
+
+    Warping with the odometry makes the depth metric by construction; otherwise (the pose
+    net, or a residual correction of the odometry) only the pose loss holds the motion, and
+    so the depth, to the odometry's metres.
+    """
+    source, weight = cfg.get("pose_source", "net"), cfg.get("pose_weight", 0)
+    if source == "odometry":
+        return True, f"depth-train warped with the episodes' metric odometry ({name})"
+    if weight <= 0:
+        return False, f"none: {name} was trained without the odometry pose loss (pose_source {source})"
+    if source == "residual":
+        return True, ("depth-train warped with the episodes' metric odometry and a learned correction held "
+                      f"to it (pose weight {weight}, {name})")
+    return True, f"odometry pose loss during depth-train (weight {weight}, {name})"
+
+
 class DepthStage(Stage):
     name = "depth"
     version = "1"
@@ -187,19 +205,7 @@ class DepthStage(Stage):
             if est == "selfsup":
                 cfg = self._predictor().checkpoint["config"]
                 use_learned = cfg.get("camera_mode", "learned") == "learned"
-                name = Path(self.inputs["checkpoint"].path).name
-                if cfg.get("pose_source", "net") == "odometry":
-                    metric, src = True, f"depth-train warped with the episodes' metric odometry ({name})"
-                elif cfg.get("pose_source") == "residual":
-                    # Without the pose loss nothing holds the correction (and so the scale) to the odometry.
-                    metric = cfg.get("pose_weight", 0) > 0
-                    src = (("depth-train warped with the episodes' metric odometry and a learned correction held "
-                            f"to it (pose weight {cfg.get('pose_weight')}, {name})") if metric else
-                           "none: a residual pose net trained without the pose loss can drift from the odometry's scale")
-                else:
-                    metric = cfg.get("pose_weight", 0) > 0
-                    src = (f"odometry pose loss during depth-train (weight {cfg.get('pose_weight')}, {name})"
-                           if metric else "none: the checkpoint was trained without the odometry pose loss")
+                metric, src = _selfsup_scale(cfg, Path(self.inputs["checkpoint"].path).name)
             else:
                 use_learned = True
                 metric = True
