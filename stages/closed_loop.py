@@ -19,6 +19,13 @@ overrides, or a built-in controller)::
 * ``conditioning``: Fig. 5 (the gap world, exaug.sim.gapworld): which way each condition
   passed the partition (the gap or round it), its minimum body clearance, path and turning.
 * ``robots``: new robots (LoCoBot-like, double-size Vizbot).
+
+With ``experiments.seeds: N`` every trained method drives once per training seed (folders
+``<method>``, ``<method>.s1`` ... ``<method>.s<N-1>``). A table row pools the trials of all its
+seeds: TC / GA / CF / SPL are means over every trial of every seed, and GA, CF and TC carry a
+95 % interval from a two-level bootstrap over seeds and trials (exaug.trainer.stats.interval).
+Table I[b] and the new-robots table also give the paired difference of ExAug (full) minus each
+other method of the pair on GA and CF (stats.paired_difference, trials paired by trial key).
 """
 
 from __future__ import annotations
@@ -74,13 +81,17 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
     """The stages of ``experiments.closed_loops`` (validated by pipeline.manifests.load_closed_loops):
     per experiment and pair, closed_loop_stages(); then one :class:`ClosedLoopTablesStage`.
 
-    ``policy(spec)`` returns the TrainStage of a policy spec ({variant, camera}), adding it to
-    the run's plan once."""
+    ``policy(spec)`` returns the TrainStages of a policy spec ({variant, camera}), one per
+    training seed (seed 0 first), adding them to the run's plan once.  Each seed gets its own
+    trial set: method ``m``'s seed 0 drives into ``<pair>/m`` (a one-seed run's folders are
+    unchanged), seed k into ``<pair>/m.s<k>``; the tables config lists them under the method's
+    ``seeds``."""
     from exaug.pipeline.manifests import ManifestError
     from exaug.sim import gapworld
     from exaug.sim.robot import SimRobot
     from exaug.sim.trials import Settings
     from exaug.stages.navigate import MapStage, NavigateStage, closed_loop_stages
+    from exaug.stages.policy import seed_name
 
     cams = {c["name"]: c for c in target_cameras}
     stages: list[Stage] = []
@@ -99,20 +110,34 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
         except TypeError as err:  # an unknown Settings field
             raise ManifestError(run_file, f"experiments.closed_loops.{exp}.settings", str(err)) from None
         exp_cfg = {"table": e["table"], "settings": Settings.from_json(settings).to_json(), "pairs": []}
-        for p in e["pairs"]:
-            inputs, methods = {}, []
+        for i, p in enumerate(e["pairs"]):
+            inputs, methods, conditions = {}, [], {}
+            taken = set(p["policies"]) | set(e["baselines"])
             for m, spec in p["policies"].items():
-                st = policy(spec)
-                inputs[m] = Input(st.out, producer=st)  # the run folder: the runner checks its report
+                sts = policy(spec)
+                sts = list(sts) if isinstance(sts, (list, tuple)) else [sts]
+                folders = [seed_name(m, k) for k in range(len(sts))]
+                for f in folders[1:]:
+                    if f in taken:  # another method of the pair is named like this seed's folder
+                        raise ManifestError(run_file, f"experiments.closed_loops.{exp}.pairs[{i}].policies.{f}",
+                                            f"expected a method name other than {f!r}: training seed "
+                                            f"{folders.index(f)} of {m!r} drives into that folder")
+                    taken.add(f)
+                for f, st in zip(folders, sts):
+                    inputs[f] = Input(st.out, producer=st)  # the run folder: the runner checks its report
+                    if p["conditions"].get(m):
+                        conditions[f] = p["conditions"][m]
                 train_cam = cams.get(spec["camera"]) if spec["camera"] else None
                 methods.append({"name": m, "kind": "policy", "variant": spec["variant"], "camera": spec["camera"],
                                 "train_mount_z": train_cam["mount"]["xyz"][2] if train_cam else None,
-                                "condition": dict(e["conditioning"], **(p["conditions"].get(m) or {}))})
-            methods += [{"name": b, "kind": "baseline"} for b in e["baselines"]]
+                                "condition": dict(e["conditioning"], **(p["conditions"].get(m) or {})),
+                                "seeds": folders})
+            # a built-in controller has no training variance: one trial set
+            methods += [{"name": b, "kind": "baseline", "seeds": [b]} for b in e["baselines"]]
             robot = SimRobot.from_manifests(p["robot_file"], p["camera_file"])
             st_pair = closed_loop_stages(out / "closed_loop" / exp / p["name"], inputs, p["robot_file"],
                                          p["camera_file"], settings=settings, conditioning=e["conditioning"],
-                                         baselines=tuple(e["baselines"]), conditions=p["conditions"],
+                                         baselines=tuple(e["baselines"]), conditions=conditions,
                                          tag=f"{exp}/{p['name']}")
             stages += st_pair
             for s in st_pair:
@@ -139,6 +164,80 @@ def _paper(t) -> list[str]:
     return ["–", "–", "–"] if t is None else [f"{v:.3f}" for v in t]
 
 
+def _cell(s: dict, k: str) -> str:
+    """``0.44 [0.30, 0.58]``: a pooled row's mean of metric ``k`` and its 95 % interval."""
+    from exaug.trainer import stats
+
+    return stats.format_cell({"mean": s[k], **s["ci"][k]}, digits=2)
+
+
+#: The metrics whose cells carry an interval, and those the significance lines compare.
+CI_METRICS = ("GA", "CF", "TC")
+DIFF_METRICS = ("GA", "CF")
+
+
+def _folders(m: dict) -> list[str]:
+    """The trial-set folders of method ``m``, one per training seed, seed 0 first."""
+    return list(m.get("seeds") or [m["name"]])
+
+
+def pooled(seeds: list[tuple[str, dict]]) -> dict:
+    """A table row of one method from its seeds' trials (``[(folder, {trial key: row})]``, rows
+    as in a NavigateStage's summary.json ``trials``): exaug.sim.metrics.summarise over every
+    trial of every seed, plus ``seeds``, ``ci`` ({GA, CF, TC: {lo, hi}}, 95 %, bootstrap over
+    seeds and trials) and ``per_seed`` (each seed's means)."""
+    from exaug.sim.metrics import summarise
+    from exaug.trainer import stats
+
+    s = summarise([r for _f, rows in seeds for r in rows.values()])
+    s["seeds"] = len(seeds)
+    s["ci"] = {}
+    for k in CI_METRICS:
+        iv = stats.interval([np.array([float(r[k]) for r in rows.values()]) for _f, rows in seeds])
+        s["ci"][k] = {"lo": iv["lo"], "hi": iv["hi"]}
+    s["per_seed"] = [{"folder": f, "trials": len(rows),
+                      **{k: float(np.mean([float(r[k]) for r in rows.values()])) for k in ("GA", "CF", "TC", "SPL")}}
+                     for f, rows in seeds]
+    return s
+
+
+def paired_seeds(a: list[tuple[str, dict]], b: list[tuple[str, dict]], metric: str) -> dict | None:
+    """stats.paired_difference of ``metric`` between two methods' seeds (as :func:`pooled` takes
+    them) on the trials they share, paired by trial key (methods of one pair drive the same
+    worlds and trials).  Seed k pairs with seed k; a one-seed side (a baseline: no training
+    variance) is tiled across the other's seeds; with two different seed counts the first
+    min(S_a, S_b) pair.  None when they share no trial."""
+    from exaug.trainer import stats
+
+    ra, rb = [rows for _f, rows in a], [rows for _f, rows in b]
+    if len(ra) != len(rb):
+        if len(rb) == 1:
+            rb = rb * len(ra)
+        elif len(ra) == 1:
+            ra = ra * len(rb)
+        else:
+            n = min(len(ra), len(rb))
+            ra, rb = ra[:n], rb[:n]
+    xa, xb = [], []
+    for ta, tb in zip(ra, rb):
+        keys = sorted(set(ta) & set(tb))
+        if keys:
+            xa.append(np.array([float(ta[k][metric]) for k in keys]))
+            xb.append(np.array([float(tb[k][metric]) for k in keys]))
+    return stats.paired_difference(xa, xb) if xa else None
+
+
+def _diff_text(d: dict) -> str:
+    return (f"{d['mean']:+.2f} [{d['lo']:.2f}, {d['hi']:.2f}] "
+            f"({'significant' if d['significant'] else 'not significant'})")
+
+
+SIGNIFICANCE_NOTE = ("Significance: ExAug (full) minus each other method of the same pair, paired by trial "
+                     "(the same worlds, starts and obstacles), 95 % bootstrap over training seeds and trials; "
+                     "a baseline's single trial set is paired with every seed; significant when the interval "
+                     "excludes 0.")
+
+
 def method_label(m: dict) -> str:
     if m["kind"] == "baseline":
         return BASELINE_LABEL.get(m["name"], m["name"])
@@ -149,13 +248,18 @@ def method_label(m: dict) -> str:
 class ClosedLoopTablesStage(Stage):
     """Table I[b] / Table II / Fig. 5 / new robots of ``experiments.closed_loops``, beside the paper's.
 
-    ``inputs``: ``<experiment>/<pair>/<method>`` -> NavigateStage outputs, ``maps:<experiment>/<pair>``
-    -> MapStage outputs.  ``config``: {"experiments": {name: {table, settings, pairs: [{name, label,
-    robot (SimRobot json), camera_mount_z, methods: [{name, kind, variant, camera, train_mount_z,
-    condition}]}]}}}."""
+    ``inputs``: ``<experiment>/<pair>/<folder>`` -> NavigateStage outputs (one folder per training
+    seed of a method), ``maps:<experiment>/<pair>`` -> MapStage outputs.  ``config``:
+    {"experiments": {name: {table, settings, pairs: [{name, label, robot (SimRobot json),
+    camera_mount_z, methods: [{name, kind, variant, camera, train_mount_z, condition, seeds:
+    [folder, ...] (default [name])}]}]}}}.
+
+    tables.json: {experiment: [row, ...], "significance": {experiment: [difference, ...]}}; a
+    row of cameras / heights / robots has the pooled means, ``trials``, ``seeds``, ``ci`` and
+    ``per_seed`` (see :func:`pooled`)."""
 
     name = "closed-loop-tables"
-    version = "2"
+    version = "3"  # rows pool every training seed, with 95 % intervals and significance lines
 
     def partitions(self):
         return ["tables"]
@@ -163,18 +267,53 @@ class ClosedLoopTablesStage(Stage):
     def _summary(self, exp, pair, method) -> dict:
         return json.loads((Path(self.inputs[f"{exp}/{pair}/{method}"].path) / "summary.json").read_text())
 
+    def _seed_rows(self, exp, pair, m: dict, kind: str | None = None) -> list[tuple[str, dict]]:
+        """``[(folder, {trial key: row})]`` of method ``m``, one per training seed (seed 0 first);
+        the rows are its summary.json's ``trials`` (GA, CF, TC, SPL, ..., ``kind``: the world
+        kind summary.json's per-kind summary groups by), only those of world kind ``kind`` when
+        given; a seed with no such trial is left out."""
+        out = []
+        for f in _folders(m):
+            rows = self._summary(exp, pair, f).get("trials") or {}
+            rows = {k: r for k, r in sorted(rows.items()) if kind is None or r.get("kind") == kind}
+            if rows:
+                out.append((f, rows))
+        return out
+
+    def _significance(self, where: str, p: dict, seeds: dict[str, list], doc_row: dict) -> tuple[list, list]:
+        """Markdown lines and tables.json entries of ExAug (full) minus each other method of pair
+        ``p`` (``seeds``: method name -> its _seed_rows)."""
+        ref = next((m for m in p["methods"] if m.get("variant") == "full" and seeds.get(m["name"])), None)
+        lines, js = [], []
+        if ref is None:
+            return lines, js
+        for m in p["methods"]:
+            if m is ref or not seeds.get(m["name"]):
+                continue
+            ds = {k: paired_seeds(seeds[ref["name"]], seeds[m["name"]], k) for k in DIFF_METRICS}
+            ds = {k: d for k, d in ds.items() if d is not None}
+            if not ds:
+                continue
+            lines.append(f"- {where}: {method_label(ref)} − {method_label(m)}: "
+                         + "; ".join(f"{k} {_diff_text(d)}" for k, d in ds.items()))
+            js.append({**doc_row, "pair": p["name"], "reference": ref["name"], "method": m["name"], **ds})
+        return lines, js
+
     def _trials(self, exp, pair, method) -> list[dict]:
         d = Path(self.inputs[f"{exp}/{pair}/{method}"].path) / "trials"
         return [json.loads((t / "trial.json").read_text()) for t in sorted(d.iterdir()) if (t / "trial.json").is_file()]
 
     def process(self, key, work):
-        sections, doc = [], {}
+        sections, doc, sig = [], {}, {}
         for exp, e in self.config["experiments"].items():
             fn = {"cameras": self._cameras, "heights": self._heights, "conditioning": self._conditioning,
                   "robots": self._robots}[e["table"]]
             md, js = fn(exp, e, work)
+            if isinstance(js, tuple):  # (rows, significance)
+                js, sig[exp] = js
             sections.append(md)
             doc[exp] = js
+        doc["significance"] = sig
         (work / "tables.md").write_text("\n\n".join(sections) + "\n")
         (work / "tables.json").write_text(json.dumps(doc, indent=1))
         return PartResult(counts={"items_in": len(self.inputs), "items_out": len(sections)})
@@ -188,41 +327,53 @@ class ClosedLoopTablesStage(Stage):
     # -- Table I[b]
     def _cameras(self, exp, e, work):
         kinds = e["settings"]["kinds"]
-        lines = [f"### {exp}: Table I[b] analogue (closed loop per camera type; trials per row as shown)", "",
-                 "| Env. | Method | Cam. type | trials | TC | GA | CF | SPL | paper TC | paper GA | paper CF |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|"]
-        js = []
+        lines = [f"### {exp}: Table I[b] analogue (closed loop per camera type; every trial of every training "
+                 "seed pooled, 95 % intervals)", "",
+                 "| Env. | Method | Cam. type | seeds | trials | TC | GA | CF | SPL | paper TC | paper GA | paper CF |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        js, sig_md, sig = [], [], []
         for kind in kinds:
             env = KIND_ENV.get(kind, kind)
             for p in e["pairs"]:
+                seeds = {}
                 for m in p["methods"]:
-                    s = self._summary(exp, p["name"], m["name"])["summary"].get(kind, {})
-                    if not s.get("trials"):
+                    seeds[m["name"]] = self._seed_rows(exp, p["name"], m, kind)
+                    if not seeds[m["name"]]:
                         continue
+                    s = pooled(seeds[m["name"]])
                     paper = PAPER_TABLE_B.get((env, "ExAug", p["label"])) if m.get("variant") == "full" else None
                     if m.get("variant") == "dvmpc":
                         paper = PAPER_TABLE_B.get((env, "DVMPC", p["label"]))
-                    lines.append(f"| {env} | {method_label(m)} | {p['label']} | {s['trials']} | {_f(s['TC'])} | "
-                                 f"{_f(s['GA'])} | {_f(s['CF'])} | {_f(s['SPL'])} | " + " | ".join(_paper(paper)) + " |")
+                    lines.append(f"| {env} | {method_label(m)} | {p['label']} | {s['seeds']} | {s['trials']} | "
+                                 f"{_cell(s, 'TC')} | {_cell(s, 'GA')} | {_cell(s, 'CF')} | {_f(s['SPL'])} | "
+                                 + " | ".join(_paper(paper)) + " |")
                     js.append({"env": env, "pair": p["name"], "camera": p["label"], "method": m["name"], **s,
                                "paper": paper})
+                md, sj = self._significance(f"{env}, {p['label']}", p, seeds, {"env": env, "kind": kind})
+                sig_md += md
+                sig += sj
             ran_dvmpc = any(m.get("variant") == "dvmpc" for p in e["pairs"] for m in p["methods"])
             if not ran_dvmpc and any(k[0] == env and k[1] == "DVMPC" for k in PAPER_TABLE_B):
-                lines.append(f"| {env} | DVMPC (not run here) | spherical | – | – | – | – | – | "
+                lines.append(f"| {env} | DVMPC (not run here) | spherical | – | – | – | – | – | – | "
                              + " | ".join(_paper(PAPER_TABLE_B[(env, 'DVMPC', 'spherical')])) + " |")
-        return "\n".join(lines), js
+        if sig_md:
+            lines += ["", SIGNIFICANCE_NOTE, "", *sig_md]
+        return "\n".join(lines), (js, sig)
 
     # -- Table II
     def _heights(self, exp, e, work):
         lines = [f"### {exp}: Table II analogue (camera height; every world kind together)", "",
-                 "| Method | Configuration | saw this height | trials | TC | GA | CF | SPL | paper row | "
+                 "| Method | Configuration | saw this height | seeds | trials | TC | GA | CF | SPL | paper row | "
                  "paper TC | paper GA | paper CF |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         js = []
         for p in e["pairs"]:
             z = float(p["camera_mount_z"])
             for m in p["methods"]:
-                s = self._summary(exp, p["name"], m["name"])["summary"]["all"]
+                seeds = self._seed_rows(exp, p["name"], m)
+                if not seeds:
+                    continue
+                s = pooled(seeds)
                 saw = None if m["kind"] == "baseline" or m["train_mount_z"] is None else \
                     abs(float(m["train_mount_z"]) - z) < 1e-6
                 row = None
@@ -232,8 +383,8 @@ class ClosedLoopTablesStage(Stage):
                     row = "DVMPC"  # the paper's policy trained without the target height
                 paper = PAPER_TABLE_II.get((row, round(z, 1))) if row else None
                 lines.append(f"| {method_label(m)} | {p['label']} | {'–' if saw is None else ('yes' if saw else 'no')} | "
-                             f"{s['trials']} | {_f(s['TC'])} | {_f(s['GA'])} | {_f(s['CF'])} | {_f(s['SPL'])} | "
-                             f"{row or '–'} | " + " | ".join(_paper(paper)) + " |")
+                             f"{s['seeds']} | {s['trials']} | {_cell(s, 'TC')} | {_cell(s, 'GA')} | {_cell(s, 'CF')} | "
+                             f"{_f(s['SPL'])} | {row or '–'} | " + " | ".join(_paper(paper)) + " |")
                 js.append({"pair": p["name"], "configuration": p["label"], "camera_z_m": z, "method": m["name"],
                            "saw_height": saw, **s, "paper_row": row, "paper": paper})
         lines += ["", "The paper's Table II compares ExAug, trained once per camera height, with DVMPC, "
@@ -248,9 +399,9 @@ class ClosedLoopTablesStage(Stage):
 
         lines = [f"### {exp}: Fig. 5 analogue (robot conditioning in the gap world: gap "
                  f"{gapworld.GAP_WIDTH:.2f} m wide, a way round {gapworld.ROUND_WIDTH:.1f} m wide)", "",
-                 "| Pair | Method | r_s (m) | ω_l (rad/s) | trial | way past the partition | crossing y (m) | "
+                 "| Pair | Method | seed | r_s (m) | ω_l (rad/s) | trial | way past the partition | crossing y (m) | "
                  "min body clearance (m) | GA | CF | path (m) | time (s) | mean abs ω | max abs Δω per step |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         js = []
         sw = None
         for p in e["pairs"]:
@@ -260,7 +411,7 @@ class ClosedLoopTablesStage(Stage):
                 cond = m.get("condition") or {}
                 rs = float(cond.get("radius") or robot.radius)
                 wl = float(cond.get("w_limit") or robot.w_max)
-                for t in self._trials(exp, p["name"], m["name"]):
+                for seed, t in ((k, t) for k, f in enumerate(_folders(m)) for t in self._trials(exp, p["name"], f)):
                     pose = np.asarray(t["log"]["pose"], np.float64)
                     cmd = np.asarray(t["log"]["cmd"], np.float64).reshape(-1, 2)
                     if sw is None or t["spec"]["obstacles"]:
@@ -270,14 +421,15 @@ class ClosedLoopTablesStage(Stage):
                     w = cmd[:, 1] if len(cmd) else np.zeros(1)
                     dw = float(np.abs(np.diff(w)).max()) if len(w) > 1 else 0.0
                     met = t["metrics"]
-                    row = {"pair": p["name"], "method": m["name"], "trial": t["key"], "r_s": rs, "w_l": wl,
+                    row = {"pair": p["name"], "method": m["name"], "seed": seed, "folder": _folders(m)[seed],
+                           "trial": t["key"], "r_s": rs, "w_l": wl,
                            "way": way["way"], "crossing_y_m": way["y_m"],
                            "min_body_clearance_m": round(float(clear), 3) if math.isfinite(clear) else None,
                            "GA": met["GA"], "CF": met["CF"], "path_length_m": met["path_length_m"],
                            "time_s": met["time_s"], "mean_abs_w": float(np.abs(w).mean()), "max_abs_dw": dw}
                     js.append(row)
                     paths.setdefault(f"{m['name']} (r_s {rs:g}, w_l {wl:g})", pose[:, :2])
-                    lines.append(f"| {p['label']} | {method_label(m)} {m['name']} | {rs:g} | {wl:g} | {t['key']} | "
+                    lines.append(f"| {p['label']} | {method_label(m)} {m['name']} | {seed} | {rs:g} | {wl:g} | {t['key']} | "
                                  f"{way['way']} | {_f(way['y_m'])} | {_f(row['min_body_clearance_m'])} | "
                                  f"{int(met['GA'])} | {int(met['CF'])} | {met['path_length_m']:.1f} | "
                                  f"{met['time_s']:.1f} | {row['mean_abs_w']:.2f} | {dw:.2f} |")
@@ -294,26 +446,36 @@ class ClosedLoopTablesStage(Stage):
 
             write_png(work / f"paths_{exp}_{p['name']}.png", img)
         lines += ["", f"Paper (Fig. 5, qualitative): {PAPER_FIG5['radius']}; {PAPER_FIG5['w_limit']}.",
-                  f"Paths: paths_{exp}_<pair>.png (this folder). The body clearance is the physical robot's "
+                  f"Paths: paths_{exp}_<pair>.png (this folder; each condition's first trial of seed 0). The body clearance is the physical robot's "
                   "(its own radius), whatever r_s the policy was told."]
         return "\n".join(lines), js
 
     # -- new robots
     def _robots(self, exp, e, work):
         lines = [f"### {exp}: new robots (every world kind together)", "",
-                 "| Robot | r (m) | v_max (m/s) | ω_max (rad/s) | camera z (m) | Method | trials | TC | GA | CF | SPL |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|"]
-        js = []
+                 "| Robot | r (m) | v_max (m/s) | ω_max (rad/s) | camera z (m) | Method | seeds | trials | TC | GA | CF "
+                 "| SPL |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        js, sig_md, sig = [], [], []
         for p in e["pairs"]:
             r = p["robot"]
+            seeds = {}
             for m in p["methods"]:
-                s = self._summary(exp, p["name"], m["name"])["summary"]["all"]
+                seeds[m["name"]] = self._seed_rows(exp, p["name"], m)
+                if not seeds[m["name"]]:
+                    continue
+                s = pooled(seeds[m["name"]])
                 lines.append(f"| {p['label']} | {r['radius']:g} | {r['v_max']:g} | {r['w_max']:g} | "
-                             f"{p['camera_mount_z']:g} | {method_label(m)} | {s['trials']} | {_f(s['TC'])} | "
-                             f"{_f(s['GA'])} | {_f(s['CF'])} | {_f(s['SPL'])} |")
+                             f"{p['camera_mount_z']:g} | {method_label(m)} | {s['seeds']} | {s['trials']} | "
+                             f"{_cell(s, 'TC')} | {_cell(s, 'GA')} | {_cell(s, 'CF')} | {_f(s['SPL'])} |")
                 js.append({"pair": p["name"], "robot": r["name"], "method": m["name"], **s})
+            md, sj = self._significance(p["label"], p, seeds, {"robot": r["name"]})
+            sig_md += md
+            sig += sj
+        if sig_md:
+            lines += ["", SIGNIFICANCE_NOTE, "", *sig_md]
         lines += ["", f"Paper: {PAPER_ROBOTS}."]
-        return "\n".join(lines), js
+        return "\n".join(lines), (js, sig)
 
 
 def _gap_world(obstacles):

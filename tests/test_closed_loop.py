@@ -207,7 +207,11 @@ def test_the_tables_stage_puts_the_papers_figures_beside_the_matching_rows(tmp_p
         d.mkdir(parents=True)
         row = {"trials": 2, "GA": 0.5, "CF": 1.0, "TC": tc, "SPL": 0.4, "time_s": 10.0, "path_length_m": 4.0,
                "collisions": 0}
-        (d / "summary.json").write_text(json.dumps({"summary": {"all": row, "gs": row}}))
+        # the per-trial rows the tables pool (a NavigateStage's summary.json "trials"), averaging to ``row``
+        trials = {f"gs-00-t{t}": dict(row, GA=float(t), kind="gs", novel=True) for t in (0, 1)}
+        for r in trials.values():
+            del r["trials"]
+        (d / "summary.json").write_text(json.dumps({"trials": trials, "summary": {"all": row, "gs": row}}))
         return Input(d)
 
     methods = [{"name": "exaug", "kind": "policy", "variant": "full", "camera": "theta_s_spherical",
