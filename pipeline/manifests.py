@@ -563,6 +563,8 @@ RUN_SCHEMA = {
 #: The paper's offline evaluation (Table I[a], I[c], Fig. 6) as run by ``exaug run``.
 EXPERIMENTS_SCHEMA = {
     "robot": Field("path", required=True),  # the held-out evaluation robot (Vizbot role)
+    # training seeds per method (params.train.seed + k): tables give means with 95 % intervals
+    "seeds": Field("int", default=1, check=lambda x: None if x >= 1 else f"an integer >= 1, got {x!r}"),
     "table_a": Field("mapping"),
     "table_c": Field("mapping"),
     "conditioning": Field("mapping"),
@@ -719,6 +721,9 @@ TABLE_C_SCHEMA = {
     "train_camera": Field("str", required=True),
     "eval_camera": Field("path", required=True),
     "subsets": Field("any", default=ALL_SUBSETS),
+    # score on table_a's true views of its evaluation datasets (the paper's setting) instead of
+    # eval_camera's renders of the training datasets' held-out episodes
+    "true_views": Field("bool", default=False),
 }
 CONDITIONING_SCHEMA = {
     "radii": Field("list[float]", default=[0.1, 0.4, 0.7, 1.0]),
@@ -782,6 +787,9 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
                                 f"expected one of the run's target cameras ({', '.join(camera_names)}), "
                                 f"got {t['train_camera']!r}")
         t["eval_camera"] = load_camera(t["eval_camera"])
+        if key == "table_c" and t["true_views"] and not (e["table_a"] or {}).get("eval_datasets"):
+            raise ManifestError(run_file, "experiments.table_c.true_views", "expected experiments.table_a."
+                                "eval_datasets (the true views Table I[c] is scored on)")
         subsets = t.get("subsets", [t.get("imitation_datasets")])
         if not isinstance(subsets, list) or not all(isinstance(x, list) and x for x in subsets):
             raise ManifestError(run_file, f"experiments.{key}.subsets", "expected a list of dataset-name lists")

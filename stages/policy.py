@@ -39,6 +39,12 @@ SOURCE_CAMERA = "source"
 NEAR_RADII = (0.1, 0.4, 0.7, 1.0)
 
 
+def seed_name(name: str, k: int) -> str:
+    """The TrainStage name of training seed ``k`` of policy ``name``: seed 0 keeps the name (a run
+    of one seed is unchanged), seed k > 0 trains with params.train.seed + k into ``name.s<k>``."""
+    return name if k == 0 else f"{name}.s{k}"
+
+
 def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: list[dict], train: dict,
                       shard: Callable[[dict | None, str, str], Input], device: str = "cpu",
                       truth: Callable[[dict, str, object], Input] | None = None) -> list[Stage]:
@@ -57,9 +63,13 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
     scored through the evaluation camera's renders of the training datasets' held-out episodes."""
     policies: dict[str, TrainStage] = {}
     ds_weights = ex.get("dataset_weights") or {}
+    n_seeds = int(ex.get("seeds") or 1)
+    seeds: dict[str, list[str]] = {}  # a policy's name -> the names of its training seeds (itself first)
+    base_seed = int(train.get("seed") or 0)
 
     def policy(name: str, variant: str, camera: str, sets: list[str], steps: int | None = None,
-               dataset_weights: dict | None = None, cam: dict | None = None) -> str:
+               dataset_weights: dict | None = None, cam: dict | None = None, n: int | None = None) -> str:
+        """Add the ``n`` (default: the run's ``seeds``) training seeds of one policy, once; its name."""
         if name not in policies:
             inputs, weights = {}, {}
             dw = ds_weights if dataset_weights is None else dataset_weights
@@ -68,25 +78,37 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 inputs[f"shard:{camera}/{ds}"] = shard(cam, camera, ds)
                 if ds in dw:
                     weights[f"shard:{camera}/{ds}"] = float(dw[ds])
-            cfg = {"variant": variant, "train": dict(train, **({"steps": steps} if steps else {}))}
-            if weights:
-                cfg["weights"] = weights
-            st = TrainStage(out / "train" / name, inputs=inputs, config=cfg, label=f"train:{name}")
-            st.device = device
-            policies[name] = st
+            seeds[name] = []
+            for k in range(n or n_seeds):
+                cfg = {"variant": variant, "train": dict(train, **({"steps": steps} if steps else {}),
+                                                         **({"seed": base_seed + k} if k else {}))}
+                if weights:
+                    cfg["weights"] = weights
+                sname = seed_name(name, k)
+                st = TrainStage(out / "train" / sname, inputs=inputs, config=cfg, label=f"train:{sname}")
+                st.device = device
+                policies[sname] = st
+                seeds[name].append(sname)
         return name
 
-    def dvmpc_policy(sets: list[str]) -> TrainStage:
-        """The run's DVMPC baseline (stages/dvmpc.py) on the source views of ``sets``, added once."""
-        if "dvmpc" not in policies:
+    def dvmpc_policy(sets: list[str]) -> list[TrainStage]:
+        """The run's DVMPC baseline (stages/dvmpc.py) on the source views of ``sets``, one stage per
+        training seed, added once."""
+        if "dvmpc" not in seeds:
             from exaug.stages.dvmpc import DVMPCStage, dvmpc_settings
 
-            st = DVMPCStage(out / "train" / "dvmpc", label="train:dvmpc",
-                            inputs={f"shard:{SOURCE_CAMERA}/{ds}": shard(None, SOURCE_CAMERA, ds) for ds in sets},
-                            config={"dvmpc": dvmpc_settings(ex["dvmpc"], train)})
-            st.device = device
-            policies["dvmpc"] = st
-        return policies["dvmpc"]
+            settings = dvmpc_settings(ex["dvmpc"], train)
+            seeds["dvmpc"] = []
+            for k in range(n_seeds):
+                sname = seed_name("dvmpc", k)
+                cfg = dict(settings, **({"seed": int(settings.get("seed") or 0) + k} if k else {}))
+                st = DVMPCStage(out / "train" / sname, label=f"train:{sname}",
+                                inputs={f"shard:{SOURCE_CAMERA}/{ds}": shard(None, SOURCE_CAMERA, ds) for ds in sets},
+                                config={"dvmpc": cfg})
+                st.device = device
+                policies[sname] = st
+                seeds["dvmpc"].append(sname)
+        return [policies[n] for n in seeds["dvmpc"]]
 
     methods, ablation, cond = [], [], None
     variants: dict[str, str] = {}  # Table I[a] variant -> its policy's name
@@ -109,8 +131,8 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 camera = SOURCE_CAMERA if on_source else tcam
                 sets = a["imitation_datasets"] if variant == "imitation" else datasets
                 name = variant if on_source else f"{variant}-{tcam}"
-                rows.append({"label": label, "policy": policy(name, variant, camera, sets, n,
-                                                              cam=None if on_source else tdict)})
+                rows.append({"label": label, "policies": seeds[policy(name, variant, camera, sets, n,
+                                                                      cam=None if on_source else tdict)]})
                 vs[variant] = name
             tables[setting] = (rows, vs)
         methods, variants = tables.get("cross", ([], {}))
@@ -131,7 +153,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             dvmpc_policy(a["imitation_datasets"])
             for rows in (methods, methods_paper):
                 if rows:
-                    rows.insert(2, {"label": "DVMPC", "policy": "dvmpc"})
+                    rows.insert(2, {"label": "DVMPC", "policies": seeds["dvmpc"]})
             variants["dvmpc"] = "dvmpc"
         if train_cam:
             for ds in datasets:
@@ -140,11 +162,12 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             # the probe: the cross-camera table's full ExAug when the run has it, else the paper setting's
             c = ex["conditioning"]
             pcam, pdict = (train_cam, None) if train_cam else (cam_p, a["eval_camera"])
-            probe = f"full-{pcam}"
+            probe = seeds[f"full-{pcam}"]
             if c.get("steps") or c.get("dataset_weights"):
-                probe = policy(f"full-{pcam}-conditioning", "full", pcam, datasets,
-                               c.get("steps") or n, c.get("dataset_weights"), cam=pdict)
-            cond = {"radii": c["radii"], "w_limits": c["w_limits"], "policy": probe}
+                probe = seeds[policy(f"full-{pcam}-conditioning", "full", pcam, datasets,
+                                     c.get("steps") or n, c.get("dataset_weights"), cam=pdict)]
+            # every training seed of the probe policy is probed (Fig. 6 with an interval over seeds)
+            cond = {"radii": c["radii"], "w_limits": c["w_limits"], "policies": probe}
             if not train_cam:
                 cond["shards"] = "eval_p:"  # probed on the true views (default: the cross-camera shards)
     if ex.get("table_c"):
@@ -152,10 +175,13 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         cam_c = c["eval_camera"]["name"]
         for sub in c["subsets"]:
             tag = "+".join(sub)
-            ablation.append({"datasets": list(sub),
-                             "policy": policy(f"full-{c['train_camera']}-{tag}", "full", c["train_camera"], sub)})
-        for ds in datasets:
-            eval_inputs[f"eval_c:{ds}"] = shard(c["eval_camera"], cam_c, ds)
+            ablation.append({"datasets": list(sub), "policies": seeds[policy(f"full-{c['train_camera']}-{tag}", "full",
+                                                                             c["train_camera"], sub)]})
+        if c.get("true_views"):
+            cam_c = cam_p  # scored on table_a's true views (eval_p:), as the paper's Table I[c]
+        else:
+            for ds in datasets:
+                eval_inputs[f"eval_c:{ds}"] = shard(c["eval_camera"], cam_c, ds)
     inputs = dict(eval_inputs)
     for name, st in policies.items():
         inputs[f"policy:{name}"] = Input(st.out, producer=st)
@@ -170,7 +196,8 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         il_sets = ex["table_a"]["imitation_datasets"] if ex.get("table_a") else \
             [d for d in datasets if d == "gs"] or list(datasets)
 
-        def cl_policy(spec: dict) -> "TrainStage":
+        def cl_policy(spec: dict) -> list["TrainStage"]:
+            """The TrainStages of a policy spec, one per training seed (seed 0 first)."""
             variant = spec["variant"]
             if variant == "dvmpc":
                 if ex.get("dvmpc") is None:
@@ -180,8 +207,8 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                                         "a pair's policy is dvmpc: expected experiments.dvmpc (its settings)")
                 return dvmpc_policy(il_sets)  # Table I[a]'s when the run has one
             camera = spec["camera"] or SOURCE_CAMERA
-            return policies[policy(policy_name(spec), variant, camera,
-                                   il_sets if variant == "imitation" else datasets, n_a)]
+            name = policy(policy_name(spec), variant, camera, il_sets if variant == "imitation" else datasets, n_a)
+            return [policies[n] for n in seeds[name]]
 
         closed += closed_loops_stages(ex["closed_loops"], out, cl_policy, target_cameras,
                                       next(iter(ex["closed_loops"].values()))["file"])
@@ -193,6 +220,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         config={"robot": {"name": robot["name"], "radius": robot["radius"], "w_max": robot["w_max"]},
                 "methods": methods, "ablation": ablation, "conditioning": cond,
                 "settings": dict(ex.get("evaluate") or {}), "camera_a": cam_a, "camera_c": cam_c,
+                **({"table_c_true_views": True} if (ex.get("table_c") or {}).get("true_views") else {}),
                 **({"methods_paper": methods_paper, "camera_paper": cam_p} if methods_paper else {})})
     return [*policies.values(), evaluate, *closed]
 
@@ -265,7 +293,7 @@ class EvaluateStage(Stage):
     """
 
     name = "evaluate"
-    version = "1"
+    version = "2"  # methods with several training seeds; intervals
 
     def partitions(self):
         return ["tables"]
@@ -285,15 +313,16 @@ class EvaluateStage(Stage):
         c = self.config
 
         def rows(spec):
-            return [dict(m) if "kind" in m else {"label": m["label"], "run": self._run(m["policy"])} for m in spec]
+            return [dict(m) if "kind" in m else {"label": m["label"], "runs": [self._run(n) for n in m["policies"]]}
+                    for m in spec]
 
         common = dict(c["settings"], robot=c["robot"])
         methods = rows(c["methods"])
         cond = c.get("conditioning")
         cond_on = (cond or {}).get("shards", "eval_a:")
-        cond_cfg = {k: v for k, v in cond.items() if k not in ("policy", "shards")} if cond else None
+        cond_cfg = {k: v for k, v in cond.items() if k not in ("policies", "shards")} if cond else None
         if cond:
-            cond_cfg["run"] = self._run(cond["policy"])
+            cond_cfg["runs"] = [self._run(n) for n in cond["policies"]]
         res_p = res_a = res_c = None
         if c.get("methods_paper"):
             # every episode of an evaluation dataset is held out: its worlds trained no policy
@@ -303,16 +332,20 @@ class EvaluateStage(Stage):
         if self._shards("eval_a:"):
             res_a = evaluate(dict(common, out=str(work / "a"), shards=self._shards("eval_a:"), methods=methods,
                                   conditioning=cond_cfg if cond_on == "eval_a:" else None), worlds=worlds)
-        ablation = [{"datasets": a["datasets"], "run": self._run(a["policy"])} for a in c["ablation"]]
-        if self._shards("eval_c:"):
+        ablation = [{"datasets": a["datasets"], "runs": [self._run(n) for n in a["policies"]]} for a in c["ablation"]]
+        if ablation and c.get("table_c_true_views"):
+            res_c = evaluate(dict(common, out=str(work / "c"), shards=self._shards("eval_p:"), split="all",
+                                  dataset_ablation=ablation), worlds=worlds)
+        elif self._shards("eval_c:"):
             res_c = evaluate(dict(common, out=str(work / "c"), shards=self._shards("eval_c:"),
                                   dataset_ablation=ablation), worlds=worlds)
-        result = dict(res_a) if res_a else dict(res_p, table_a=[], shards=[])
+        result = dict(res_a) if res_a else dict(res_p, table_a=[], shards=[], significance_a=[])
         result.pop("conditioning", None)
         for res in (res_a, res_p):
             if res and res.get("conditioning"):
                 result["conditioning"] = res["conditioning"]
         result["table_c"] = res_c["table_c"] if res_c else []
+        result["significance_c"] = res_c["significance_c"] if res_c else []
         result["shards_table_c"] = res_c["shards"] if res_c else []
         cameras = {"table_a": c.get("camera_a"), "table_c": c.get("camera_c")}
         if res_p:
@@ -320,6 +353,7 @@ class EvaluateStage(Stage):
 
             cameras["table_a_paper"] = c.get("camera_paper")
             result.update(table_a_paper=res_p["table_a"], shards_table_a_paper=res_p["shards"],
+                          significance_a_paper=res_p["significance_a"],
                           pcf_source_paper=res_p["pcf_source"], split_paper=res_p["split"],
                           near_obstacle={Path(p).stem: ShardStore(p).attrs.get("near_obstacle")
                                          for p in res_p["shards"]})

@@ -176,8 +176,8 @@ experiments:
     assert set(k for k in ev_stage.inputs if k.startswith("eval_p:")) == {"eval_p:recon_eval"}
     assert [m["label"] for m in ev_stage.config["methods_paper"]] == [
         "Random", "Imitation Learning", "ExAug wo data aug.", "ExAug wo geo. loss", "ExAug (full)"]
-    assert ev_stage.config["methods_paper"][-1]["policy"] == "full-vizbot_spherical"
-    assert ev_stage.config["methods"][-1]["policy"] == "full-realsense_d435i"
+    assert ev_stage.config["methods_paper"][-1]["policies"] == ["full-vizbot_spherical"]
+    assert ev_stage.config["methods"][-1]["policies"] == ["full-realsense_d435i"]
 
 
 def test_an_evaluation_dataset_must_be_synthetic_and_named_apart(tmp_path):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from exaug.trainer.stats import format_cell, interval, paired_difference
+from exaug.trainer.stats import format_cell, interval, paired_difference, unpaired_difference
 
 
 def test_a_constant_score_has_a_zero_width_interval():
@@ -52,3 +52,13 @@ def test_intervals_are_a_function_of_the_seed():
     x = [np.random.default_rng(1).random(100) for _ in range(3)]
     assert interval(x, seed=5) == interval(x, seed=5)
     assert format_cell({"mean": 0.4613, "lo": 0.4321, "hi": 0.4911}) == "0.461 [0.43, 0.49]"
+
+
+def test_an_unpaired_difference_keeps_the_shared_sample_variance_the_paired_one_removes():
+    rng = np.random.default_rng(3)
+    base = rng.random(200)  # per-sample difficulty both methods share
+    a, b = [base + 0.05 + 0.01 * rng.standard_normal(200)], [base + 0.01 * rng.standard_normal(200)]
+    p, u = paired_difference(a, b), unpaired_difference(a, b)
+    assert p["mean"] == pytest.approx(u["mean"]) == pytest.approx(float(np.mean(a[0] - b[0])))
+    assert p["significant"] and not u["significant"]  # 0.05 apart, per-sample spread 0.29
+    assert u["hi"] - u["lo"] > 5 * (p["hi"] - p["lo"])

@@ -217,10 +217,43 @@ def test_evaluate_writes_both_tables_and_the_conditioning_check(shards, tmp_path
         assert turn <= wl * dt * model.n_steps + 1e-6
     md = (tmp_path / "eval" / "tables.md").read_text()
     assert "Table I[a]" in md and "Table I[c]" in md and "| ✓ |   | ✓ |" in md
-    for r in res["table_a"]:  # the markdown shows the numbers of tables.json
-        assert f"| {r['label']} | {r['pga']:.3f} | {r['pcf']:.3f} |" in md
+    for r in res["table_a"]:  # the markdown shows the numbers of tables.json, with their intervals
+        iv = r["ci"]["pga"]
+        assert iv["lo"] <= r["pga"] <= iv["hi"]
+        assert f"| {r['label']} | " in md and f"{r['pga']:.3f} [{iv['lo']:.2f}, {iv['hi']:.2f}] |" in md
     assert json.loads((tmp_path / "eval" / "tables.json").read_text())["table_a"][2]["label"] == "ExAug (full)"
     assert (tmp_path / "eval" / "conditioning.png").stat().st_size > 1000
+
+
+def test_a_method_of_several_seeds_is_their_mean_with_an_interval_and_paired_differences(shards, tmp_path):
+    seeds = [train(_cfg(shards, tmp_path / f"full{k}", seed=k), progress=False) for k in range(2)]
+    imit = train(_cfg(shards, tmp_path / "imit", variant="imitation"), progress=False)
+    common = {"shards": [str(shards[0])], "samples": 24, "batch_size": 12,
+              "robot": {"name": "vizbot", "radius": 0.35, "w_max": 0.8}}
+    one = [evaluate(dict(common, out=str(tmp_path / f"e{k}"), methods=[{"label": "ExAug (full)", "run": str(r)}]))
+           ["table_a"][0] for k, r in enumerate(seeds)]
+    res = evaluate(dict(common, out=str(tmp_path / "eval"), methods=[
+        {"label": "Random", "kind": "random"}, {"label": "Imitation Learning", "run": str(imit)},
+        {"label": "ExAug (full)", "runs": [str(r) for r in seeds]}],
+        conditioning={"runs": [str(r) for r in seeds], "samples": 8, "plots": 1, "radii": [0.1, 1.0],
+                      "w_limits": [0.5, 1.5]}))
+    full = res["table_a"][2]
+    assert full["seeds"] == 2 and [p["pga"] for p in full["per_seed"]] == [o["pga"] for o in one]
+    for k in ("pga", "pcf", "j_dagger"):  # every seed is scored on the same samples: the mean of the seeds
+        assert full[k] == pytest.approx((one[0][k] + one[1][k]) / 2), k
+        assert full["ci"][k]["lo"] <= full[k] <= full["ci"][k]["hi"], k
+    # full ExAug minus each other method, per metric; Random (no training seeds) is tiled across seeds
+    sig = {(d["other"], d["metric"]): d for d in res["significance_a"]}
+    assert set(sig) == {(o, m) for o in ("Random", "Imitation Learning") for m in ("pga", "pcf", "j_dagger")}
+    d = sig[("Imitation Learning", "pga")]
+    assert not d["paired"]  # 2 seeds against 1: the seeds cannot be paired
+    assert d["diff"] == pytest.approx(full["pga"] - res["table_a"][1]["pga"])
+    assert d["lo"] <= d["diff"] <= d["hi"] and d["significant"] == (d["lo"] > 0 or d["hi"] < 0)
+    assert sig[("Random", "pga")]["paired"] and sig[("Random", "pga")]["seeds"] == 2
+    c = res["conditioning"]
+    assert c["seeds"] == 2 and c["samples_contested"] >= 0 and len(c["clearance_m"]) == 2
+    md = (tmp_path / "eval" / "tables.md").read_text()
+    assert "Paired differences" in md and "| ExAug (full) | 2 | " in md
 
 
 def test_fast_frame_reader_returns_what_zarr_returns(shards):

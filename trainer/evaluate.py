@@ -70,9 +70,11 @@ from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.conditioning import conditioning
 from exaug.trainer.dataset import ShardSource
-from exaug.trainer.metrics import evaluate_method
+from exaug.trainer.metrics import evaluate_seeds, significance
 from exaug.trainer.objective import DEFAULT_WEIGHTS
 from exaug.trainer.scene import TruthScenes, WorldCache
+from exaug.trainer.stats import LEVEL, REPLICATES
+from exaug.trainer.tables import DATASETS as DATASETS_ORDER
 from exaug.trainer.tables import PAPER_TABLE_A, PAPER_TABLE_C, definitions, render_tables
 
 __all__ = ["EVAL_SETTINGS", "evaluate", "evaluate_cmd", "load_eval_config", "render_tables", "resolve_eval_config"]
@@ -134,20 +136,30 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
         raise ManifestError(file, "robot", "expected a robot manifest path or {radius, w_max}")
     cfg["robot"] = {"name": robot.get("name", "eval-robot"), "radius": float(robot["radius"]),
                     "w_max": float(robot["w_max"])}
-    for i, m in enumerate(cfg["methods"]):
-        if not isinstance(m, dict) or "label" not in m or ("run" not in m and m.get("kind") != "random"):
-            raise ManifestError(file, f"methods[{i}]", "expected {label, run} or {label, kind: random}")
-        if "run" in m:
+    def runs(m: dict, key: str) -> None:
+        """``run`` (one training seed) or ``runs`` (one run folder per seed), resolved in place."""
+        if "runs" in m:
+            if not isinstance(m["runs"], list) or not m["runs"]:
+                raise ManifestError(file, f"{key}.runs", "expected a non-empty list of run folders (one per seed)")
+            m["runs"] = [rel(r) for r in m["runs"]]
+        elif "run" in m:
             m["run"] = rel(m["run"])
+
+    for i, m in enumerate(cfg["methods"]):
+        if not isinstance(m, dict) or "label" not in m or ("run" not in m and "runs" not in m
+                                                           and m.get("kind") != "random"):
+            raise ManifestError(file, f"methods[{i}]", "expected {label, run}, {label, runs: [...]} or "
+                                "{label, kind: random}")
+        runs(m, f"methods[{i}]")
     for i, m in enumerate(cfg["dataset_ablation"]):
-        if not isinstance(m, dict) or "run" not in m or not m.get("datasets"):
-            raise ManifestError(file, f"dataset_ablation[{i}]", "expected {datasets: [gs, ...], run}")
-        m["run"] = rel(m["run"])
+        if not isinstance(m, dict) or ("run" not in m and "runs" not in m) or not m.get("datasets"):
+            raise ManifestError(file, f"dataset_ablation[{i}]", "expected {datasets: [gs, ...], run (or runs)}")
+        runs(m, f"dataset_ablation[{i}]")
     if cfg["conditioning"]:
         c = cfg["conditioning"]
-        if "run" not in c:
+        if "run" not in c and "runs" not in c:
             raise ManifestError(file, "conditioning.run", "expected the run folder of the policy to probe")
-        c["run"] = rel(c["run"])
+        runs(c, "conditioning")
         c.setdefault("radii", [0.1, 0.4, 0.7, 1.0])
         c.setdefault("w_limits", [0.5, 1.0, 1.5])
         c.setdefault("samples", 128)
@@ -170,18 +182,30 @@ def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None =
     any_truth = any(truth.available(i) for i in range(len(paths)))
     truth = truth if any_truth else None
     cache: dict = {}
-    table_a = [evaluate_method(cfg, m, truth, cache=cache) for m in cfg["methods"]]
-    table_c = []
+    table_a, scores_a = [], []
+    for m in cfg["methods"]:
+        row, sc = evaluate_seeds(cfg, m, truth, cache=cache)
+        table_a.append(row)
+        scores_a.append(sc)
+    table_c, scores_c = [], []
     for m in cfg["dataset_ablation"]:
         label = "+".join(m["datasets"])
-        r = evaluate_method(cfg, {"label": label, "run": m["run"]}, truth, cache=cache)
-        r["datasets"] = list(m["datasets"])
-        table_c.append(r)
+        row, sc = evaluate_seeds(cfg, {"label": label, **{k: m[k] for k in ("run", "runs") if k in m}}, truth,
+                                 cache=cache)
+        row["datasets"] = list(m["datasets"])
+        table_c.append(row)
+        scores_c.append(sc)
     result = {
         "robot": cfg["robot"], "samples": cfg["samples"], "split": cfg["split"], "seed": cfg["seed"],
         "shards": [s["path"] for s in cfg["shards"]], "pga_abs": cfg["pga_abs"], "pga_rel": cfg["pga_rel"],
         "pcf_source": "true world mesh" if truth is not None else "estimated cloud",
-        "table_a": table_a, "table_c": table_c, "definitions": definitions(bands.pop() if len(bands) == 1 else None),
+        "table_a": table_a, "table_c": table_c,
+        # paired differences: full ExAug against every other method; all three datasets against each subset
+        "significance_a": significance(table_a, scores_a),
+        "significance_c": significance(table_c, scores_c, reference="+".join(DATASETS_ORDER)),
+        "interval": {"level": LEVEL, "replicates": REPLICATES, "method": "two-level bootstrap over training seeds "
+                     "and evaluation samples (trainer/stats.py); differences paired on the same samples"},
+        "definitions": definitions(bands.pop() if len(bands) == 1 else None),
         "paper": {"table_a": PAPER_TABLE_A, "table_c": PAPER_TABLE_C},
     }
     if cfg["conditioning"]:

@@ -153,10 +153,82 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
         if sel.any():
             by_ds[name] = {"samples": int(sel.sum()), "pga": float(cat["arrive"][sel].mean()),
                            "pcf": float(cat["free"][sel].mean()), "goal_error_m": float(cat["err"][sel].mean())}
+    # Per-sample scores for the intervals (trainer/stats.py); PTA per sample is its waypoints' mean.
+    per_sample = {"pga": cat["arrive"].numpy(), "pcf": cat["free"].numpy(), "j_dagger": cat["j_dagger"].numpy()}
+    if cat["pta"] is not None:
+        per_sample["pta"] = cat["pta"].reshape(n_samples, -1).mean(1).numpy()
+    if cat["j"] is not None:
+        per_sample["j"] = cat["j"].numpy()
     res = {"label": method["label"], "run": method.get("run"), "samples": n_samples, "by_dataset": by_ds,
            "pga": mean("arrive"), "pcf": mean("free"), "pta": mean("pta"), "pta_true": mean("pta_true"),
            "j": mean("j"), "j_dagger": mean("j_dagger"), "pcf_cloud": mean("free_cloud"),
            "goal_error_m": mean("err"), "terms": {k: mean(k) for k in ("pose", "geo", "diff", "trav")},
            "pcf_source": "mesh" if truth is not None and all(truth.available(i) for i in range(len(cfg["shards"])))
-           else "cloud"}
+           else "cloud", "per_sample": per_sample}
     return res
+
+
+#: The metrics a table gives an interval (scores per sample: see :func:`evaluate_method`).
+INTERVAL_METRICS = ("pga", "pcf", "pta", "j", "j_dagger")
+
+
+def evaluate_seeds(cfg: dict, method: dict, truth: TruthScenes | None, cache: dict | None = None) -> tuple[dict, dict]:
+    """A method trained with several seeds ({label, runs: [run, ...]}; {label, run} or {label, kind}
+    is one): (row, scores).  The row's metrics are means over every seed's samples (each seed is
+    scored on the same evaluation samples), ``ci`` their 95 % two-level bootstrap intervals
+    (over seeds and samples, :func:`exaug.trainer.stats.interval`), ``per_seed`` each seed's row.
+    ``scores``: metric -> one per-sample array per seed (for paired differences; not serialised)."""
+    from exaug.trainer.stats import interval
+
+    runs = method.get("runs") or ([method["run"]] if method.get("run") else [None])
+    rows = []
+    for run in runs:
+        m = dict(method, run=run) if run else dict(method)
+        m.pop("runs", None)
+        rows.append(evaluate_method(cfg, m, truth, cache=cache))
+    scores = {k: [r["per_sample"][k] for r in rows] for k in INTERVAL_METRICS if k in rows[0]["per_sample"]}
+    row = dict(rows[0])
+    row.pop("per_sample")
+    row["runs"] = [r["run"] for r in rows]
+    row["seeds"] = len(rows)
+    for k in ("pga", "pcf", "pta", "pta_true", "j", "j_dagger", "pcf_cloud", "goal_error_m"):
+        vals = [r[k] for r in rows if r[k] is not None]
+        row[k] = float(sum(vals) / len(vals)) if vals else None
+    row["terms"] = {t: (float(sum(r["terms"][t] for r in rows) / len(rows)) if rows[0]["terms"][t] is not None
+                        else None) for t in rows[0]["terms"]}
+    row["ci"] = {k: {kk: iv[kk] for kk in ("lo", "hi")} for k, v in scores.items() for iv in [interval(v)]}
+    if len(rows) > 1:
+        row["per_seed"] = [{k: r[k] for k in ("run", "pga", "pcf", "pta", "j", "j_dagger")} for r in rows]
+        row["by_dataset"] = {ds: {k: float(sum(r["by_dataset"][ds][k] for r in rows) / len(rows))
+                                  for k in rows[0]["by_dataset"][ds]} for ds in rows[0]["by_dataset"]}
+    return row, scores
+
+
+def significance(rows: list[dict], scores: list[dict], reference: str = "ExAug (full)",
+                 metrics=("pga", "pcf", "j_dagger")) -> list[dict]:
+    """Paired differences ``reference`` minus every other row, per metric: mean, 95 % interval and
+    whether it excludes 0 (:func:`exaug.trainer.stats.paired_difference`).  Every method is scored
+    on the same evaluation samples; seed k of one method is paired with seed k of the other, and a
+    method without training seeds (Random) is tiled across the reference's seeds, and two methods
+    of different seed counts are compared unpaired (:func:`~exaug.trainer.stats.unpaired_difference`)."""
+    from exaug.trainer.stats import paired_difference, unpaired_difference
+
+    ref = next((i for i, r in enumerate(rows) if r["label"] == reference), None)
+    if ref is None:
+        return []
+    out = []
+    for i, r in enumerate(rows):
+        if i == ref:
+            continue
+        for k in metrics:
+            a, b = scores[ref].get(k), scores[i].get(k)
+            if a is None or b is None:
+                continue
+            if len(b) == 1 and len(a) > 1 and not any(r.get("runs") or []):
+                b = b * len(a)  # an untrained baseline (Random) has no seed variance to pair
+            paired = len(a) == len(b)
+            d = paired_difference(a, b) if paired else unpaired_difference(a, b)
+            out.append({"reference": reference, "other": r["label"], "metric": k, "diff": d["mean"],
+                        "lo": d["lo"], "hi": d["hi"], "significant": d["significant"], "seeds": d["seeds"],
+                        "paired": paired})
+    return out

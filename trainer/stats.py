@@ -73,6 +73,19 @@ def paired_difference(a, b, seed: int = 0, reps: int = REPLICATES, level: float 
     return dict(d, significant=bool(d["lo"] > 0 or d["hi"] < 0))
 
 
+def unpaired_difference(a, b, seed: int = 0, reps: int = REPLICATES, level: float = LEVEL) -> dict:
+    """Mean of a - b and its bootstrap interval when the two cannot be paired (different numbers of
+    training seeds): each replicate resamples ``a`` and ``b`` independently (two-level, as
+    :func:`interval`).  Wider than the paired interval, since shared sample variance stays in."""
+    ra, rb = _as_runs(a), _as_runs(b)
+    rng = np.random.default_rng(seed)
+    d = _replicates(ra, rng, reps) - _replicates(rb, rng, reps)
+    q = (1 - level) / 2
+    mean = float(np.concatenate(ra).mean() - np.concatenate(rb).mean())
+    lo, hi = float(np.quantile(d, q)), float(np.quantile(d, 1 - q))
+    return {"mean": mean, "lo": lo, "hi": hi, "seeds": min(len(ra), len(rb)), "significant": bool(lo > 0 or hi < 0)}
+
+
 def format_cell(iv: dict, digits: int = 3) -> str:
     """``0.461 [0.43, 0.49]``: the mean and its interval, as the tables print it."""
     return f"{iv['mean']:.{digits}f} [{iv['lo']:.2f}, {iv['hi']:.2f}]"

@@ -7,6 +7,8 @@ datasets) and the conditioning check as markdown, next to the paper's figures.
 
 from __future__ import annotations
 
+from exaug.trainer.stats import format_cell
+
 #: The paper's Table I[a] and I[c] (offline, real Vizbot data), for side-by-side reading.
 PAPER_TABLE_A = {
     "Random": {"pga": 0.351, "pcf": 0.939, "pta": None, "j_dagger": 1.483},
@@ -46,6 +48,8 @@ def render_tables(result: dict) -> str:
                   "worlds (evaluation datasets no policy trained on); ExAug trained on shards rendered for "
                   f"{cam}, imitation learning and wo data aug. on the source views.", "",
                   *_table_a_rows(result["table_a_paper"])]
+        if result.get("significance_a_paper"):
+            lines += ["", *_significance(result["significance_a_paper"])]
         near = _near_obstacle(result.get("near_obstacle") or {})
         if near:
             lines += ["", *near]
@@ -58,15 +62,20 @@ def render_tables(result: dict) -> str:
             lines += [f"## Table I[a]: baselines and ablations ({robot}, collisions against "
                       f"{result['pcf_source']})", ""]
         lines += _table_a_rows(result["table_a"])
+        if result.get("significance_a"):
+            lines += ["", *_significance(result["significance_a"])]
     if result["table_c"]:
         lines += ["", "## Table I[c]: training datasets", "",
-                  "| GS | RECON | KITTI | PGA | PCF | PTA | J | paper PGA | paper PCF | paper PTA | paper J |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| GS | RECON | KITTI | seeds | PGA | PCF | PTA | J | paper PGA | paper PCF | paper PTA | paper J |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in result["table_c"]:
             ticks = " | ".join("✓" if d in r["datasets"] else " " for d in DATASETS)
             p = PAPER_TABLE_C.get("+".join(d for d in DATASETS if d in r["datasets"]), {})
-            lines.append(f"| {ticks} | {_fmt(r['pga'])} | {_fmt(r['pcf'])} | {_fmt(r['pta'])} | {_fmt(r['j'])} | "
-                         f"{_fmt(p.get('pga'))} | {_fmt(p.get('pcf'))} | {_fmt(p.get('pta'))} | {_fmt(p.get('j'))} |")
+            lines.append(f"| {ticks} | {r.get('seeds', 1)} | {_cell(r, 'pga')} | {_cell(r, 'pcf')} | {_cell(r, 'pta')} | "
+                         f"{_cell(r, 'j')} | {_fmt(p.get('pga'))} | {_fmt(p.get('pcf'))} | {_fmt(p.get('pta'))} | "
+                         f"{_fmt(p.get('j'))} |")
+        if result.get("significance_c"):
+            lines += ["", *_significance(result["significance_c"])]
     c = result.get("conditioning")
     if c:
         lines += ["", "## Robot conditioning", "",
@@ -79,6 +88,9 @@ def render_tables(result: dict) -> str:
                   "| w_l (rad/s) | " + " | ".join(f"{w:.2f}" for w in c["w_limits"]) + " |",
                   "|---|" + "---|" * len(c["w_limits"]),
                   "| turning (rad) | " + " | ".join(_fmt(x) for x in c["turning_rad"]) + " |", "",
+                  *([f"Clearance gain from r_s = {c['radii'][0]:g} to {c['radii'][-1]:g} m over {c['seeds']} "
+                     f"training seeds: {format_cell(c['clearance_gain_ci'])} m (95 % interval; beyond 0: "
+                     f"**{c['clearance_gain_significant']}**).", ""] if c.get("clearance_gain_ci") else []),
                   f"Clearance grows with r_s: **{c['clearance_increases_with_radius']}**; "
                   f"turning shrinks with lower w_l: **{c['turning_decreases_with_lower_w_limit']}**."]
     lines += ["", "Definitions: " + result["definitions"]]
@@ -86,14 +98,47 @@ def render_tables(result: dict) -> str:
 
 
 
+def _cell(r: dict, k: str) -> str:
+    """A metric of a row, with its 95 % interval when the row has one: ``0.461 [0.43, 0.49]``."""
+    iv = (r.get("ci") or {}).get(k)
+    if r.get(k) is None or iv is None:
+        return _fmt(r.get(k))
+    return format_cell({"mean": r[k], "lo": iv["lo"], "hi": iv["hi"]})
+
+
+def _seeds(rows: list[dict]) -> bool:
+    """Whether any row has intervals (evaluations before them have none: no seeds column)."""
+    return any("ci" in r for r in rows)
+
+
 def _table_a_rows(rows: list[dict]) -> list[str]:
-    out = ["| Method | PGA | PCF | PTA | J† | paper PGA | paper PCF | paper PTA | paper J† |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    iv = _seeds(rows)
+    out = ["| Method |" + (" seeds |" if iv else "") + " PGA | PCF | PTA | J† | paper PGA | paper PCF | paper PTA | "
+           "paper J† |", "|---|" + ("---|" if iv else "") + "---|---|---|---|---|---|---|---|"]
     for r in rows:
         p = PAPER_TABLE_A.get(r["label"], {})
-        out.append(f"| {r['label']} | {_fmt(r['pga'])} | {_fmt(r['pcf'])} | {_fmt(r['pta'])} | "
-                   f"{_fmt(r['j_dagger'])} | {_fmt(p.get('pga'))} | {_fmt(p.get('pcf'))} | {_fmt(p.get('pta'))} | "
+        seeds = (f" {r.get('seeds', 1) if r.get('runs') and r['runs'][0] else '–'} |") if iv else ""
+        out.append(f"| {r['label']} |{seeds} {_cell(r, 'pga')} | {_cell(r, 'pcf')} | {_cell(r, 'pta')} | "
+                   f"{_cell(r, 'j_dagger')} | {_fmt(p.get('pga'))} | {_fmt(p.get('pcf'))} | {_fmt(p.get('pta'))} | "
                    f"{_fmt(p.get('j_dagger'))} |")
+    return out
+
+
+#: How a significance line names a metric, and which sign is better.
+_METRIC_NAMES = {"pga": ("PGA", 1), "pcf": ("PCF", 1), "j_dagger": ("J†", -1), "j": ("J", -1)}
+
+
+def _significance(sig: list[dict]) -> list[str]:
+    """One line per (other method, metric): the paired difference and whether it is significant."""
+    if not sig:
+        return []
+    out = [f"Paired differences (95 % bootstrap interval over seeds and samples), {sig[0]['reference']} minus:", ""]
+    for d in sig:
+        name, better = _METRIC_NAMES.get(d["metric"], (d["metric"], 1))
+        verdict = "not significant"
+        if d["significant"]:
+            verdict = "significant, " + ("better" if d["diff"] * better > 0 else "worse")
+        out.append(f"- {d['other']}, {name}: {d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] ({verdict})")
     return out
 
 
