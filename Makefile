@@ -12,7 +12,7 @@ RUN ?= manifests/runs/demo.yaml
 CAMERA ?=
 WORKERS ?= 2
 
-.PHONY: setup test demo closed-loop bench gpu-check lint shards depth-train clean
+.PHONY: paper setup test demo closed-loop bench gpu-check lint shards depth-train clean
 
 setup: $(STAMP)
 
@@ -40,6 +40,14 @@ demo: setup
 # fits ~20-30 min on 2 cores; ends by printing out/closed-loop/closed_loop/tables/tables.md.
 closed-loop: setup
 	$(EXAUG) run manifests/runs/closed_loop.yaml --workers $(WORKERS)
+
+# The evidence run (issue 13): Table I[a], I[c], the conditioning probe and the closed-loop tables,
+# 3 training seeds per method, 95 % intervals, at the scale that fits about 2 hours on 2 cores
+# (manifests/runs/paper.yaml); then copies tables, plots and provenance to results/paper/.
+# A killed run resumes; the stages' own times are summed into results/paper/provenance.json.
+paper: setup
+	@start=$$(date +%s); $(EXAUG) run manifests/runs/paper.yaml --workers $(WORKERS) && \
+	  $(EXAUG) results manifests/runs/paper.yaml results/paper --command "make paper" --wall-s $$(( $$(date +%s) - start ))
 
 # A new target camera: depth and clouds are reused (cache hits), only render runs.
 # The experiments (training, evaluation) are not rerun for it.

@@ -29,6 +29,7 @@ COMMANDS = {
     "dvmpc-train": "exaug.trainer.dvmpc.train:dvmpc_train_cmd",
     "evaluate": "exaug.trainer.evaluate:evaluate_cmd",
     "navigate": "exaug.stages.navigate:navigate_cmd",
+    "results": "exaug.results:results_cmd",
 }
 
 

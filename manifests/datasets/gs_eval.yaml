@@ -13,4 +13,4 @@ camera: ../cameras/theta_s_raw.yaml
 image_kind: raw_dual
 lens: front
 pair_window: 12
-synth: {seed: 100, episodes: 2, frames: 40, clutter: 6.0}
+synth: {seed: 100, episodes: 8, frames: 40, clutter: 6.0}

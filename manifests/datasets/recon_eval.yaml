@@ -9,4 +9,4 @@ rate: 4.0
 robot: ../robots/vizbot.yaml
 camera: ../cameras/recon_elp_640.yaml
 pair_window: 12
-synth: {seed: 100, episodes: 2, frames: 40, clutter: 6.0}
+synth: {seed: 100, episodes: 8, frames: 40, clutter: 6.0}

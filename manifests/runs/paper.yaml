@@ -1,26 +1,34 @@
-# The paper's offline setting (issue 13, `exaug run manifests/runs/paper.yaml`): Table I[a] scored
-# on the held-out Vizbot-role robot's own recordings, i.e. its camera's true views ray-cast along
-# held-out trajectories in held-out worlds (../datasets/gs_eval.yaml, recon_eval.yaml: seed 100,
-# clutter beside the paths).  ExAug (full, wo geo. loss) trains on shards rendered for that
-# camera (vizbot_spherical); imitation learning and "wo data aug." train on the source views.
-# The cross-camera table (ExAug trained for theta_s_spherical at the training mount, scored through
-# the Vizbot camera's renders) is the robustness test: uncomment table_a.train_camera and add
-# ../cameras/theta_s_spherical.yaml to target_cameras (two more policies and three renders, ~+5 min).
+# The paper's experiments at the largest scale that fits about 2 hours on 2 cores (`make paper`,
+# issue 13): Table I[a] and I[c] in the paper's offline setting, the conditioning probe (Fig. 6),
+# and the closed-loop tables (Table I[b], Table II, Fig. 5), every trained method with 3 seeds,
+# every table with 95 % bootstrap intervals (trainer/stats.py).  `make paper` copies the tables,
+# plots and closed-loop summary to results/paper/ with the commit and command that made them.
 #
-# Sized as a smoke run (~10-12 min on 2 cores).  The scale knobs, all here or one file away:
-#   training data     datasets' synth.episodes / synth.frames (../datasets/*_synth.yaml; a bigger
-#                     run copies them under a new name and out)
+# The offline setting: Table I[a] is scored on the held-out Vizbot-role robot's own recordings,
+# i.e. its camera's true views ray-cast along held-out trajectories in held-out worlds
+# (../datasets/gs_eval.yaml, recon_eval.yaml: seed 100, clutter beside the paths).  ExAug (full,
+# wo geo. loss) trains on shards rendered for that camera (vizbot_spherical); imitation learning
+# and "wo data aug." train on the source views; DVMPC on GS's source views.
+#
+# Scale knobs, all here or one file away:
+#   training data     ../datasets/*_paper.yaml synth.episodes / synth.frames
 #   evaluation data   ../datasets/*_eval.yaml synth.episodes / frames / clutter
-#   training          params.train.steps and experiments.table_a.steps
-#   evaluation        experiments.evaluate.samples
+#   seeds             experiments.seeds
+#   training          experiments.table_a.steps (Table I[a] and the closed-loop policies),
+#                     params.train.steps (Table I[c]'s subsets)
+#   evaluation        experiments.evaluate.samples; closed_loops.*.settings (worlds, trials)
 name: paper
 out: ../../out/paper
 datasets:
-  - ../datasets/gs_synth.yaml
-  - ../datasets/recon_synth.yaml
-  - ../datasets/kitti_synth.yaml
+  - ../datasets/gs_paper.yaml
+  - ../datasets/recon_paper.yaml
+  - ../datasets/kitti_paper.yaml
 target_cameras:
   - ../cameras/vizbot_spherical.yaml    # ExAug's training camera here is the evaluation camera
+  - ../cameras/vizbot_elp.yaml          # Table I[b]'s wide FoV, at the Vizbot's mount
+  - ../cameras/vizbot_realsense.yaml    # Table I[b]'s narrow FoV
+  - ../cameras/vizbot_theta_low.yaml    # Table II: 0.3 m
+  - ../cameras/vizbot_theta_high.yaml   # Table II: 0.6 m
 depth:
   estimator: selfsup
   checkpoint: ../../models/depth_demo.pt
@@ -29,13 +37,56 @@ params:
           checkpoint_every: 100}
 experiments:
   robot: ../robots/vizbot.yaml
+  seeds: 3
   table_a:
     eval_camera: ../cameras/vizbot_spherical.yaml
     eval_datasets: [../datasets/gs_eval.yaml, ../datasets/recon_eval.yaml]
-    # train_camera: theta_s_spherical   # the cross-camera robustness test
-    steps: 300
-  evaluate: {samples: 256}
-  # The DVMPC baseline (trainer/dvmpc) at its default size: a Table I[a] row trained on GS's raw views
-  dvmpc: {}
+    steps: 500
+  # Table I[c] in the paper's setting too: full ExAug per training-dataset subset, on the true views
+  table_c: {train_camera: vizbot_spherical, eval_camera: ../cameras/vizbot_spherical.yaml, true_views: true}
+  # Fig. 6: Table I[a]'s full ExAug (every seed) swept over r_s and w_l on the true views
+  conditioning: {radii: [0.1, 0.4, 0.7, 1.0], w_limits: [0.5, 1.0, 1.5]}
+  evaluate: {samples: 512}
+  dvmpc: {batch_size: 8, steps: {predictor: 200, traversability: 80, policy: 160}, model: {width: 0.25}}
   # KITTI's metre-scale goals at 12 m/s dominate J_pose (as in demo.yaml)
   dataset_weights: {kitti: 0.3}
+  closed_loops:
+    # Table I[b]: ExAug trained for the Vizbot's camera of each type drives the Vizbot carrying it,
+    # against imitation learning and DVMPC (GS raw views, as the paper) and the random controller;
+    # novel obstacles in every other world.
+    table_b:
+      table: cameras
+      robot: ../robots/vizbot.yaml
+      baselines: [random]
+      settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
+      pairs:
+        - {label: spherical, camera: ../cameras/vizbot_spherical.yaml,
+           policies: {exaug: full@vizbot_spherical, no_aug: no-aug, imitation: imitation, dvmpc: dvmpc}}
+        - {label: wide FoV, camera: ../cameras/vizbot_elp.yaml,
+           policies: {exaug: full@vizbot_elp, imitation: imitation}}
+        - {label: narrow FoV, camera: ../cameras/vizbot_realsense.yaml,
+           policies: {exaug: full@vizbot_realsense, imitation: imitation}}
+    # Table II: the camera at 0.3 m and 0.6 m; ExAug trained for that height against ExAug trained
+    # for the other one, and DVMPC (which saw neither).
+    table_ii:
+      table: heights
+      robot: ../robots/vizbot.yaml
+      settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
+      pairs:
+        - {name: high, label: High (0.6m), camera: ../cameras/vizbot_theta_high.yaml,
+           policies: {exaug: full@vizbot_theta_high, other_height: full@vizbot_theta_low, dvmpc: dvmpc}}
+        - {name: low, label: Low (0.3m), camera: ../cameras/vizbot_theta_low.yaml,
+           policies: {exaug: full@vizbot_theta_low, other_height: full@vizbot_theta_high, dvmpc: dvmpc}}
+    # Fig. 5: Table I[a]'s full ExAug (every seed) told r_s = 0.2 vs 1.0 and a low vs high ω_l,
+    # through the gap world (a 1.1 m gap on the route, a 3 m way round).
+    fig5:
+      table: conditioning
+      robot: ../robots/vizbot.yaml
+      settings: {trials: 2}
+      pairs:
+        - label: Vizbot, spherical
+          camera: ../cameras/vizbot_spherical.yaml
+          policies: {rs_0.2: full@vizbot_spherical, rs_1.0: full@vizbot_spherical,
+                     wl_0.3: full@vizbot_spherical, wl_1.0: full@vizbot_spherical}
+          conditions: {rs_0.2: {radius: 0.2}, rs_1.0: {radius: 1.0}, wl_0.3: {w_limit: 0.3},
+                       wl_1.0: {w_limit: 1.0}}
