@@ -20,7 +20,9 @@ Train config (YAML file, or a dict for :func:`train`); paths relative to the fil
     w_limit_range: [0.5, 1.5]       # w_l ~ U, rad/s
     holdout: 0.2                    # held-out episodes, see dataset.split_ranges
     max_points: 4096
-    workers: 2                      # DataLoader workers
+    workers: 2                      # DataLoader workers (the weights do not depend on it)
+    threads: 1                      # intra-op CPU threads of the training process: fixed, since
+                                    # torch's results depend on it (recorded in train.json)
     device: auto                    # auto | cpu | cuda
     checkpoint_every: 500
     log_every: 25
@@ -37,11 +39,22 @@ Run folder::
     checkpoints/latest.pt, checkpoints/step_XXXXXXX.pt
                        {"config", "policy_config", "model", "optimizer", "step"}
     model.pt           the final policy: {"config", "policy_config", "model", "step"}
-    train.json         summary, written last: the run is finished when it exists
+    train.json         summary, written last: the run is finished when it exists; its
+                       ``determinism`` says what the run's reproducibility covers
 
 Resume: a run folder with ``checkpoints/latest.pt`` of the same config continues from it;
 the sample stream is a function of the sample index, so a resumed run sees the same batches
 as an uninterrupted one.  A finished run with the same config returns at once.
+
+Determinism (:func:`deterministic_run`): on the CPU, the same config, torch version and CPU
+type give bit-identical weights and losses, whatever the loader's worker count and whether
+the run was killed and resumed (tests/test_determinism.py).  Training runs with
+``torch.use_deterministic_algorithms(True)``, ``threads`` intra-op threads (torch's CPU kernels
+split their sums by thread: 2 threads instead of 1 move the tiny test config's weights by
+3e-7), and torch, numpy and ``random`` seeded from ``seed``.  On CUDA some of the policy's
+backward kernels (AdaptiveAvgPool2d, cumsum; DVMPC's bilinear interpolate and grid_sample) have
+no deterministic implementation (torch's documentation): there the mode only warns, and
+train.json says so.
 """
 
 from __future__ import annotations
@@ -49,11 +62,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import random
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import click
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
@@ -116,6 +132,10 @@ TRAIN_SETTINGS: dict[str, Field] = {
     "holdout": Field("float", default=0.2, check=lambda x: None if 0 <= x < 1 else f"a fraction in [0, 1), got {x}"),
     "max_points": Field("int", default=4096, check=_positive),
     "workers": Field("int", default=2, check=_non_negative),
+    # Intra-op CPU threads: fixed (not the machine's core count), since results depend on it.  One
+    # is what every shipped manifest got on the 2-core machine before it was a setting (cores -
+    # workers), and more run slower there while loader workers share the cores.
+    "threads": Field("int", default=1, check=_positive),
     "device": Field("str", default="auto"),
     "checkpoint_every": Field("int", default=500, check=_positive),
     "log_every": Field("int", default=25, check=_positive),
@@ -215,6 +235,78 @@ def learning_key(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k not in NON_LEARNING_KEYS}
 
 
+def compat_key(key: dict | None, defaults: dict) -> dict | None:
+    """A learning key recorded before some of ``defaults``' settings existed, with their defaults:
+    a checkpoint of the older code resumes as if it had the default (its thread count was cores -
+    workers, which is the default's one for every shipped manifest on the 2-core machine)."""
+    return None if key is None else {**{k: v for k, v in defaults.items() if k not in key}, **key}
+
+
+#: Settings added to the learning key after runs were recorded: their value for an older run.
+ADDED_LEARNING_DEFAULTS = {"threads": 1}
+
+
+@contextmanager
+def deterministic_run(seed: int, threads: int, device: torch.device):
+    """Training's global torch state, set for the ``with`` block and restored after it (the
+    evaluate stage and the tests call trainers in their own process).
+
+    Inside: ``torch.use_deterministic_algorithms(True)`` (CUDA: warn-only, as the policies use
+    backward kernels with no deterministic CUDA implementation; cuBLAS gets the workspace setting
+    it needs), ``threads`` intra-op threads, torch / numpy / ``random`` seeded with ``seed``.
+    The random number generators' states are restored too.  Yields the record for train.json's
+    ``determinism``: torch version, threads, the deterministic flag, warn-only, device type.
+
+    Not covered: another torch version or CPU type (kernels are picked by instruction set), and
+    CUDA beyond warn-only (not tested here: no GPU)."""
+    cuda = device.type == "cuda"
+    warn_only = device.type != "cpu"
+    if cuda:
+        # cuBLAS is deterministic only with a fixed workspace; read when its handle is created
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+              torch.get_num_threads(), torch.backends.cudnn.benchmark, random.getstate(), np.random.get_state())
+    devices = [device.index if device.index is not None else torch.cuda.current_device()] if cuda else []
+    with torch.random.fork_rng(devices=devices):
+        try:
+            torch.use_deterministic_algorithms(True, warn_only=warn_only)
+            torch.backends.cudnn.benchmark = False  # benchmarking picks kernels by timing
+            torch.set_num_threads(int(threads))
+            random.seed(seed)
+            np.random.seed(seed)
+            torch.manual_seed(seed)
+            yield {"torch": torch.__version__, "threads": int(threads), "deterministic_algorithms": True,
+                   "warn_only": warn_only, "device_type": device.type,
+                   "covers": "bit-identical weights and losses for the same config, torch version and CPU "
+                             "type, any loader worker count, killed and resumed or not"
+                             + ("" if device.type == "cpu" else " (not guaranteed on CUDA: warn-only)")}
+        finally:
+            torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+            torch.set_num_threads(before[2])
+            torch.backends.cudnn.benchmark = before[3]
+            random.setstate(before[4])
+            np.random.set_state(before[5])
+
+
+def seed_worker(worker_id: int) -> None:
+    """DataLoader ``worker_init_fn``: a worker's numpy / ``random`` from the seed torch gave it
+    (the loader's seeded generator + worker id), and one OpenCV thread like torch's one.  The
+    samples themselves are a pure function of (seed, index) and need none of it: this keeps any
+    other randomness in a worker reproducible too."""
+    import cv2
+
+    s = torch.initial_seed() % 2 ** 32
+    np.random.seed(s)
+    random.seed(s)
+    cv2.setNumThreads(1)
+
+
+def loader_generator(seed: int) -> torch.Generator:
+    """The DataLoader's own generator (worker seeds), so building a loader draws nothing from
+    torch's global generator."""
+    return torch.Generator().manual_seed(int(seed))
+
+
 def make_dataset(cfg: dict, length: int, split: str = "train", **over) -> ShardDataset:
     kw = dict(n_steps=cfg["n_steps"], length=length, seed=cfg["seed"], split=split, holdout=cfg["holdout"],
               image_size=cfg["image_size"], radius_range=cfg["radius_range"], w_limit_range=cfg["w_limit_range"],
@@ -259,11 +351,11 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     out = Path(cfg["out"])
     cfg["name"] = cfg["name"] or out.name
     out.mkdir(parents=True, exist_ok=True)
-    ck_dir = out / "checkpoints"
     summary = out / "train.json"
     if summary.is_file():
         done = json.loads(summary.read_text())
-        if done.get("learning_key") == learning_key(cfg) and done.get("steps") == cfg["steps"]:
+        if (compat_key(done.get("learning_key"), ADDED_LEARNING_DEFAULTS) == learning_key(cfg)
+                and done.get("steps") == cfg["steps"]):
             return out
     from exaug.trainer import distributed
 
@@ -272,12 +364,21 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     B = cfg["batch_size"]
     if B % dd.world:
         raise StageError(f"{out}: batch_size {B} does not split over {dd.world} processes; use a multiple")
-    torch.manual_seed(cfg["seed"])
     device = _device(dev_name)
-    if device.type == "cpu":
-        # Loader workers take cores too; an oversubscribed OpenMP pool spins and runs
-        # several times slower than one thread (measured: 1.9 s vs 0.1 s a step on 2 cores).
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // dd.world - cfg["workers"]))
+    # A fixed thread count (``threads``), not the machine's: results depend on it.  Loader workers
+    # take cores too; an oversubscribed OpenMP pool spins and runs several times slower than one
+    # thread (measured: 1.9 s vs 0.1 s a step on 2 cores), hence the default of one.
+    with deterministic_run(cfg["seed"], cfg["threads"], device) as determinism:
+        return _fit(cfg, out, dd, device, determinism, progress)
+
+
+def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, progress: bool) -> Path:
+    """:func:`train`'s optimisation, inside :func:`deterministic_run` (torch seeded)."""
+    from exaug.trainer import distributed
+
+    B = cfg["batch_size"]
+    ck_dir = out / "checkpoints"
+    summary = out / "train.json"
     model = build_policy(cfg).to(device)
     if dd.world > 1:
         distributed.convert_batchnorm(model)  # the global batch's statistics, as in one process
@@ -286,7 +387,7 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     latest = ck_dir / "latest.pt"
     if latest.is_file():
         ck = load_torch(latest, map_location=device, what="policy checkpoint")
-        if learning_key(ck["config"]) != learning_key(cfg):
+        if compat_key(learning_key(ck["config"]), ADDED_LEARNING_DEFAULTS) != learning_key(cfg):
             raise StageError(f"{out}: holds a run of a different config; use another folder or delete it "
                              "to start over")
         model.load_state_dict(ck["model"])
@@ -304,7 +405,8 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     sampler = _StreamSampler(step * B, cfg["steps"] * B, dd.rank, dd.world, B)
     loader = DataLoader(ds, batch_size=B // dd.world, sampler=sampler, collate_fn=collate,
                         num_workers=cfg["workers"], persistent_workers=False, drop_last=False,
-                        prefetch_factor=4 if cfg["workers"] else None, pin_memory=device.type == "cuda")
+                        prefetch_factor=4 if cfg["workers"] else None, pin_memory=device.type == "cuda",
+                        worker_init_fn=seed_worker, generator=loader_generator(cfg["seed"]))
     metrics = (out / "metrics.jsonl").open("a") if dd.main else None  # metrics and checkpoints: rank 0
     from exaug.pipeline.progress import Progress
 
@@ -349,7 +451,7 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     summary.write_text(json.dumps({
         "name": cfg["name"], "variant": cfg["variant"], "steps": step, "learning_key": learning_key(cfg),
         "seconds": seconds, "steps_per_s": (step - start_step) / max(seconds, 1e-9), "final": last,
-        "device": str(device), "processes": dd.world}, indent=2))
+        "device": str(device), "processes": dd.world, "determinism": determinism}, indent=2))
     distributed.teardown(dd)
     return out
 
@@ -391,12 +493,13 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None, help="Run folder (overrides 'out').")
 @click.option("--steps", type=int, default=None, help="Optimiser steps (overrides 'steps').")
 @click.option("--workers", type=int, default=None, help="DataLoader workers (overrides 'workers').")
+@click.option("--threads", type=int, default=None, help="Intra-op CPU threads (overrides 'threads').")
 @click.option("--device", default=None, help="auto | cpu | cuda (overrides 'device').")
 @handle_errors
-def train_cmd(config, out, steps, workers, device):
+def train_cmd(config, out, steps, workers, threads, device):
     """Train a policy from a train config (or a run manifest's params.train) on shard stores."""
     cfg = load_config(config)
-    for k, v in (("steps", steps), ("workers", workers), ("device", device)):
+    for k, v in (("steps", steps), ("workers", workers), ("threads", threads), ("device", device)):
         if v is not None:
             cfg[k] = v
     run = train(cfg, run_dir=out)

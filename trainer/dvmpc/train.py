@@ -15,7 +15,8 @@ Config (YAML file, or a dict for :func:`train_dvmpc`; paths relative to the file
     trav_radius: 0.35                # m: the estimator's "free ahead" cylinder (data.free_ahead)
     trav_ahead: 1.5                  # m: how far ahead it reaches (demo GS: 69 % of frames free)
     holdout: 0.2                     # held-out episodes (fidelity is measured on them)
-    workers: 1
+    workers: 1                       # the weights do not depend on it
+    threads: 1                       # intra-op CPU threads: fixed, results depend on it
     device: auto
     checkpoint_every: 100
     log_every: 25
@@ -26,6 +27,10 @@ Phases, in order, each on its own seeded sample stream (seed, seed + 1, seed + 2
 ``predictor`` (L1 to the true future views), ``traversability`` (BCE to the clouds' labels),
 ``policy`` (PoliNet through both, frozen: their weights get no gradient and their BatchNorm
 statistics do not move).
+
+Determinism: as the ExAug trainer's (:func:`exaug.trainer.train.deterministic_run`): on the
+CPU, the same config gives bit-identical weights for any worker count, resumed or not;
+train.json's ``determinism`` records the torch version, threads and the deterministic flag.
 
 Run folder::
 
@@ -46,7 +51,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -65,7 +69,17 @@ from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.dvmpc.data import SequenceDataset, free_ahead
 from exaug.trainer.dvmpc.losses import mpc_objective, predictor_loss, traversability_loss
 from exaug.trainer.dvmpc.networks import DVMPCPolicy, PoliNet, Predictor, Traversability
-from exaug.trainer.train import _image_size, _non_negative, _positive, resolve_paths
+from exaug.trainer.train import (
+    ADDED_LEARNING_DEFAULTS,
+    _image_size,
+    _non_negative,
+    _positive,
+    compat_key,
+    deterministic_run,
+    loader_generator,
+    resolve_paths,
+    seed_worker,
+)
 
 PHASES = ("predictor", "traversability", "policy")
 def _steps_schema(defaults: dict) -> dict:
@@ -97,6 +111,7 @@ DVMPC_SETTINGS: dict[str, Field] = {
     "holdout": Field("float", default=0.2, check=lambda x: None if 0 <= x < 1 else f"a fraction in [0, 1), got {x}"),
     "max_points": Field("int", default=4096, check=_positive),
     "workers": Field("int", default=1, check=_non_negative),
+    "threads": Field("int", default=1, check=_positive),  # as the ExAug trainer's: results depend on it
     "device": Field("str", default="auto"),
     "checkpoint_every": Field("int", default=100, check=_positive),
     "log_every": Field("int", default=25, check=_positive),
@@ -213,7 +228,7 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
     step = 0
     if ck_file.is_file():
         ck = load_torch(ck_file, map_location=device, what="DVMPC checkpoint")
-        if ck["key"] != learning_key(cfg):
+        if compat_key(ck["key"], ADDED_LEARNING_DEFAULTS) != learning_key(cfg):
             raise StageError(f"{out}: holds a DVMPC run of a different config; use another folder or delete it")
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -226,7 +241,8 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
     loader = DataLoader(ds, batch_size=B, sampler=_Stream(step * B, steps * B),
                         collate_fn=default_collate if phase == "predictor" else collate,
                         num_workers=cfg["workers"], prefetch_factor=4 if cfg["workers"] else None,
-                        pin_memory=device.type == "cuda")
+                        pin_memory=device.type == "cuda", worker_init_fn=seed_worker,
+                        generator=loader_generator(cfg["seed"] + k))
     bar = Progress(steps, f"train dvmpc {phase}", initial=step, enabled=progress)
     t0 = time.perf_counter()
     for batch in loader:
@@ -267,14 +283,20 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
     cfg["name"] = cfg["name"] or out.name
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     summary = out / "train.json"
-    if summary.is_file() and json.loads(summary.read_text()).get("learning_key") == learning_key(cfg):
+    if summary.is_file() and compat_key(json.loads(summary.read_text()).get("learning_key"),
+                                        ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
         return out
     device = _device(cfg["device"])
-    if device.type == "cpu":
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) - cfg["workers"]))
+    # Fixed threads, deterministic kernels, seeded generators; restored when the run ends.
+    with deterministic_run(cfg["seed"], cfg["threads"], device) as determinism:
+        return _fit(cfg, out, device, determinism, progress)
+
+
+def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress: bool) -> Path:
+    """:func:`train_dvmpc`'s three phases, inside :func:`deterministic_run` (torch seeded)."""
+    summary = out / "train.json"
     probe = _dataset(cfg, ShardDataset, 1, cfg["seed"])
     input_size = list(probe.image_size)
-    torch.manual_seed(cfg["seed"])
     model = build_networks(cfg, training_w_max(probe)).to(device)
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
     t0 = time.perf_counter()
@@ -294,6 +316,7 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
     summary.write_text(json.dumps({
         "name": cfg["name"], "variant": "dvmpc", "steps": total, "learning_key": learning_key(cfg),
         "seconds": seconds, "steps_per_s": total / max(seconds, 1e-9), "device": str(device),
+        "determinism": determinism,
         "fidelity": {k: fid.get(k) for k in ("psnr", "ssim", "psnr_copy", "ssim_copy", "samples")}}, indent=2))
     return out
 
