@@ -46,8 +46,10 @@ closed-loop: setup
 # (manifests/runs/paper.yaml); then copies tables, plots and provenance to results/paper/.
 # A killed run resumes; the stages' own times are summed into results/paper/provenance.json.
 paper: setup
-	@start=$$(date +%s); $(EXAUG) run manifests/runs/paper.yaml --workers $(WORKERS) && \
-	  $(EXAUG) results manifests/runs/paper.yaml results/paper --command "make paper" --wall-s $$(( $$(date +%s) - start ))
+	@start=$$(date +%s); commit=$$(git rev-parse HEAD 2>/dev/null || echo unknown); \
+	  $(EXAUG) run manifests/runs/paper.yaml --workers $(WORKERS) && \
+	  $(EXAUG) results manifests/runs/paper.yaml results/paper --command "make paper" --commit $$commit \
+	    --wall-s $$(( $$(date +%s) - start ))
 
 # A new target camera: depth and clouds are reused (cache hits), only render runs.
 # The experiments (training, evaluation) are not rerun for it.

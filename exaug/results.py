@@ -63,9 +63,12 @@ def stage_times(out: Path) -> list[dict]:
     return sorted(rows, key=lambda r: r["finished"] or "")
 
 
-def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float | None = None) -> dict:
+def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float | None = None,
+            commit: str | None = None) -> dict:
     """Copy the run's tables, plots and closed-loop summary from ``out`` to ``dest``; write the
-    provenance.  Returns provenance.json's content."""
+    provenance.  ``commit``: the code the run ran (default: HEAD now; `make paper` passes the
+    commit it started from, since the tree may move on while a long run works).  Returns
+    provenance.json's content."""
     from exaug.pipeline.errors import InputError
 
     tables = out / "eval" / "tables.md"
@@ -94,7 +97,7 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
     import torch
 
     prov = {
-        "command": command, "manifest": str(manifest), "commit": _git(["rev-parse", "HEAD"], repo),
+        "command": command, "manifest": str(manifest), "commit": commit or _git(["rev-parse", "HEAD"], repo),
         "dirty": bool(_git(["status", "--porcelain", "--untracked-files=no"], repo)),
         "machine": cpu_name(), "python": platform.python_version(), "torch": torch.__version__,
         "wall_s": wall_s, "compute_s": round(sum(r["seconds"] for r in times), 1),
@@ -123,11 +126,12 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
 @click.argument("dest", type=click.Path(file_okay=False))
 @click.option("--command", "command", default=None, help="The command that made the run (default: exaug run ...).")
 @click.option("--wall-s", type=float, default=None, help="Wall time of that command [s], if measured.")
+@click.option("--commit", default=None, help="The commit the run ran (default: HEAD).")
 @handle_errors
-def results_cmd(run_manifest, dest, command, wall_s):
+def results_cmd(run_manifest, dest, command, wall_s, commit):
     """Publish a finished run's tables, plots and provenance into DEST (e.g. results/paper)."""
     from exaug.pipeline.manifests import load_run
 
     run = load_run(run_manifest)
-    prov = publish(run.out, Path(dest), Path(run_manifest), command or f"exaug run {run_manifest}", wall_s)
+    prov = publish(run.out, Path(dest), Path(run_manifest), command or f"exaug run {run_manifest}", wall_s, commit)
     click.echo(f"published {run.out} -> {dest} (commit {prov['commit']}, compute {prov['compute_s'] / 60:.1f} min)")

@@ -107,6 +107,9 @@ EVAL_SETTINGS: dict[str, Field] = {
     "dataset_ablation": Field("any", default=[]),
     "conditioning": Field("any"),
     "device": Field("str", default="cpu"),
+    # intra-op CPU threads of the evaluation: fixed, since a policy's outputs (and so a threshold
+    # like PGA's) can move in the last bits with the thread count
+    "threads": Field("int", default=1, check=_positive),
     "weights": Field("mapping", schema={k: Field("float", default=v, check=_non_negative)
                                         for k, v in DEFAULT_WEIGHTS.items()}),
 }
@@ -173,7 +176,18 @@ def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None =
 
     ``worlds``: sampled true worlds to share with other evaluations of the same worlds (a
     :class:`~exaug.trainer.scene.WorldCache` the caller owns); default one for this call."""
+    import torch
+
     cfg = resolve_eval_config(config, base)
+    prev = torch.get_num_threads()
+    torch.set_num_threads(cfg["threads"])
+    try:
+        return _evaluate(cfg, worlds)
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _evaluate(cfg: dict, worlds: WorldCache | None) -> dict:
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     paths = [Path(s["path"]) for s in cfg["shards"]]
