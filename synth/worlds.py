@@ -68,29 +68,46 @@ def world_params(kind: str, frames: int, robot: dict | None = None, clutter: flo
 def build_world(kind: str, seed: int, episode: int, params: dict) -> tuple[World, Route]:
     if kind not in KINDS:
         raise ValueError(f"unknown synthetic world kind {kind!r}; expected one of {', '.join(KINDS)}")
-    rng = np.random.default_rng([int(seed), int(episode), _KIND_ID[kind]])
+    k = int(params.get("world_redraw", 0))  # generate()'s redraw of a world no drive got through
+    rng = np.random.default_rng([int(seed), int(episode), _KIND_ID[kind]] + ([k] if k else []))
     builder = {"gs": _build_gs, "recon": _build_recon, "kitti": _build_kitti}[kind]
     return builder(rng, seed, episode, params)
 
 
+#: Redraws of a world (its layout and clutter) when no drive through it stays collision-free.
+WORLD_REDRAWS = 4
+
+
 def generate(kind: str, seed: int, episode: int, params: dict, tries: int = 4) -> tuple[World, Drive]:
-    """Build the world and its recording drive; the drive is checked collision-free."""
-    world, route = build_world(kind, seed, episode, params)
-    r = params["radius"]
-    heights = (0.1, 0.5 * params["height"], params["height"])
-    weave = params["weave"]
-    rng = np.random.default_rng([int(seed), int(episode), _KIND_ID[kind], 99])
-    for _ in range(tries):
-        dr = drive(route, params["frames"], params["rate"], params["v_nom"], params["v_max"], params["w_max"],
-                   rng, params["lookahead"], weave, a_max=params["a_max"], a_lat=params["a_lat"])
-        pts = dr.dense[::5, :2]
-        clear = world.clearance(pts, heights=heights)
-        if float(clear.min()) >= r + 0.02:
-            world.info["min_clearance_m"] = round(float(clear.min()), 4)
-            return world, dr
-        weave *= 0.5  # a tighter line, then try again
-    raise RuntimeError(f"synth {kind} seed {seed} episode {episode}: no collision-free drive "
-                       f"(min clearance {clear.min():.3f} m < robot radius {r} m)")
+    """Build the world and its recording drive; the drive is checked collision-free.
+
+    A world whose every drive touches it (a robot wider than the generator's default in a narrow
+    layout) is drawn again from another stream (``world_redraw`` k = 1..WORLD_REDRAWS, recorded
+    in ``world.info``); worlds that had a drive keep their first draw, byte for byte."""
+    redraws = WORLD_REDRAWS
+    for k in range(redraws + 1):
+        p = dict(params, world_redraw=k) if k else params
+        world, route = build_world(kind, seed, episode, p)
+        r = params["radius"]
+        heights = (0.1, 0.5 * params["height"], params["height"])
+        weave = params["weave"]
+        rng = np.random.default_rng([int(seed), int(episode), _KIND_ID[kind], 99])
+        for _ in range(tries):
+            dr = drive(route, params["frames"], params["rate"], params["v_nom"], params["v_max"], params["w_max"],
+                       rng, params["lookahead"], weave, a_max=params["a_max"], a_lat=params["a_lat"])
+            pts = dr.dense[::5, :2]
+            clear = world.clearance(pts, heights=heights)
+            if float(clear.min()) >= r + 0.02:
+                world.info["min_clearance_m"] = round(float(clear.min()), 4)
+                if k:
+                    world.info["world_redraw"] = k
+                return world, dr
+            weave *= 0.5  # a tighter line, then try again
+    from exaug.pipeline.errors import StageError
+
+    raise StageError(f"synth {kind} seed {seed} episode {episode}: no collision-free drive "
+                     f"(min clearance {clear.min():.3f} m < robot radius {r} m"
+                     f", in {redraws + 1} draws of the world)")
 
 
 def _route_pieces(kind: str, rng, sign: int, D: float):
@@ -216,7 +233,8 @@ def _clutter(mb: MeshBuilder, kind: str, route: Route, P: dict, seed: int, episo
     if density <= 0:
         return 0
     spread, rad_rng, side_rng, h_rng, mats = CLUTTER_SHAPES[kind]
-    rng = np.random.default_rng([int(seed), int(episode), _KIND_ID[kind], 77])
+    k = int(P.get("world_redraw", 0))  # generate()'s redraw of a world no drive got through
+    rng = np.random.default_rng([int(seed), int(episode), _KIND_ID[kind], 77] + ([k] if k else []))
     D = P["frames"] / P["rate"] * P["v_nom"]
     lo = P["radius"] + P["weave"] + CLUTTER_GAP
     n = int(round(density * D / 10.0))

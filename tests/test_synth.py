@@ -288,3 +288,19 @@ def test_truth_json_contract(gs, recon, kitti):
             assert (d / ep["source"]).exists()
             assert np.load(e / "poses.npy").shape == (ep["frames"], 3)
             assert np.load(e / "ground_z.npy").shape == (ep["frames"],)
+
+
+def test_a_world_without_a_collision_free_drive_is_drawn_again_and_regenerates_from_its_record():
+    from exaug.pipeline.manifests import load_robot, shipped_manifest
+    from exaug.synth.worlds import build_world, generate, world_params
+
+    vizbot = load_robot(shipped_manifest("robots", "vizbot.yaml"))
+    P = world_params("recon", 40, vizbot, 6.0)
+    # RECON seed 100 episode 5's first layout leaves the 0.35 m Vizbot no drive (0.359 m < r + 0.02)
+    world, dr = generate("recon", 100, 5, P)
+    assert world.info["world_redraw"] >= 1 and world.info["min_clearance_m"] >= vizbot["radius"] + 0.02
+    again, _ = build_world("recon", 100, 5, world.params)  # what load_world does with world.json's params
+    assert np.array_equal(again.vertices, world.vertices) and np.array_equal(again.triangles, world.triangles)
+    # a world that had a drive keeps its first draw
+    first, _ = generate("recon", 100, 4, P)
+    assert "world_redraw" not in first.info and "world_redraw" not in first.params
