@@ -290,15 +290,13 @@ def deterministic_run(seed: int, threads: int, device: torch.device):
 
 def seed_worker(worker_id: int) -> None:
     """DataLoader ``worker_init_fn``: a worker's numpy / ``random`` from the seed torch gave it
-    (the loader's seeded generator + worker id), and one OpenCV thread like torch's one.  The
-    samples themselves are a pure function of (seed, index) and need none of it: this keeps any
-    other randomness in a worker reproducible too."""
-    import cv2
-
+    (the loader's seeded generator + worker id).  The samples themselves are a pure function of
+    (seed, index) and need none of it: this keeps any other randomness in a worker reproducible
+    too.  (No ``cv2.setNumThreads`` here: in a forked worker of a process whose OpenCV thread
+    pool already ran, it waits forever on a lock the fork copied held.)"""
     s = torch.initial_seed() % 2 ** 32
     np.random.seed(s)
     random.seed(s)
-    cv2.setNumThreads(1)
 
 
 def loader_generator(seed: int) -> torch.Generator:
