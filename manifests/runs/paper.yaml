@@ -1,6 +1,6 @@
 # The paper's experiments at the largest scale that fits about 2 hours on 2 cores (`make paper`,
 # issue 13): Table I[a] and I[c] in the paper's offline setting, the conditioning probe (Fig. 6),
-# and the closed-loop tables (Table I[b], Table II, Fig. 5), every trained method with 3 seeds,
+# and the closed-loop tables (Table I[b], Fig. 5), every trained method with 3 seeds,
 # every table with 95 % bootstrap intervals (trainer/stats.py).  `make paper` copies the tables,
 # plots and closed-loop summary to results/paper/ with the commit and command that made them.
 #
@@ -27,8 +27,8 @@ target_cameras:
   - ../cameras/vizbot_spherical.yaml    # ExAug's training camera here is the evaluation camera
   - ../cameras/vizbot_elp.yaml          # Table I[b]'s wide FoV, at the Vizbot's mount
   - ../cameras/vizbot_realsense.yaml    # Table I[b]'s narrow FoV
-  - ../cameras/vizbot_theta_low.yaml    # Table II: 0.3 m
-  - ../cameras/vizbot_theta_high.yaml   # Table II: 0.6 m
+  # Table II (camera height, vizbot_theta_low/high) is in closed_loop.yaml: its six more policies
+  # and 108 trials do not fit this run's two hours
 depth:
   estimator: selfsup
   checkpoint: ../../models/depth_demo.pt
@@ -66,17 +66,6 @@ experiments:
            policies: {exaug: full@vizbot_elp, imitation: imitation}}
         - {label: narrow FoV, camera: ../cameras/vizbot_realsense.yaml,
            policies: {exaug: full@vizbot_realsense, imitation: imitation}}
-    # Table II: the camera at 0.3 m and 0.6 m; ExAug trained for that height against ExAug trained
-    # for the other one, and DVMPC (which saw neither).
-    table_ii:
-      table: heights
-      robot: ../robots/vizbot.yaml
-      settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
-      pairs:
-        - {name: high, label: High (0.6m), camera: ../cameras/vizbot_theta_high.yaml,
-           policies: {exaug: full@vizbot_theta_high, other_height: full@vizbot_theta_low, dvmpc: dvmpc}}
-        - {name: low, label: Low (0.3m), camera: ../cameras/vizbot_theta_low.yaml,
-           policies: {exaug: full@vizbot_theta_low, other_height: full@vizbot_theta_high, dvmpc: dvmpc}}
     # Fig. 5: Table I[a]'s full ExAug (every seed) told r_s = 0.2 vs 1.0 and a low vs high ω_l,
     # through the gap world (a 1.1 m gap on the route, a 3 m way round).
     fig5:
