@@ -25,8 +25,6 @@ datasets:
   - ../datasets/kitti_paper.yaml
 target_cameras:
   - ../cameras/vizbot_spherical.yaml    # ExAug's training camera here is the evaluation camera
-  - ../cameras/vizbot_elp.yaml          # Table I[b]'s wide FoV, at the Vizbot's mount
-  - ../cameras/vizbot_realsense.yaml    # Table I[b]'s narrow FoV
   # Table II (camera height, vizbot_theta_low/high) is in closed_loop.yaml: its six more policies
   # and 108 trials do not fit this run's two hours
 depth:
@@ -51,9 +49,9 @@ experiments:
   # KITTI's metre-scale goals at 12 m/s dominate J_pose (as in demo.yaml)
   dataset_weights: {kitti: 0.3}
   closed_loops:
-    # Table I[b]: ExAug trained for the Vizbot's camera of each type drives the Vizbot carrying it,
-    # against imitation learning and DVMPC (GS raw views, as the paper) and the random controller;
-    # novel obstacles in every other world.
+    # Table I[b], spherical row: ExAug trained for the Vizbot's camera drives the Vizbot carrying it,
+    # against ExAug wo data aug., imitation learning and DVMPC (GS raw views, as the paper) and the
+    # random controller; novel obstacles in every other world.
     table_b:
       table: cameras
       robot: ../robots/vizbot.yaml
@@ -62,10 +60,8 @@ experiments:
       pairs:
         - {label: spherical, camera: ../cameras/vizbot_spherical.yaml,
            policies: {exaug: full@vizbot_spherical, no_aug: no-aug, imitation: imitation, dvmpc: dvmpc}}
-        - {label: wide FoV, camera: ../cameras/vizbot_elp.yaml,
-           policies: {exaug: full@vizbot_elp, imitation: imitation}}
-        - {label: narrow FoV, camera: ../cameras/vizbot_realsense.yaml,
-           policies: {exaug: full@vizbot_realsense, imitation: imitation}}
+        # The wide- and narrow-FoV pairs (ExAug trained for vizbot_elp / vizbot_realsense) are in
+        # closed_loop.yaml: their six more policies do not fit this run's two hours.
     # Fig. 5: Table I[a]'s full ExAug (every seed) told r_s = 0.2 vs 1.0 and a low vs high ω_l,
     # through the gap world (a 1.1 m gap on the route, a 3 m way round).
     fig5:
