@@ -19,7 +19,8 @@ computed on the pixel grid before filtering (:func:`area_weights`).
 
 from __future__ import annotations
 
-import weakref
+import threading
+from collections import OrderedDict
 
 import numpy as np
 import torch
@@ -28,7 +29,7 @@ from exaug.pipeline.cameras import Camera
 from exaug.pipeline.schemas import DEFAULT_HEIGHT_BAND
 
 __all__ = [
-    "flying_pixels", "robot_rays", "robot_points", "colored_cloud", "area_weights", "jgeo_cloud",
+    "flying_pixels", "robot_rays", "sky_rays", "robot_points", "colored_cloud", "area_weights", "jgeo_cloud",
     "HEIGHT_BAND", "SKY_DEPTH",
 ]
 
@@ -76,24 +77,52 @@ def flying_pixels(depth: torch.Tensor, rel_jump: float = 0.05, ratio: float = 3.
     return out
 
 
-_RAYS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+#: robot_rays' cache: (camera content, device) -> rays, most recently used last.  Keyed by what the
+#: camera *is*, not by the object: the render and clouds stages build a new Camera per episode.
+_RAYS: "OrderedDict[tuple, tuple]" = OrderedDict()
+_RAYS_MAX = 16
+_RAYS_LOCK = threading.Lock()
+
+
+def _camera_key(camera: Camera) -> tuple:
+    """Everything that decides a camera's rays: model, size, intrinsics (``params``) and mount."""
+    return (camera.model, camera.width, camera.height, repr(sorted(camera.params.items())),
+            camera.mount.numpy().tobytes())
+
+
+def _rays(camera: Camera, device=None) -> tuple:
+    key = (_camera_key(camera), str(torch.device(device) if device is not None else torch.device("cpu")))
+    with _RAYS_LOCK:
+        hit = _RAYS.get(key)
+        if hit is not None:
+            _RAYS.move_to_end(key)
+            return hit
+    rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
+    rz = rays[..., 2]
+    ok = ok & (rz > np.cos(np.radians(MAX_INCIDENCE_DEG)))
+    z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
+    T = camera.mount.to(device=rays.device, dtype=torch.float64)
+    dirs = (z1 @ T[:3, :3].T).to(torch.float32)
+    sky = ok & camera.valid_mask().to(rays.device)  # (the lens test on the CPU, as it always was)
+    hit = (dirs, T[:3, 3].to(torch.float32), ok, sky)
+    with _RAYS_LOCK:
+        _RAYS[key] = hit
+        while len(_RAYS) > _RAYS_MAX:
+            _RAYS.popitem(last=False)
+    return hit
 
 
 def robot_rays(camera: Camera, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per pixel, the robot-frame direction of a unit z-depth step, (H, W, 3) float32, the
     mount origin (3,) float32 and whether the pixel has a z-depth ray (H, W) bool; cached
-    per camera object.  A pixel at z-depth d is at ``origin + d * dirs``."""
-    key = str(torch.device(device) if device is not None else torch.device("cpu"))
-    per = _RAYS.setdefault(camera, {})
-    if key not in per:
-        rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
-        rz = rays[..., 2]
-        ok = ok & (rz > np.cos(np.radians(MAX_INCIDENCE_DEG)))
-        z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
-        T = camera.mount.to(device=rays.device, dtype=torch.float64)
-        dirs = (z1 @ T[:3, :3].T).to(torch.float32)
-        per[key] = (dirs, T[:3, 3].to(torch.float32), ok)
-    return per[key]
+    per camera (by content, see ``_camera_key``) and device.  A pixel at z-depth d is at
+    ``origin + d * dirs``."""
+    return _rays(camera, device)[:3]
+
+
+def sky_rays(camera: Camera, device=None) -> torch.Tensor:
+    """(H, W) bool: the pixels of :func:`colored_cloud`'s sky (a z-depth ray, inside the lens)."""
+    return _rays(camera, device)[3]
 
 
 def robot_points(depth, camera: Camera, *, remove_flying: bool = True, rel_jump: float = 0.05,
@@ -137,9 +166,8 @@ def colored_cloud(depth, rgb, camera: Camera, *, sky_depth: float | None = None,
     pts, valid = robot_points(depth, camera, **kw)
     if sky_depth is not None:
         d = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.asarray(depth))
-        dirs, origin, ray_ok = robot_rays(camera, pts.device)
-        lens = camera.valid_mask().to(pts.device)
-        sky = ray_ok & lens & ~torch.isfinite(d.to(pts.device).float())
+        dirs, origin, _ = robot_rays(camera, pts.device)
+        sky = sky_rays(camera, pts.device) & ~torch.isfinite(d.to(pts.device).float())
         pts = torch.where(sky.unsqueeze(-1), torch.addcmul(origin, dirs, torch.tensor(float(sky_depth))), pts)
         valid = valid | sky
     col = rgb if isinstance(rgb, torch.Tensor) else torch.as_tensor(np.asarray(rgb))

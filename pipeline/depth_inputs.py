@@ -80,7 +80,13 @@ def partition_range(key: str) -> tuple[int, int]:
 
 def read_depth(ds: DepthStore, a: int, b: int, scale: float) -> np.ndarray:
     """(b - a, H, W) float32 metric z-depth of frames [a, b)."""
-    d = np.asarray(ds.data["depth"][a:b], dtype=np.float32)
+    d = ds.read_frames("depth", a, b)
+    if d.dtype == np.float16 and d.dtype.isnative:  # torch converts with the CPU's F16C, numpy per element
+        import torch
+
+        d = torch.from_numpy(d).to(torch.float32).numpy()
+    else:
+        d = d.astype(np.float32)
     if scale != 1.0:
         d = d * np.float32(scale)
     return d

@@ -25,6 +25,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import google_crc32c
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
@@ -222,6 +223,7 @@ class ReplayStore:
         self.data = self.root["data"]
         self.meta = self.root["meta"]
         self.episode_ends = np.asarray(self.meta["episode_ends"][:], dtype=np.int64)
+        self._frame_layouts: dict[str, tuple] = {}  # read_frames: name -> (array, layout)
 
     @property
     def n_frames(self) -> int:
@@ -241,6 +243,112 @@ class ReplayStore:
 
     def stage_report(self) -> dict:
         return json.loads((self.path / "_stage.json").read_text())
+
+    def read_frames(self, name: str, a: int, b: int) -> np.ndarray:
+        """``data[name][a:b]`` of a per-frame array (images, depth), as a numpy array.
+
+        zarr-python runs its async machinery once per one-frame chunk (1-2 ms a frame, and
+        more when the cores are busy: each chunk is a hand-off to its event-loop thread).
+        For the layout :class:`StoreWriter` writes per-frame arrays in (a local store,
+        ``sharding_indexed`` with one-frame inner chunks, ``bytes`` then optionally
+        ``blosc``, the index at the end) this reads each shard's index once and decodes the
+        frames' bytes directly (zarr v3's sharding format: the same values, tested); any
+        other layout is read through zarr.  A chunk that cannot be decoded is a
+        :class:`StoreError` naming the store, the array and the chunk file, as zarr's reads are
+        (``zarr_decode``)."""
+        a, b = int(a), int(b)
+        cache = self._frame_layouts
+        if name not in cache:  # zarr's metadata lookups are async round trips too: once per array
+            arr = self.data[name]
+            cache[name] = (arr, _frame_layout(arr, self.path / "data" / name))
+        arr, lay = cache[name]
+        if lay is None or not (0 <= a <= b <= arr.shape[0]):
+            return np.asarray(arr[a:b])
+        per, dtype, sep, blosc = lay
+        shape = tuple(arr.shape[1:])
+        frame_bytes = dtype.itemsize * int(np.prod(shape))
+        out = np.empty((b - a,) + shape, dtype)
+        tail = "".join(f"{sep}0" for _ in shape)
+        empty = np.iinfo(np.uint64).max
+        for shard in range(a // per, (b - 1) // per + 1 if b > a else a // per):
+            rel = f"data/{name}/c{sep}{shard}{tail}"
+            f = self.path / rel
+            lo, hi = max(a, shard * per), min(b, (shard + 1) * per)
+            if not f.is_file():
+                if self.files is not None and rel in self.files:
+                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} is missing; "
+                                     "re-run the stage that writes it")
+                out[lo - a:hi - a] = arr.fill_value  # zarr writes no shard that is all fill values
+                continue
+            index_bytes = 16 * per + 4  # (offset, nbytes) uint64 per inner chunk, then a crc32c
+            with open(f, "rb") as fh:
+                size = fh.seek(0, 2)
+                if size < index_bytes:
+                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} is shorter "
+                                     "than its shard index (truncated); re-run the stage that writes it")
+                fh.seek(size - index_bytes)
+                index_raw = fh.read(index_bytes)
+                if google_crc32c.value(index_raw[:-4]) != int.from_bytes(index_raw[-4:], "little"):
+                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} cannot be "
+                                     "decoded (its shard index checksum does not match); re-run the stage that "
+                                     "writes it")
+                index = np.frombuffer(index_raw[:-4], "<u8").reshape(per, 2)[lo - shard * per:hi - shard * per]
+                used = index[:, 0] != empty
+                start = int(index[used, 0].min()) if used.any() else 0
+                end = int((index[used, 0] + index[used, 1]).max()) if used.any() else 0
+                end = min(end, size - index_bytes)  # a damaged entry fails below, never reads past the data
+                fh.seek(min(start, size))
+                raw = fh.read(max(0, end - start))  # the frames' bytes, in one read
+            for i in range(lo, hi):
+                off, nb = (int(x) for x in index[i - lo])
+                if off == empty:
+                    out[i - a] = arr.fill_value
+                    continue
+                chunk = raw[off - start:off - start + nb]
+                try:
+                    if len(chunk) != nb:
+                        raise ValueError("the chunk runs past the end of the file")
+                    if blosc:
+                        from numcodecs import blosc as _blosc
+
+                        chunk = _blosc.decompress(chunk)
+                    if len(chunk) != frame_bytes:
+                        raise ValueError(f"{len(chunk)} bytes, not one frame's {frame_bytes}")
+                except (RuntimeError, ValueError, TypeError) as e:
+                    reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} cannot be "
+                                     f"decoded ({reason}); re-run the stage that writes it") from None
+                out[i - a] = np.frombuffer(chunk, dtype).reshape(shape)
+        return out
+
+
+def _frame_layout(arr: zarr.Array, folder: Path):
+    """(frames per shard, on-disk dtype, chunk key separator, blosc?) when ``arr`` (stored at
+    ``folder``) has the per-frame layout StoreWriter writes; None for any other."""
+    try:
+        meta = arr.metadata.to_dict()
+        (codec,) = meta["codecs"]
+        cfg = codec["configuration"]
+        inner = tuple(cfg["chunk_shape"])
+        outer = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+        codecs = cfg["codecs"]
+        names = [c["name"] for c in codecs]
+        enc = meta["chunk_key_encoding"]
+        ok = (codec["name"] == "sharding_indexed" and len(arr.shape) >= 1 and inner[0] == 1
+              and inner[1:] == tuple(arr.shape[1:]) and outer[1:] == inner[1:]
+              and cfg.get("index_location", "end") == "end"
+              and names in (["bytes"], ["bytes", "blosc"])
+              and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
+              and enc["name"] == "default" and folder.is_dir())
+        if not ok:
+            return None
+        dtype = np.dtype(arr.dtype)
+        if dtype.itemsize > 1:
+            endian = (codecs[0].get("configuration") or {}).get("endian", "little")
+            dtype = dtype.newbyteorder("<" if endian == "little" else ">")
+        return outer[0], dtype, enc.get("configuration", {}).get("separator", "/"), names[-1] == "blosc"
+    except Exception:  # noqa: BLE001 - any surprise in the metadata: read through zarr
+        return None
 
 
 class EpisodeStore(ReplayStore):

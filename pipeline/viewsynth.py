@@ -4,6 +4,11 @@ The reusable core of the render stage (and of the fidelity check and the simulat
 pictures): mount to mount, projection with the target's model, the splat
 (:mod:`exaug.pipeline.splat`), lens by lens for a dual-fisheye target.  Frames:
 points in the robot frame (x forward, y left, z up), metres; images RGB uint8 HWC.
+
+:func:`render_frames` renders clouds; :func:`synthesize` is the render stage's whole
+per-frame work from source depth and images (back-projection included), on the CPU in one
+compiled pass per frame (``splat_kernel.synth_cpu``, the same bytes as the torch functions
+it replaces there); :func:`render_range` is the stage's work on a partition of stores.
 """
 
 from __future__ import annotations
@@ -94,9 +99,92 @@ def render_frames(points, colors, valid, camera, method: str = "paper", fill_hol
     return imgs, outv.cpu().numpy()
 
 
+def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bool = True,
+               max_fill_distance: int = 8, fill_min_neighbours: int = 2, lenses=None, visibility_radius: int = 3,
+               visibility_tol: float = 0.2, *, sky_depth: float | None = None, remove_flying: bool = True,
+               rel_jump: float = 0.05, ratio: float = 3.0, backend: str = "auto"):
+    """The render stage's per-frame work: source depth and image -> target images.
+
+    ``backproject.colored_cloud`` (flying-pixel mask, ``sky_depth``) through the ``source`` camera,
+    then :func:`render_frames` into ``camera``; the same arguments as those two.
+
+    Args:
+        depth: (B, H, W) z-depth of the source camera [m], tensor (its device is where torch runs).
+        rgb: (B, H, W, 3) uint8 tensor, the source images.
+        backend: "torch" (those two functions, any device), "kernel" (``splat_kernel.synth_cpu``:
+            the whole chain in one compiled pass per frame, the same bytes) or "auto" (the kernel
+            for CPU work it covers: pinhole and Kannala-Brandt lenses, so also ``dual_fisheye``,
+            uint8 images, at least 16 points per batch; else torch).
+    Returns:
+        images (B, h, w, 3) uint8 numpy, valid (B, h, w) bool numpy.
+    """
+    import torch
+
+    from exaug.pipeline import splat_kernel
+    from exaug.pipeline.backproject import robot_rays, sky_rays
+    from exaug.pipeline.splat import _vis_factor
+
+    if backend not in ("auto", "torch", "kernel"):
+        raise ValueError(f"backend must be 'auto', 'torch' or 'kernel', got {backend!r}")
+    if method not in ("paper", "nearest"):
+        raise ValueError(f"method must be 'paper' or 'nearest', got {method!r}")
+    if int(visibility_radius) < 0 or not visibility_tol >= 0:
+        raise ValueError(f"visibility_radius must be >= 0 and visibility_tol >= 0, got {visibility_radius}, "
+                         f"{visibility_tol}")
+    lenses = lenses or target_lenses(camera)
+    if backend != "torch":
+        d = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.asarray(depth))
+        c = rgb if isinstance(rgb, torch.Tensor) else torch.as_tensor(np.asarray(rgb))
+        why = _kernel_refusal(d, c, source, lenses)
+        if why is None and not splat_kernel.available():
+            why = "the kernel is not available (no C compiler, or EXAUG_SPLAT_KERNEL=0)"
+        if why is None:
+            dirs, origin, ray_ok = robot_rays(source)
+            return splat_kernel.synth_cpu(
+                d, c, dirs, origin, ray_ok, sky_rays(source), lenses, camera.height, camera.width,
+                method == "paper", fill_holes, max_fill_distance, fill_min_neighbours,
+                int(visibility_radius), _vis_factor(visibility_tol), flying=remove_flying, rel_jump=rel_jump,
+                ratio=ratio, sky_depth=sky_depth)
+        if backend == "kernel":
+            raise ValueError(f"backend='kernel': {why}")
+    from exaug.pipeline.backproject import colored_cloud
+
+    pts, col, ok = colored_cloud(depth, rgb, source, sky_depth=sky_depth, remove_flying=remove_flying,
+                                 rel_jump=rel_jump, ratio=ratio)
+    return render_frames(pts, col, ok, camera, method, fill_holes, max_fill_distance, fill_min_neighbours,
+                         lenses=lenses, visibility_radius=visibility_radius, visibility_tol=visibility_tol)
+
+
+def _kernel_refusal(depth, rgb, source, lenses) -> str | None:
+    """Why ``synthesize`` cannot use the kernel for these inputs (None: it can)."""
+    import torch
+
+    from exaug.pipeline import splat_kernel
+
+    if depth.device.type != "cpu" or rgb.device.type != "cpu":
+        return "CPU tensors only"
+    if depth.ndim != 3 or tuple(depth.shape[1:]) != (source.height, source.width):
+        return f"depth must be (B, {source.height}, {source.width}), got {tuple(depth.shape)}"
+    if rgb.dtype != torch.uint8 or tuple(rgb.shape) != tuple(depth.shape) + (3,):
+        return f"rgb must be uint8 (B, H, W, 3) matching depth, got {rgb.dtype} {tuple(rgb.shape)}"
+    if not depth.is_floating_point():
+        return f"depth must be floating point, got {depth.dtype}"
+    bad = [lens.model for lens, _ in lenses if lens.model not in splat_kernel.LENS_MODELS]
+    if bad:
+        return f"no kernel projection for {bad[0]} lenses"
+    n = depth.shape[0] * depth.shape[1] * depth.shape[2]
+    # torch's 3x3 matmul (the one lens_keys rounds as) is a chain of FMAs from 11 rows up; below
+    # 16 points per batch torch does it alone
+    if n < 16:
+        return "fewer than 16 points per batch"
+    if n * 3 >= 1 << 31:
+        return "too many points per batch"
+    return None
+
+
 def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
     """RGB frames [a, b) at the depth images' size (cv2 INTER_AREA when they differ)."""
-    rgb = np.asarray(es.data["rgb"][a:b])
+    rgb = es.read_frames("rgb", a, b)
     h, w = size_hw
     if rgb.shape[1:3] != (h, w):
         import cv2
@@ -105,52 +193,154 @@ def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
     return rgb
 
 
-def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1) -> dict:
-    """Frames/s of the whole per-frame synthesis (back-projection with flying-pixel
-    mask, mount to mount, projection, paper splat with hole filling) from a 416x128
-    fisheye source into each paper target camera, on a synthetic box-room depth, and
-    in the same run the splat kernel alone on that camera's own pixels and keys
-    (``render_<cam>_kernel_fps``) and their ratio (``render_<cam>_vs_kernel``: 1.0 =
-    the stage costs no more than its kernel).  ``threads`` (default 1: what each
-    process-pool worker gets on a 2-core machine; None = torch's current count) is the
-    same for both.  Medians of ``repeats``."""
+def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, method: str = "paper",
+                 max_fill_distance: int = 8, fill_min_neighbours: int = 2, visibility_radius: int = 3,
+                 visibility_tol: float = 0.2, sky: bool = True, rel_jump: float = 0.05, ratio: float = 3.0,
+                 batch: int = 16, device: str = "cpu"):
+    """Frames [a, b) of episode store ``es`` rendered into ``target`` from depth store ``ds``
+    (metres = stored value * ``scale``): the render stage's work on a partition.
+
+    Reads the depth once and the images ``batch`` frames at a time, back-projects each episode's
+    frames through its own source camera (``ds.backprojection_camera``) and runs :func:`synthesize`
+    (hole filling on; ``sky``: NaN depth inside the lens at ``backproject.SKY_DEPTH``) on
+    ``device``.  Returns images (b - a, h, w, 3) uint8 and valid (b - a, h, w) bool, numpy."""
     import torch
 
+    from exaug.pipeline.backproject import SKY_DEPTH
+    from exaug.pipeline.depth_inputs import episode_segments, read_depth
+
+    lenses = lenses or target_lenses(target)
+    depth = read_depth(ds, a, b, scale)
+    hw = depth.shape[1:]
+    images = np.zeros((b - a, target.height, target.width, 3), np.uint8)
+    valid = np.zeros((b - a, target.height, target.width), bool)
+    with torch.no_grad():
+        for e, s, t in episode_segments(es, a, b):
+            cam = ds.backprojection_camera(es, e)
+            for c0 in range(s, t, batch):
+                c1 = min(t, c0 + batch)
+                rgb = torch.from_numpy(source_rgb(es, c0, c1, hw)).to(device)
+                d = torch.from_numpy(depth[c0 - a:c1 - a]).to(device)
+                # on the CPU: back-projection, projection and splat in one compiled pass per frame
+                # (the bytes of torch's colored_cloud + render_frames, which run elsewhere)
+                im, v = synthesize(d, rgb, cam, target, method, True, max_fill_distance, fill_min_neighbours,
+                                   lenses, visibility_radius, visibility_tol, sky_depth=SKY_DEPTH if sky else None,
+                                   rel_jump=rel_jump, ratio=ratio)
+                images[c0 - a:c1 - a] = im
+                valid[c0 - a:c1 - a] = v
+    return images, valid
+
+
+def _bench_stores(root: Path, depth: np.ndarray, rgb: np.ndarray, camera: dict, episodes: tuple[int, ...]):
+    """An episode store and a (metric, float16) depth store of these frames, as ingest and the
+    depth stage write them (one-frame chunks), for the bench: (episodes path, depth path)."""
+    import json
+
+    from exaug.pipeline.stores import DEPTH_SCHEMA, EPISODES_SCHEMA, StoreWriter
+
+    n = len(depth)
+    ends = np.cumsum(episodes).astype(np.int64)
+    ep, dp = root / "episodes.zarr", root / "depth.zarr"
+    w = StoreWriter(ep, EPISODES_SCHEMA, attrs={
+        "dataset": "bench", "format": "bench", "rate": 4.0, "camera": camera, "pair_window": 12,
+        "robot": {"name": "bench", "radius": 0.3, "v_max": 0.5, "w_max": 1.0},
+        "working_size": [camera["width"], camera["height"]], "truth": None,
+        "episodes": [{"source": f"e{i}", "split": "train", "truth_id": None, "first_source_frame": 0}
+                     for i in range(len(episodes))]})
+    w.appender("data/rgb", rgb.shape, np.uint8).append(rgb)
+    for key, v in (("time", np.arange(n) / 4.0), ("pose", np.zeros((n, 3))), ("vel", np.zeros((n, 2))),
+                   ("cmd", np.zeros((n, 2))), ("collision", np.zeros(n, bool)),
+                   ("source_frame", np.arange(n, dtype=np.int64)), ("meta/episode_ends", ends)):
+        w.write(key if "/" in key else f"data/{key}", v)
+    w.close()
+    w = StoreWriter(dp, DEPTH_SCHEMA, attrs={"estimator": "gt", "metric": True, "scale_source": "bench",
+                                             "camera": camera, "episodes_fingerprint": "bench"})
+    w.appender("data/depth", depth.shape, np.float16).append(depth.astype(np.float16))
+    w.write("meta/episode_ends", ends)
+    w.close()
+    for path in (ep, dp):
+        (path / "_stage.json").write_text(json.dumps({"fingerprint": "bench"}))
+    return ep, dp
+
+
+def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: tuple[int, ...] = (60, 60)) -> dict:
+    """Frames/s of the render stage's per-frame work from a 416x128 fisheye source into each
+    paper target camera, on a synthetic box-room depth, and in the same run the splat kernel
+    alone on that camera's own pixels and keys (``render_<cam>_kernel_fps``, measured as
+    before) and their ratio (``render_<cam>_vs_kernel``: 1.0 = the stage costs no more than
+    its kernel).
+
+    ``render_<cam>_fps`` is what ``RenderStage.process`` does to a partition: open an episode
+    and a float16 depth store of ``episodes`` (frames per episode; written here, one-frame
+    chunks as ingest and depth write them), :func:`render_range` (read the depth and the images,
+    the target camera and its lenses, per episode the source camera, :func:`synthesize`) and
+    write the part file.  ``render_<cam>_synth_fps`` is :func:`synthesize` alone on ``batch``
+    in-memory frames (back-projection with flying-pixel mask, mount to mount, projection,
+    paper splat with hole filling; the compiled kernel when available), ``_torch_fps`` the same
+    in torch (``backend="torch"``: the path without a C compiler).  ``threads`` (default 1:
+    what each process-pool worker gets on a 2-core machine; None = torch's current count) is
+    the same for all.  Medians of ``repeats``, the four measured in turn (so that a ratio's two
+    sides see the same load); ``render_load_average``: the 1-minute load at the start (compare
+    figures only on a quiet machine)."""
+    import os
+    import tempfile
+
+    import torch
+
+    from exaug.pipeline import splat_kernel
     from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
     from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
+    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest, validate_camera
     from exaug.pipeline.splat import splat
+    from exaug.pipeline.stores import DepthStore, EpisodeStore
 
     prev_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
-    src = Camera.from_manifest({"model": "kannala_brandt", "width": 416, "height": 128, "fx": 130.0, "fy": 40.0,
-                                "cx": 207.5, "cy": 63.5, "max_theta": 1.65,
-                                "mount": {"xyz": [0.0, 0.0, 0.46], "rpy": [0.0, 0.0, 0.0]}})
+    src_manifest = validate_camera({"model": "kannala_brandt", "width": 416, "height": 128, "fx": 130.0,
+                                    "fy": 40.0, "cx": 207.5, "cy": 63.5, "max_theta": 1.65, "name": "bench_source",
+                                    "mount": {"xyz": [0.0, 0.0, 0.46], "rpy": [0.0, 0.0, 0.0]}})
+    src = Camera.from_manifest(src_manifest)
     g = torch.Generator().manual_seed(0)
     vv, uu = torch.meshgrid(torch.arange(128.0), torch.arange(416.0), indexing="ij")
     depth = (2.0 + 2.0 * (uu > 250).float() + 0.4 * torch.sin(uu / 17) + 0.05 * torch.rand(batch, 128, 416, generator=g))
     rgb = torch.randint(0, 256, (batch, 128, 416, 3), generator=g, dtype=torch.uint8)
 
-    def timed(fn):
-        fn()
-        ts = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
+    def timed(*fns):
+        # each fn once to warm up, then ``repeats`` rounds of every fn in turn: fns measured together
+        # see the same load (a shared machine's load moves in seconds); medians per fn
+        for fn in fns:
             fn()
-            ts.append(time.perf_counter() - t0)
-        return float(np.median(ts))
+        ts = [[] for _ in fns]
+        for _ in range(repeats):
+            for fn, t in zip(fns, ts):
+                t0 = time.perf_counter()
+                fn()
+                t.append(time.perf_counter() - t0)
+        return [float(np.median(t)) for t in ts]
 
-    out = {"render_threads": torch.get_num_threads()}
-    with torch.no_grad():
+    out = {"render_threads": torch.get_num_threads(), "render_kernel_path": splat_kernel.available(),
+           "render_load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")}
+    n_stage = int(sum(episodes))
+    reps = -(-n_stage // batch)  # the stage's frames: the bench batch, repeated
+    with torch.no_grad(), tempfile.TemporaryDirectory(prefix="exaug-bench-render-") as tmp:
+        tmp = Path(tmp)
+        ep, dp = _bench_stores(tmp, depth.repeat(reps, 1, 1)[:n_stage].numpy(),
+                               rgb.repeat(reps, 1, 1, 1)[:n_stage].numpy(), src_manifest, tuple(episodes))
         for name in PAPER_TARGET_CAMERAS:
-            cam = Camera.from_manifest(load_camera(shipped_manifest("cameras", name)))
+            manifest = load_camera(shipped_manifest("cameras", name))
+            cam = Camera.from_manifest(manifest)
             lenses = target_lenses(cam)
             stem = Path(name).stem
 
-            def once(cam=cam, lenses=lenses):
-                pts, col, ok = colored_cloud(depth, rgb, src, sky_depth=SKY_DEPTH)
-                return render_frames(pts, col, ok, cam, "paper", lenses=lenses)
+            def stage(manifest=manifest):
+                es, ds = EpisodeStore(ep), DepthStore(dp)
+                target = Camera.from_manifest(manifest)
+                im, v = render_range(es, ds, 0, es.n_frames, 1.0, target, target_lenses(target), batch=batch)
+                np.savez(tmp / "render.npz", image=im, valid=v)
+
+            def once(cam=cam, lenses=lenses, backend="auto"):
+                return synthesize(depth, rgb, src, cam, "paper", lenses=lenses, sky_depth=SKY_DEPTH, backend=backend)
 
             pts, col, ok = colored_cloud(depth, rgb, src, sky_depth=SKY_DEPTH)
             col = col.reshape(batch, -1, 3)
@@ -161,9 +351,11 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1) -> dict:
                 for (uv, key), mask in per_lens:
                     splat(uv, key, col, cam.height, cam.width, method="paper", mask=mask)
 
-            t_render, t_kernel = timed(once), timed(kernel)
-            out[f"render_{stem}_fps"] = batch / t_render
+            t_stage, t_synth, t_kernel, t_torch = timed(stage, once, kernel, lambda once=once: once(backend="torch"))
+            out[f"render_{stem}_fps"] = n_stage / t_stage
+            out[f"render_{stem}_synth_fps"] = batch / t_synth
+            out[f"render_{stem}_torch_fps"] = batch / t_torch
             out[f"render_{stem}_kernel_fps"] = batch / t_kernel
-            out[f"render_{stem}_vs_kernel"] = t_kernel / t_render
+            out[f"render_{stem}_vs_kernel"] = (n_stage / t_stage) / (batch / t_kernel)
     torch.set_num_threads(prev_threads)
     return out

@@ -37,18 +37,16 @@ from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_opt
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
     depth_scale,
-    episode_segments,
     frame_partitions,
     open_inputs,
     partition_range,
-    read_depth,
 )
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
 from exaug.pipeline.schemas import SERIES
 from exaug.pipeline.stores import SHARD_SCHEMA, CloudStore, StoreWriter
-from exaug.pipeline.viewsynth import render_frames, source_rgb, target_lenses
+from exaug.pipeline.viewsynth import render_range, target_lenses
 
 #: Params of the render stage (``params.render`` of a run manifest): view synthesis, and the
 #: back-projection params it shares with the clouds stage (the plan routes those to both, and
@@ -119,37 +117,17 @@ class RenderStage(Stage):
         return frame_partitions(self, n, self.params["block_frames"])
 
     def process(self, key: str, work: Path) -> PartResult:
-        import torch
-
-        from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
-
         es, ds = open_inputs(self)
         scale = depth_scale(self, ds)
         target = self._camera()
-        lenses = target_lenses(target)
         a, b = partition_range(key)
-        depth = read_depth(ds, a, b, scale)
-        hw = depth.shape[1:]
-        images = np.zeros((b - a, target.height, target.width, 3), np.uint8)
-        valid = np.zeros((b - a, target.height, target.width), bool)
-        bs = self.params["batch"]
         p = self.params
-        with torch.no_grad():
-            for e, s, t in episode_segments(es, a, b):
-                cam = ds.backprojection_camera(es, e)
-                for c0 in range(s, t, bs):
-                    c1 = min(t, c0 + bs)
-                    rgb = torch.from_numpy(source_rgb(es, c0, c1, hw)).to(self.device)
-                    d = torch.from_numpy(depth[c0 - a:c1 - a]).to(self.device)
-                    pts, col, ok = colored_cloud(d, rgb, cam,
-                                                 rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
-                                                 sky_depth=SKY_DEPTH if p["sky"] else None)
-                    im, v = render_frames(pts, col, ok, target, p["method"], True, p["max_fill_distance"],
-                                          p["fill_min_neighbours"], lenses=lenses,
-                                          visibility_radius=p["visibility_radius"],
-                                          visibility_tol=p["visibility_tol"])
-                    images[c0 - a:c1 - a] = im
-                    valid[c0 - a:c1 - a] = v
+        images, valid = render_range(es, ds, a, b, scale, target, target_lenses(target), method=p["method"],
+                                     max_fill_distance=p["max_fill_distance"],
+                                     fill_min_neighbours=p["fill_min_neighbours"],
+                                     visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
+                                     sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                     batch=p["batch"], device=self.device)
         np.savez(work / "render.npz", image=images, valid=valid)
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
                           extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0})

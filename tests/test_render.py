@@ -252,3 +252,168 @@ def test_render_cli_refuses_non_metric_depth_with_a_message(tmp_path):
     r = CliRunner().invoke(render_cmd, ["--episodes", str(ep), "--depth", str(dp), "--camera", str(cam),
                                         "--out", str(tmp_path / "s.zarr")])
     assert r.exit_code == 1 and "not metric" in r.output and "depth_scale" in r.output
+
+
+# ----------------------------------------------------------------------------
+# the compiled synthesis (splat_kernel.synth_cpu) against the torch path it replaces on the CPU
+
+
+def _kernel_available() -> bool:
+    from exaug.pipeline import splat_kernel
+
+    return splat_kernel.available()
+
+
+needs_kernel = pytest.mark.skipif(not _kernel_available(), reason="no C compiler for the synthesis kernel")
+
+#: A distorted fisheye source (RECON's ELP at a small working size, tilted down), 20 % off-axis.
+FISH_SRC = {"model": "kannala_brandt", "width": 64, "height": 40, "fx": 22.0, "fy": 21.0, "cx": 31.7, "cy": 19.6,
+            "k1": 0.03, "k2": -0.01, "k3": 0.002, "k4": -0.0003, "max_theta": 1.6, "name": "fish_src",
+            "mount": {"xyz": [0.05, 0.01, 0.45], "rpy": [0.0, 0.12, 0.03]}}
+
+#: Target cameras: every model the kernel projects, the shapes the paper uses and harder ones.
+SYNTH_TARGETS = {
+    "pinhole": {"model": "pinhole", "width": 32, "height": 24, "fx": 23.0, "fy": 30.0, "cx": 15.8, "cy": 11.4,
+                "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}},
+    "pinhole_distorted": {"model": "pinhole", "width": 30, "height": 26, "fx": 19.0, "fy": 20.5, "cx": 14.2,
+                          "cy": 12.9, "k1": -0.21, "k2": 0.05, "p1": 0.002, "p2": -0.001, "k3": 0.01,
+                          "mount": {"xyz": [0.25, 0.05, 0.35], "rpy": [0.05, 0.1, -0.2]}},
+    "kannala_brandt": {"model": "kannala_brandt", "width": 32, "height": 32, "fx": 13.5, "fy": 18.0, "cx": 15.9,
+                       "cy": 15.9, "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}},
+    "kannala_brandt_lens": {"model": "kannala_brandt", "width": 36, "height": 30, "fx": 12.0, "fy": 12.5,
+                            "cx": 17.6, "cy": 14.3, "k1": 0.02, "k2": -0.01, "k3": 0.003, "k4": -0.0005,
+                            "max_theta": 1.9, "lens_radius": 16.0,
+                            "mount": {"xyz": [0.1, -0.1, 0.5], "rpy": [0.0, 0.3, 0.4]}},
+    "dual_fisheye": {"model": "dual_fisheye", "width": 64, "height": 32, "fx": 10.0, "fy": 10.0, "cx": 15.5,
+                     "cy": 15.5, "cx_rear": 47.5, "cy_rear": 15.5, "k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0,
+                     "lens_roll": 0.0, "lens_roll_rear": 0.0, "max_theta": 1.658, "lens_radius": 16.6,
+                     "mount": {"xyz": [0.2, 0.0, 0.6], "rpy": [0.0, 0.15, 0.0]}},
+}
+
+
+def _synth_inputs(src: Camera, B: int = 3, seed: int = 0):
+    """Depth with what the synthesis treats specially: sky (NaN), zero and negative depth,
+    flying pixels at occlusion edges; random colours."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = src.height, src.width
+    vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    d = 1.5 + 2.5 * (uu > W * 0.6).float() + 0.3 * torch.sin(uu / 5) + 0.05 * torch.rand(B, H, W, generator=g)
+    d[:, : H // 5] = float("nan")  # sky
+    d[:, H // 2, W // 3] = 0.0
+    d[:, H // 2 + 1, W // 3] = -1.0
+    d[:, :, int(W * 0.6)] = 2.7  # a column stranded between the two surfaces
+    d[1:, 5:9, 3:7] = float("inf")
+    rgb = torch.randint(0, 256, (B, H, W, 3), generator=g, dtype=torch.uint8)
+    return d, rgb
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", list(SYNTH_TARGETS))
+def test_compiled_synthesis_gives_the_torch_bytes_for_every_target_model(name):
+    from exaug.pipeline.backproject import SKY_DEPTH
+    from exaug.pipeline.viewsynth import synthesize
+
+    src = Camera.from_manifest(FISH_SRC)
+    cam = Camera.from_manifest(SYNTH_TARGETS[name])
+    depth, rgb = _synth_inputs(src)
+    for method, sky in (("paper", SKY_DEPTH), ("nearest", None)):
+        kw = dict(sky_depth=sky, rel_jump=0.04, ratio=2.5)
+        a, av = synthesize(depth, rgb, src, cam, method, backend="torch", **kw)
+        b, bv = synthesize(depth, rgb, src, cam, method, backend="kernel", **kw)
+        assert av.mean() > 0.2, (name, method)  # a real render, not an empty one
+        assert np.array_equal(av, bv) and np.array_equal(a, b), (name, method)
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", list(SYNTH_TARGETS))
+def test_compiled_back_projection_and_projection_give_the_torch_bits(name):
+    from exaug.pipeline import splat_kernel
+    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud, robot_rays, sky_rays
+    from exaug.pipeline.viewsynth import lens_keys, target_lenses
+
+    src = Camera.from_manifest(FISH_SRC)
+    depth, rgb = _synth_inputs(src, seed=1)
+    pts, col, ok = colored_cloud(depth, rgb, src, sky_depth=SKY_DEPTH)
+    dirs, origin, ray_ok = robot_rays(src)
+    p2, c2, o2 = splat_kernel.cloud_cpu(depth, rgb, dirs, origin, ray_ok, sky_rays(src), sky_depth=SKY_DEPTH)
+    B = depth.shape[0]
+    pts, col, ok = pts.reshape(B, -1, 3), col.reshape(B, -1, 3), ok.reshape(B, -1)
+    assert torch.equal(ok, o2) and torch.equal(col, c2)
+    assert torch.equal(pts[ok], p2[ok]) and torch.isnan(p2[~ok]).all()
+    n_seen = 0
+    for lens, _ in target_lenses(Camera.from_manifest(SYNTH_TARGETS[name])):
+        uv, key = lens_keys(pts, ok, lens)
+        uv2, key2 = splat_kernel.lens_keys_cpu(pts, ok, lens)
+        seen = torch.isfinite(key)
+        n_seen += int(seen.sum())
+        assert torch.equal(seen, torch.isfinite(key2))
+        # bit for bit: the splat orders by the key's bits and rounds uv to 1/256 px
+        assert torch.equal(key[seen].view(torch.int32), key2[seen].view(torch.int32))
+        assert torch.equal(uv[seen].view(torch.int32), uv2[seen].view(torch.int32))
+    assert n_seen > 1000
+
+
+def test_synthesis_renders_any_target_model_and_refuses_a_forced_kernel_it_lacks():
+    from exaug.pipeline.viewsynth import synthesize
+
+    src = Camera.from_manifest(FISH_SRC)
+    pano = Camera.from_manifest({"model": "equirectangular", "width": 48, "height": 24, "fx": 48 / (2 * math.pi),
+                                 "fy": 24 / math.pi, "cx": 23.5, "cy": 11.5,
+                                 "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}})
+    depth, rgb = _synth_inputs(src)
+    a, av = synthesize(depth, rgb, src, pano)  # auto: torch for a model the kernel has no projection for
+    b, bv = synthesize(depth, rgb, src, pano, backend="torch")
+    assert av.any() and np.array_equal(a, b) and np.array_equal(av, bv)
+    with pytest.raises(ValueError, match="equirectangular"):
+        synthesize(depth, rgb, src, pano, backend="kernel")
+
+
+@needs_kernel
+def test_render_stage_bytes_do_not_depend_on_the_compiled_synthesis(tmp_path, monkeypatch):
+    from exaug.pipeline import splat_kernel
+
+    ep, dp, _ = make_stores(tmp_path)
+    fish = validate_camera(dict(SYNTH_TARGETS["kannala_brandt_lens"], name="fish"))
+    outs = []
+    for use_kernel in (True, False):
+        if not use_kernel:  # as on a machine without a C compiler
+            monkeypatch.setattr(splat_kernel, "available", lambda: False)
+        cs, rs = stages(tmp_path, ep, dp, fish, name=f"k{int(use_kernel)}.zarr")
+        run_stage(cs, progress=False)
+        run_stage(rs, progress=False)
+        sh = ShardStore(rs.out)
+        outs.append((np.asarray(sh.data["image"][:]), np.asarray(sh.data["valid"][:])))
+    (a, av), (b, bv) = outs
+    assert av.mean() > 0.2 and np.array_equal(av, bv) and np.array_equal(a, b)
+
+
+def test_read_frames_gives_zarrs_values_across_shards_and_names_a_damaged_chunk(tmp_path):
+    from exaug.pipeline.errors import StoreError
+    from exaug.pipeline.stores import DepthStore
+
+    n = 11
+    rng = np.random.default_rng(0)
+    # smooth depth, so that blosc compresses the frames (it stores incompressible ones as they are)
+    d = (np.linspace(1.0, 4.0, 16 * 24).reshape(1, 16, 24) + rng.random((n, 1, 1))).astype(np.float16)
+    d[2, 1, 1] = np.nan
+    d[4:8] = np.nan  # a shard of fill values only: zarr writes no file for it
+    w = StoreWriter(tmp_path / "d.zarr", DEPTH_SCHEMA, attrs={"estimator": "gt", "metric": True})
+    w.appender("data/depth", d.shape, np.float16, shard_frames=4).append(d)
+    w.write("meta/episode_ends", np.array([n]))
+    w.close()
+    _finish(tmp_path / "d.zarr")
+    ds = DepthStore(tmp_path / "d.zarr")
+    for a, b in ((0, n), (3, 9), (4, 8), (5, 5), (10, 11)):
+        got, want = ds.read_frames("depth", a, b), np.asarray(ds.data["depth"][a:b])
+        assert got.dtype == want.dtype and np.array_equal(got, want, equal_nan=True), (a, b)
+    shard = tmp_path / "d.zarr" / "data" / "depth" / "c" / "2" / "0" / "0"
+    raw = bytearray(shard.read_bytes())
+    index = np.frombuffer(bytes(raw[-4 - 16 * 4:-4]), "<u8").reshape(4, 2)
+    off, nb = int(index[1, 0]), int(index[1, 1])
+    for i in range(off + 16, off + nb):  # the second frame's blosc payload, its header kept
+        raw[i] ^= 0xA5
+    shard.write_bytes(bytes(raw))
+    for read in (lambda st: st.read_frames("depth", 8, 11), lambda st: np.asarray(st.data["depth"][8:11])):
+        with pytest.raises(StoreError, match=r"damaged store: array data/depth: chunk file data/depth/c/2/0/0 cannot "
+                                             r"be decoded"):  # as zarr's own reads say it
+            read(DepthStore(tmp_path / "d.zarr"))
