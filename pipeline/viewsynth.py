@@ -279,9 +279,10 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     paper splat with hole filling; the compiled kernel when available), ``_torch_fps`` the same
     in torch (``backend="torch"``: the path without a C compiler).  ``threads`` (default 1:
     what each process-pool worker gets on a 2-core machine; None = torch's current count) is
-    the same for all.  Medians of ``repeats``, the four measured in turn (so that a ratio's two
-    sides see the same load); ``render_load_average``: the 1-minute load at the start (compare
-    figures only on a quiet machine)."""
+    the same for all.  Medians of ``repeats``; the stage, synthesize and the kernel are measured
+    in turn (so that a ratio's two sides see the same load), torch apart (its float64
+    temporaries would evict the others' data); ``render_load_average``: the 1-minute load at
+    the start (compare figures only on a quiet machine)."""
     import os
     import tempfile
 
@@ -351,7 +352,9 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
                 for (uv, key), mask in per_lens:
                     splat(uv, key, col, cam.height, cam.width, method="paper", mask=mask)
 
-            t_stage, t_synth, t_kernel, t_torch = timed(stage, once, kernel, lambda once=once: once(backend="torch"))
+            t_stage, t_synth, t_kernel = timed(stage, once, kernel)
+            # apart: torch's float64 temporaries (hundreds of MB) would evict the others' data
+            t_torch, = timed(lambda once=once: once(backend="torch"))
             out[f"render_{stem}_fps"] = n_stage / t_stage
             out[f"render_{stem}_synth_fps"] = batch / t_synth
             out[f"render_{stem}_torch_fps"] = batch / t_torch
