@@ -531,6 +531,42 @@ SYNTH_TARGET static void lens_frame(const float *m, const float *dirs, const flo
 #undef LENS_OUT
 }
 
+/* splat._apply_mask and render_frames' sum of the lenses for lens l of n: valid &= mask, img *= valid,
+   out = img (one lens) or out += img (starting from 0), outv |= valid; img (C,P), acc (C,P). */
+SYNTH_TARGET static void compose_lens(const float *img, const uint8_t *v, const uint8_t *mk, int l, int n_lens, int C,
+                                      size_t P, float *acc, uint8_t *accv) {
+    for (size_t p = 0; p < P; p++) {
+        const uint8_t vm = (uint8_t)((v[p] != 0) & (mk[p] != 0));
+        accv[p] = (uint8_t)((l == 0 ? 0 : accv[p]) | vm);
+    }
+    for (int ch = 0; ch < C; ch++) {
+        const float *src = img + (size_t)ch * P;
+        float *dst = acc + (size_t)ch * P;
+        if (n_lens == 1) {
+            for (size_t p = 0; p < P; p++) dst[p] = src[p] * ((v[p] != 0) & (mk[p] != 0) ? 1.0f : 0.0f);
+        } else if (l == 0) {
+            for (size_t p = 0; p < P; p++) dst[p] = 0.0f + src[p] * ((v[p] != 0) & (mk[p] != 0) ? 1.0f : 0.0f);
+        } else {
+            for (size_t p = 0; p < P; p++) dst[p] = dst[p] + src[p] * ((v[p] != 0) & (mk[p] != 0) ? 1.0f : 0.0f);
+        }
+    }
+}
+
+/* The image: acc (3,P) -> im (P,3) uint8, torch's round_ (half to even: rintf in the default
+   rounding mode), clamp_(0, 255) and cast. */
+SYNTH_TARGET static void to_uint8(const float *acc, size_t P, uint8_t *im) {
+    const float *a0 = acc, *a1 = acc + P, *a2 = acc + 2 * P;
+    for (size_t p = 0; p < P; p++) {
+        float r0 = rintf(a0[p]), r1 = rintf(a1[p]), r2 = rintf(a2[p]);
+        r0 = r0 < 0.0f ? 0.0f : (r0 > 255.0f ? 255.0f : r0);
+        r1 = r1 < 0.0f ? 0.0f : (r1 > 255.0f ? 255.0f : r1);
+        r2 = r2 < 0.0f ? 0.0f : (r2 > 255.0f ? 255.0f : r2);
+        im[3 * p] = (uint8_t)r0;
+        im[3 * p + 1] = (uint8_t)r1;
+        im[3 * p + 2] = (uint8_t)r2;
+    }
+}
+
 /* Batches of the steps above (for the tests): depth (B,H,W) ... -> pts (B,N,3), col (B,N,3), ok (B,N);
    and pts, ok -> uv (B,N,2), key (B,N) for one lens (the points given as m = 1 or NaN, dirs = pts,
    origin = -0: fma(1, p, -0) = p exactly, zeros' signs included). */
@@ -594,28 +630,10 @@ int exaug_synth(const float *depth, const uint8_t *rgb, const float *dirs, const
             const uint8_t *mk = masks + (size_t)l * P;
             lens_frame(m, dirs, origin, N, lp + (size_t)l * LENS_DOUBLES, T + (size_t)l * 12, uv, key);
             splat_frame(&s, uv, key, col, fill, maxd, minn, visf, img, v);
-            /* splat._apply_mask: valid &= mask, img *= valid; render_frames: out += img, outv |= v */
-            for (size_t p = 0; p < P; p++) {
-                uint8_t vm = (uint8_t)(v[p] && mk[p]);
-                float f = vm ? 1.0f : 0.0f;
-                for (int ch = 0; ch < C; ch++) {
-                    float t = img[ch * P + p] * f;
-                    if (n_lens == 1) acc[ch * P + p] = t;
-                    else acc[ch * P + p] = (l == 0 ? 0.0f : acc[ch * P + p]) + t;
-                }
-                accv[p] = (uint8_t)((l == 0 ? 0 : accv[p]) | vm);
-            }
+            compose_lens(img, v, mk, l, n_lens, C, P, acc, accv);
         }
-        uint8_t *im = images + (size_t)b * P * C;
-        for (size_t p = 0; p < P; p++) {
-            for (int ch = 0; ch < C; ch++) {
-                /* torch.round_ (half to even: rintf in the default rounding mode), clamp_(0, 255) */
-                float r = rintf(acc[ch * P + p]);
-                r = r < 0.0f ? 0.0f : (r > 255.0f ? 255.0f : r);
-                im[p * C + ch] = (uint8_t)r;
-            }
-            valid[(size_t)b * P + p] = accv[p];
-        }
+        to_uint8(acc, P, images + (size_t)b * P * C);
+        memcpy(valid + (size_t)b * P, accv, P);
     }
     splat_scratch_free(&s);
     free(m); free(fly); free(col); free(ok); free(uv); free(key); free(img); free(acc); free(v); free(accv);

@@ -311,14 +311,19 @@ class ReplayStore:
                     if blosc:
                         from numcodecs import blosc as _blosc
 
-                        chunk = _blosc.decompress(chunk)
-                    if len(chunk) != frame_bytes:
-                        raise ValueError(f"{len(chunk)} bytes, not one frame's {frame_bytes}")
+                        # blosc's 16-byte header: version, flags, typesize, then nbytes (uint32 LE)
+                        size = int.from_bytes(chunk[4:8], "little") if len(chunk) >= 16 else -1
+                        if size != frame_bytes:
+                            raise ValueError(f"{size} bytes, not one frame's {frame_bytes}")
+                        _blosc.decompress(chunk, out[i - a])  # straight into the frame's row
+                    else:
+                        if len(chunk) != frame_bytes:
+                            raise ValueError(f"{len(chunk)} bytes, not one frame's {frame_bytes}")
+                        out[i - a] = np.frombuffer(chunk, dtype).reshape(shape)
                 except (RuntimeError, ValueError, TypeError) as e:
                     reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                     raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} cannot be "
                                      f"decoded ({reason}); re-run the stage that writes it") from None
-                out[i - a] = np.frombuffer(chunk, dtype).reshape(shape)
         return out
 
 

@@ -279,10 +279,12 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     paper splat with hole filling; the compiled kernel when available), ``_torch_fps`` the same
     in torch (``backend="torch"``: the path without a C compiler).  ``threads`` (default 1:
     what each process-pool worker gets on a 2-core machine; None = torch's current count) is
-    the same for all.  Medians of ``repeats``; the stage, synthesize and the kernel are measured
-    in turn (so that a ratio's two sides see the same load), torch apart (its float64
-    temporaries would evict the others' data); ``render_load_average``: the 1-minute load at
-    the start (compare figures only on a quiet machine)."""
+    the same for all.  Medians of ``repeats`` rounds; a round times one stage call and then, one
+    call at a time, as many ``batch``-frame calls of synthesize and of the kernel as make up the
+    stage's frames, so that a ratio's two sides are sampled over the same stretch of time (and
+    load); torch apart (its float64 temporaries would evict the others' data).
+    ``render_load_average``: the 1-minute load at the start (compare figures only on a quiet
+    machine)."""
     import os
     import tempfile
 
@@ -307,17 +309,20 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     depth = (2.0 + 2.0 * (uu > 250).float() + 0.4 * torch.sin(uu / 17) + 0.05 * torch.rand(batch, 128, 416, generator=g))
     rgb = torch.randint(0, 256, (batch, 128, 416, 3), generator=g, dtype=torch.uint8)
 
-    def timed(*fns):
-        # each fn once to warm up, then ``repeats`` rounds of every fn in turn: fns measured together
-        # see the same load (a shared machine's load moves in seconds); medians per fn
+    def timed(*fns, calls=None):
+        # each fn once to warm up, then ``repeats`` rounds of every fn in turn, fn i called calls[i]
+        # times a round (each call one sample), so that fns measured together see the same load (a
+        # shared machine's load moves within seconds); the median call per fn
+        calls = calls or [1] * len(fns)
         for fn in fns:
             fn()
         ts = [[] for _ in fns]
         for _ in range(repeats):
-            for fn, t in zip(fns, ts):
-                t0 = time.perf_counter()
-                fn()
-                t.append(time.perf_counter() - t0)
+            for fn, k, t in zip(fns, calls, ts):
+                for _ in range(k):
+                    t0 = time.perf_counter()
+                    fn()
+                    t.append(time.perf_counter() - t0)
         return [float(np.median(t)) for t in ts]
 
     out = {"render_threads": torch.get_num_threads(), "render_kernel_path": splat_kernel.available(),
@@ -352,7 +357,8 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
                 for (uv, key), mask in per_lens:
                     splat(uv, key, col, cam.height, cam.width, method="paper", mask=mask)
 
-            t_stage, t_synth, t_kernel = timed(stage, once, kernel)
+            # a round: one stage call (n_stage frames), and as many batch calls of the others
+            t_stage, t_synth, t_kernel = timed(stage, once, kernel, calls=[1, reps, reps])
             # apart: torch's float64 temporaries (hundreds of MB) would evict the others' data
             t_torch, = timed(lambda once=once: once(backend="torch"))
             out[f"render_{stem}_fps"] = n_stage / t_stage
