@@ -11,6 +11,9 @@ unless ``sky: false``; without it the hole fill smears foreground into the sky. 
 ``dual_fisheye`` target renders each lens separately into its half of the image.
 Points are ordered by range (distance to the target's optical centre), which
 is the z-buffer order along a ray and stays defined beyond 90 deg of incidence.
+On the CPU the whole chain runs as one compiled pass per frame
+(``viewsynth.synthesize``, ``splat_kernel.synth_cpu``: the bytes of the torch code, which
+runs elsewhere); the partition's work is ``viewsynth.render_range``.
 
 The output is the self-contained shard store described in
 :class:`exaug.pipeline.stores.ShardStore`: target images and masks, copies of
