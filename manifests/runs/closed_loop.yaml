@@ -2,7 +2,7 @@
 # outdoor), Table II (camera height), Fig. 5 (robot conditioning in the gap world) and the new
 # robots, on the demo's embedded worlds (the same datasets, depth and training settings as
 # demo.yaml; its own output folder). Sized for ~20-30 min on 2 cores: a few trials per row, so
-# its numbers are noisy (the evidence issue scales them up).
+# its numbers are noisy (`make paper`, manifests/runs/paper.yaml, is the 3-seed evidence run).
 name: closed-loop
 out: ../../out/closed-loop
 datasets:
