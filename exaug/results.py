@@ -49,10 +49,14 @@ def cpu_name() -> str:
     return f"{name}, {os.cpu_count()} cores"
 
 
-def stage_times(out: Path) -> list[dict]:
-    """Every finished stage under ``out``: label, kind, seconds it took, finish time (sorted by it)."""
+def stage_times(out: Path, outputs: set[Path] | None = None) -> list[dict]:
+    """Every finished stage under ``out`` (only those whose output folder is in ``outputs``, the
+    run's plan, when given: a manifest edited mid-run leaves other stages' folders behind): label,
+    kind, seconds it took, finish time (sorted by it)."""
     rows = []
     for p in sorted(out.rglob("_stage.json")):
+        if outputs is not None and p.parent.resolve() not in outputs:
+            continue
         try:
             d = json.loads(p.read_text())
         except (OSError, ValueError):
@@ -64,7 +68,7 @@ def stage_times(out: Path) -> list[dict]:
 
 
 def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float | None = None,
-            commit: str | None = None) -> dict:
+            commit: str | None = None, outputs: set[Path] | None = None) -> dict:
     """Copy the run's tables, plots and closed-loop summary from ``out`` to ``dest``; write the
     provenance.  ``commit``: the code the run ran (default: HEAD now; `make paper` passes the
     commit it started from, since the tree may move on while a long run works).  Returns
@@ -90,7 +94,7 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
         for p in sorted(pics.glob("*.png")):
             shutil.copy2(p, dest / "pictures" / p.name)
     repo = Path(__file__).resolve().parents[1]
-    times = stage_times(out)
+    times = stage_times(out, outputs)
     by_kind: dict[str, float] = {}
     for r in times:
         by_kind[r["stage"]] = by_kind.get(r["stage"], 0.0) + r["seconds"]
@@ -98,7 +102,8 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
 
     prov = {
         "command": command, "manifest": str(manifest), "commit": commit or _git(["rev-parse", "HEAD"], repo),
-        "dirty": bool(_git(["status", "--porcelain", "--untracked-files=no"], repo)),
+        # code changes in the tree at publish time (documentation and results/ do not count)
+        "dirty": bool(_git(["status", "--porcelain", "--untracked-files=no", "--", ".", ":!*.md", ":!results"], repo)),
         "machine": cpu_name(), "python": platform.python_version(), "torch": torch.__version__,
         "wall_s": wall_s, "compute_s": round(sum(r["seconds"] for r in times), 1),
         "compute_s_by_stage": {k: round(v, 1) for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])},
@@ -110,13 +115,19 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
              f"Made by `{command}` at commit `{prov['commit']}`{' (with uncommitted changes)' if prov['dirty'] else ''} "
              f"on {prov['machine']} (torch {prov['torch']}).", "",
              f"- {prov['stages']} stages, compute time {prov['compute_s'] / 60:.1f} min (the sum of each stage's own "
-             "time, from its `_stage.json`)" + (f"; this invocation's wall time {wall_s / 60:.1f} min" if wall_s else ""),
+             "time, from its `_stage.json`)" + (f"; the wall time of the `{command}` invocation that finished it {wall_s / 60:.1f} min (a resumed run counts only its last invocation)" if wall_s else ""),
              f"- stages finished between {prov['first_finished']} and {prov['last_finished']}", "",
              "| stage | minutes |", "|---|---|"]
     lines += [f"| {k} | {v / 60:.1f} |" for k, v in prov["compute_s_by_stage"].items()]
-    lines += ["", "Files: `tables.md` / `tables.json` (Table I[a], I[c], the conditioning probe), `conditioning.png` "
-              "(Fig. 6), `closed_loop/` (Table I[b], Table II, Fig. 5 and the gap-world paths), `pictures/` "
-              "(a contact sheet per shard).", ""]
+    files = ["`tables.md` / `tables.json` (Table I[a], I[c], the conditioning probe)"]
+    if (dest / "conditioning.png").is_file():
+        files.append("`conditioning.png` (Fig. 6)")
+    if (dest / "closed_loop" / "tables.json").is_file():
+        exps = [k for k in json.loads((dest / "closed_loop" / "tables.json").read_text()) if k != "significance"]
+        files.append(f"`closed_loop/` (the closed-loop tables: {', '.join(exps)}; paths_*.png)")
+    if (dest / "pictures").is_dir():
+        files.append("`pictures/` (a contact sheet per shard)")
+    lines += ["", "Files: " + ", ".join(files) + ".", ""]
     (dest / "README.md").write_text("\n".join(lines))
     return prov
 
@@ -130,8 +141,11 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
 @handle_errors
 def results_cmd(run_manifest, dest, command, wall_s, commit):
     """Publish a finished run's tables, plots and provenance into DEST (e.g. results/paper)."""
+    from exaug.app import build_plan
     from exaug.pipeline.manifests import load_run
 
     run = load_run(run_manifest)
-    prov = publish(run.out, Path(dest), Path(run_manifest), command or f"exaug run {run_manifest}", wall_s, commit)
+    outputs = {Path(st.out).resolve() for st in build_plan(run).stages}
+    prov = publish(run.out, Path(dest), Path(run_manifest), command or f"exaug run {run_manifest}", wall_s, commit,
+                   outputs)
     click.echo(f"published {run.out} -> {dest} (commit {prov['commit']}, compute {prov['compute_s'] / 60:.1f} min)")

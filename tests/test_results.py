@@ -44,3 +44,14 @@ def test_results_of_an_unfinished_run_is_a_clear_error(tmp_path):
     run.write_text(f"name: r\nout: out\ndatasets: [{demo}]\n")
     res = CliRunner().invoke(cli, ["results", str(run), str(tmp_path / "dest")])
     assert res.exit_code != 0 and "tables.md" in res.output and "Traceback" not in res.output
+
+
+def test_only_the_plans_stages_count_toward_the_runs_cost(tmp_path):
+    out = tmp_path / "out"
+    _stage(out / "eval", "evaluate", "evaluate", 30.0, "2026-01-01T10:00:00+0000")
+    (out / "eval" / "tables.md").write_text("## Table I[a]\n")
+    _stage(out / "shards" / "dropped_camera" / "gs.zarr", "render:dropped_camera/gs", "render", 500.0,
+           "2026-01-01T09:00:00+0000")  # a camera taken out of the manifest: its folder stays behind
+    prov = publish(out, tmp_path / "results", tmp_path / "paper.yaml", "make paper",
+                   outputs={(out / "eval").resolve()})
+    assert prov["compute_s"] == 30.0 and prov["stages"] == 1 and "render" not in prov["compute_s_by_stage"]
