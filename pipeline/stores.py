@@ -260,7 +260,7 @@ class ReplayStore:
         cache = self._frame_layouts
         if name not in cache:  # zarr's metadata lookups are async round trips too: once per array
             arr = self.data[name]
-            cache[name] = (arr, _frame_layout(arr, self.path / "data" / name))
+            cache[name] = (arr, frame_layout(arr, self.path / "data" / name))
         arr, lay = cache[name]
         if lay is None or not (0 <= a <= b <= arr.shape[0]):
             return np.asarray(arr[a:b])
@@ -327,9 +327,10 @@ class ReplayStore:
         return out
 
 
-def _frame_layout(arr: zarr.Array, folder: Path):
+def frame_layout(arr: zarr.Array, folder: Path):
     """(frames per shard, on-disk dtype, chunk key separator, blosc?) when ``arr`` (stored at
-    ``folder``) has the per-frame layout StoreWriter writes; None for any other."""
+    ``folder``) has the per-frame layout StoreWriter writes; None for any other.  The one
+    check behind the direct shard-file readers (``read_frames``, the trainer's FrameReader)."""
     try:
         meta = arr.metadata.to_dict()
         (codec,) = meta["codecs"]

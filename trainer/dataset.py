@@ -38,6 +38,7 @@ from exaug.pipeline.errors import InputError, StoreError
 from exaug.pipeline.stores import (
     DEFAULT_PAIR_WINDOW,
     ShardStore,
+    frame_layout,
     jgeo_reach,
     pair_window,
     trainer_v_max,
@@ -119,29 +120,14 @@ class FrameReader:
         self.name = name
         self.files = files
         self.fast = False
-        try:
-            meta = array.metadata.to_dict()
-            (codec,) = meta["codecs"]
-            cfg = codec["configuration"]
-            inner = tuple(cfg["chunk_shape"])
-            outer = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
-            names = [c["name"] for c in cfg["codecs"]]
-            sep = meta["chunk_key_encoding"]["configuration"].get("separator", "/")
-            ok = (codec["name"] == "sharding_indexed" and inner[0] == 1
-                  and inner[1:] == tuple(array.shape[1:]) and outer[1:] == inner[1:]
-                  and cfg.get("index_location", "end") == "end"
-                  and names in (["bytes"], ["bytes", "blosc"])
-                  and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
-                  and meta["chunk_key_encoding"]["name"] == "default"
-                  # bytes codec endianness only matters for multi-byte types: keep to uint8 / bool
-                  and np.dtype(array.dtype).itemsize == 1
-                  and (store_path / name).is_dir())
-        except Exception:  # noqa: BLE001 - any surprise in the metadata: use zarr
-            ok = False
+        layout = frame_layout(array, self.store_path / name)
+        # bytes codec endianness only matters for multi-byte types: keep to uint8 / bool
+        ok = layout is not None and np.dtype(array.dtype).itemsize == 1
         if ok:
+            per_shard, _dtype, sep, blosc = layout
             self.fast = True
-            self.per_shard = outer[0]
-            self.blosc = names[-1] == "blosc"
+            self.per_shard = per_shard
+            self.blosc = blosc
             self.frame_shape = tuple(array.shape[1:])
             self.dtype = np.dtype(array.dtype)
             self.fill = array.fill_value
