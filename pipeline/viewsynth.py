@@ -210,8 +210,6 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
     from exaug.pipeline.depth_inputs import episode_segments, read_depth
 
     lenses = lenses or target_lenses(target)
-    depth = read_depth(ds, a, b, scale)
-    hw = depth.shape[1:]
     images = np.zeros((b - a, target.height, target.width, 3), np.uint8)
     valid = np.zeros((b - a, target.height, target.width), bool)
     with torch.no_grad():
@@ -219,8 +217,11 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
             cam = ds.backprojection_camera(es, e)
             for c0 in range(s, t, batch):
                 c1 = min(t, c0 + batch)
-                rgb = torch.from_numpy(source_rgb(es, c0, c1, hw)).to(device)
-                d = torch.from_numpy(depth[c0 - a:c1 - a]).to(device)
+                # read batch by batch: a partition's float32 depth (54 MB for 256 416x128 frames)
+                # would leave the cache before synthesis reached it
+                depth = read_depth(ds, c0, c1, scale)
+                rgb = torch.from_numpy(source_rgb(es, c0, c1, depth.shape[1:])).to(device)
+                d = torch.from_numpy(depth).to(device)
                 # on the CPU: back-projection, projection and splat in one compiled pass per frame
                 # (the bytes of torch's colored_cloud + render_frames, which run elsewhere)
                 im, v = synthesize(d, rgb, cam, target, method, True, max_fill_distance, fill_min_neighbours,
@@ -263,7 +264,7 @@ def _bench_stores(root: Path, depth: np.ndarray, rgb: np.ndarray, camera: dict, 
     return ep, dp
 
 
-def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: tuple[int, ...] = (60, 60)) -> dict:
+def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: tuple[int, ...] | None = None) -> dict:
     """Frames/s of the render stage's per-frame work from a 416x128 fisheye source into each
     paper target camera, on a synthetic box-room depth, and in the same run the splat kernel
     alone on that camera's own pixels and keys (``render_<cam>_kernel_fps``, measured as
@@ -271,7 +272,8 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     its kernel).
 
     ``render_<cam>_fps`` is what ``RenderStage.process`` does to a partition: open an episode
-    and a float16 depth store of ``episodes`` (frames per episode; written here, one-frame
+    and a float16 depth store of ``episodes`` (frames per episode; default: the stage's default
+    partition, ``block_frames`` = 256 frames, across an episode boundary; written here, one-frame
     chunks as ingest and depth write them), :func:`render_range` (read the depth and the images,
     the target camera and its lenses, per episode the source camera, :func:`synthesize`) and
     write the part file.  ``render_<cam>_synth_fps`` is :func:`synthesize` alone on ``batch``
@@ -279,10 +281,12 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     paper splat with hole filling; the compiled kernel when available), ``_torch_fps`` the same
     in torch (``backend="torch"``: the path without a C compiler).  ``threads`` (default 1:
     what each process-pool worker gets on a 2-core machine; None = torch's current count) is
-    the same for all.  Medians of ``repeats`` rounds; a round times one stage call and then, one
-    call at a time, as many ``batch``-frame calls of synthesize and of the kernel as make up the
-    stage's frames, so that a ratio's two sides are sampled over the same stretch of time (and
-    load); torch apart (its float64 temporaries would evict the others' data).
+    the same for all.  Medians over ``repeats`` rounds; a round times one stage call and then,
+    one call at a time, as many ``batch``-frame calls of synthesize and of the kernel as make up
+    the stage's frames, and the ratio is taken round by round before its median, so that its two
+    sides are sampled over the same few seconds (this machine's speed moves by 1.5x within a
+    minute); torch apart, in at most 3 rounds (its float64 temporaries would evict the others'
+    data).
     ``render_load_average``: the 1-minute load at the start (compare figures only on a quiet
     machine)."""
     import os
@@ -297,6 +301,11 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     from exaug.pipeline.splat import splat
     from exaug.pipeline.stores import DepthStore, EpisodeStore
 
+    if episodes is None:  # the render stage's default partition (one zarr shard), two episodes
+        from exaug.pipeline.depth_inputs import BACKPROJECT_PARAMS
+
+        n = int(BACKPROJECT_PARAMS["block_frames"].default)
+        episodes = (n // 2, n - n // 2)
     prev_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -309,21 +318,21 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     depth = (2.0 + 2.0 * (uu > 250).float() + 0.4 * torch.sin(uu / 17) + 0.05 * torch.rand(batch, 128, 416, generator=g))
     rgb = torch.randint(0, 256, (batch, 128, 416, 3), generator=g, dtype=torch.uint8)
 
-    def timed(*fns, calls=None):
-        # each fn once to warm up, then ``repeats`` rounds of every fn in turn, fn i called calls[i]
-        # times a round (each call one sample), so that fns measured together see the same load (a
-        # shared machine's load moves within seconds); the median call per fn
+    def timed(*fns, calls=None, rounds=repeats):
+        # each fn once to warm up, then ``rounds`` rounds of every fn in turn, fn i called calls[i]
+        # times a round, so that fns measured together see the same load (a shared machine's speed
+        # moves within seconds); per fn and round, the seconds of its calls summed
         calls = calls or [1] * len(fns)
         for fn in fns:
             fn()
-        ts = [[] for _ in fns]
-        for _ in range(repeats):
-            for fn, k, t in zip(fns, calls, ts):
+        ts = np.zeros((rounds, len(fns)))
+        for r in range(rounds):
+            for j, (fn, k) in enumerate(zip(fns, calls)):
                 for _ in range(k):
                     t0 = time.perf_counter()
                     fn()
-                    t.append(time.perf_counter() - t0)
-        return [float(np.median(t)) for t in ts]
+                    ts[r, j] += time.perf_counter() - t0
+        return ts
 
     out = {"render_threads": torch.get_num_threads(), "render_kernel_path": splat_kernel.available(),
            "render_load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")}
@@ -358,13 +367,15 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
                     splat(uv, key, col, cam.height, cam.width, method="paper", mask=mask)
 
             # a round: one stage call (n_stage frames), and as many batch calls of the others
-            t_stage, t_synth, t_kernel = timed(stage, once, kernel, calls=[1, reps, reps])
+            ts = timed(stage, once, kernel, calls=[1, reps, reps])
+            fps = np.array([n_stage, reps * batch, reps * batch]) / ts  # (rounds, 3) frames/s
             # apart: torch's float64 temporaries (hundreds of MB) would evict the others' data
-            t_torch, = timed(lambda once=once: once(backend="torch"))
-            out[f"render_{stem}_fps"] = n_stage / t_stage
-            out[f"render_{stem}_synth_fps"] = batch / t_synth
-            out[f"render_{stem}_torch_fps"] = batch / t_torch
-            out[f"render_{stem}_kernel_fps"] = batch / t_kernel
-            out[f"render_{stem}_vs_kernel"] = (n_stage / t_stage) / (batch / t_kernel)
+            t_torch = timed(lambda once=once: once(backend="torch"), rounds=min(repeats, 3))
+            out[f"render_{stem}_fps"] = float(np.median(fps[:, 0]))
+            out[f"render_{stem}_synth_fps"] = float(np.median(fps[:, 1]))
+            out[f"render_{stem}_torch_fps"] = float(np.median(batch / t_torch[:, 0]))
+            out[f"render_{stem}_kernel_fps"] = float(np.median(fps[:, 2]))
+            # the ratio round by round (its two sides a second apart), then the median
+            out[f"render_{stem}_vs_kernel"] = float(np.median(fps[:, 0] / fps[:, 2]))
     torch.set_num_threads(prev_threads)
     return out

@@ -417,3 +417,19 @@ def test_read_frames_gives_zarrs_values_across_shards_and_names_a_damaged_chunk(
         with pytest.raises(StoreError, match=r"damaged store: array data/depth: chunk file data/depth/c/2/0/0 cannot "
                                              r"be decoded"):  # as zarr's own reads say it
             read(DepthStore(tmp_path / "d.zarr"))
+
+
+def test_bench_reports_the_stage_against_its_kernel_for_every_paper_camera():
+    # make bench's render figures: per paper camera the stage's partition work, the kernel alone and
+    # their ratio, each a positive finite number (a tiny partition: the figures' shape, not their size)
+    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS
+    from exaug.pipeline.viewsynth import bench
+
+    out = bench(batch=2, repeats=1, episodes=(3, 2))
+    for name in PAPER_TARGET_CAMERAS:
+        stem = Path(name).stem
+        for fig in ("fps", "synth_fps", "torch_fps", "kernel_fps", "vs_kernel"):
+            v = out[f"render_{stem}_{fig}"]
+            assert math.isfinite(v) and v > 0, (stem, fig, v)
+        assert out[f"render_{stem}_vs_kernel"] == pytest.approx(
+            out[f"render_{stem}_fps"] / out[f"render_{stem}_kernel_fps"], rel=1e-9)
