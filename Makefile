@@ -12,7 +12,7 @@ RUN ?= manifests/runs/demo.yaml
 CAMERA ?=
 WORKERS ?= 2
 
-.PHONY: paper setup test demo closed-loop bench gpu-check lint shards depth-train clean
+.PHONY: paper setup test demo closed-loop bench scale gpu-check lint shards depth-train clean
 
 setup: $(STAMP)
 
@@ -71,6 +71,13 @@ depth-train: setup
 
 bench: setup
 	$(BIN)/python -m exaug.bench --out bench.json
+
+# The scale table (README, Scaling out): the data stages of manifests/runs/scale.yaml (2240
+# frames, 3 cameras) on local Ray with 1 and then 2 workers, per-stage cost and bytes per frame,
+# extrapolated to RECON + GS + KITTI; out/scale/scale.md.  About 15 min on 2 cores once the
+# worlds exist (`make paper` makes them; else they are synthesised first).
+scale: setup
+	$(EXAUG) scale manifests/runs/scale.yaml --out out/scale --workers 1 --workers 2 --executor ray
 
 # The CUDA paths against the CPU (splat bit for bit, depth inference to a tolerance) and their
 # frames/s; on a machine without CUDA it says so and exits 0.

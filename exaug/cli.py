@@ -30,6 +30,7 @@ COMMANDS = {
     "evaluate": "exaug.trainer.evaluate:evaluate_cmd",
     "navigate": "exaug.stages.navigate:navigate_cmd",
     "results": "exaug.results:results_cmd",
+    "scale": "exaug.scale:scale_cmd",
 }
 
 

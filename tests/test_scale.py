@@ -154,3 +154,47 @@ def test_torchrun_two_processes_train_like_one_at_the_same_global_batch(tmp_path
     mb, _ = load_policy(two)  # the DDP run's weights load into the plain policy
     for (k, x), y in zip(ma.state_dict().items(), mb.state_dict().values()):
         assert torch.allclose(x.float(), y.float(), atol=1e-4, rtol=1e-4), k
+
+
+# ----------------------------------------------------------------------------
+# the scale table (exaug scale)
+
+
+def test_scale_measures_each_data_stage_per_worker_count_and_extrapolates(tmp_path):
+    """exaug scale runs the data stages once per worker count into its own folder (not the
+    manifest's out) and its table adds up: work and bytes per frame from the stages' reports, wall
+    per frame per worker count, and hours = work * frames / cores + serial finalize."""
+    import json
+
+    from click.testing import CliRunner
+    from test_pipeline import write_run
+
+    from exaug.cli import main
+    from exaug.pipeline.runner import read_report
+    from exaug.scale import extrapolate
+
+    run = write_run(tmp_path)
+    out = tmp_path / "scale"
+    res = CliRunner().invoke(main, ["scale", str(run), "--out", str(out), "--workers", "1", "--workers", "2",
+                                    "--partition-frames", "5", "--frames", "recon=1000000", "--machines", "1",
+                                    "--machines", "4"])
+    assert res.exit_code == 0, res.output
+    assert not (tmp_path / "out").exists()  # the manifest's own out is left alone
+    d = json.loads((out / "scale.json").read_text())
+    rows = {r["stage"]: r for r in d["summary"]}
+    assert list(rows) == ["ingest", "depth", "clouds", "render (realsense_d435i)"]
+    rep = read_report(out / "workers-2" / "shards" / "realsense_d435i" / "recon.zarr")
+    r = rows["render (realsense_d435i)"]
+    assert r["frames"] == rep["counts"]["frames_out"] > 0 and r["partitions"] == rep["partitions"] > 1
+    assert r["work_ms_per_frame"] == 1000 * rep["timings"]["partitions_s"] / r["frames"]
+    assert r["kib_per_frame"] == rep["file_manifest"]["bytes"] / 1024 / r["frames"]
+    assert set(r["wall_ms_per_frame"]) == {"1", "2"} and r["efficiency"] > 0
+    ex = d["extrapolation"]
+    cores = ex["cores_per_machine"]
+    work_s = sum(x["work_ms_per_frame"] for x in d["summary"]) / 1000 * 1e6
+    fin_s = sum(x["finalize_ms_per_frame"] for x in d["summary"]) / 1000 * 1e6
+    for m in (1, 4):
+        assert ex["hours"][str(m)]["total_h"] * 3600 == pytest.approx(work_s / (m * cores) + fin_s)
+    assert extrapolate(d["summary"], 10, [1], cores)["bytes"] == pytest.approx(
+        sum(x["kib_per_frame"] for x in d["summary"]) * 1024 * 10)
+    assert "| render (realsense_d435i) |" in (out / "scale.md").read_text()
