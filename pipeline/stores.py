@@ -75,15 +75,117 @@ def default_compressor(dtype=None):
     return BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
 
 
-class ArrayAppender:
-    """Appends rows to a pre-sized zarr array, writing whole shards only."""
+class ShardFileWriter:
+    """Writes whole shard files of an array StoreWriter creates with shards (per-frame arrays:
+    one-frame inner chunks; the ragged clouds: chunks of points) without zarr's machinery, byte for
+    byte what zarr writes (``tests/test_stores.py``).
 
-    def __init__(self, array: zarr.Array, rows_per_write: int):
+    zarr-python encodes each inner chunk through its async codec pipeline, about 2.5 ms a frame:
+    most of every stage's finalize, which runs serially in the driver.  This encodes the same way:
+    an inner chunk past the array's end padded with the fill value, the ``bytes`` codec's C-order
+    little-endian bytes, ``numcodecs.Blosc`` from the array's own codec configuration (as zarr's
+    BloscCodec calls it); it leaves out inner chunks that are all fill value (zarr's
+    ``write_empty_chunks=False`` inside shards), writes the chunks in order (zarr's Morton order of
+    a (k, 1, ...) shard grid), then the (offset, nbytes) uint64 index and its crc32c, and writes no
+    file for a shard without chunks.  :meth:`for_array` is None for any other layout (zarr writes)."""
+
+    def __init__(self, array: zarr.Array, folder: Path, rows_per_shard: int, rows_per_chunk: int, dtype, sep: str,
+                 blosc_config: dict | None):
+        self.array, self.folder = array, Path(folder)
+        self.per, self.chunk, self.dtype, self.sep = rows_per_shard, rows_per_chunk, dtype, sep
+        self.tail = "".join(f"{sep}0" for _ in array.shape[1:])
+        self.codec = None
+        if blosc_config is not None:
+            from numcodecs import Blosc
+
+            shuffle = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[blosc_config["shuffle"]]
+            self.codec = Blosc.from_config({"cname": blosc_config["cname"], "clevel": blosc_config["clevel"],
+                                            "blocksize": blosc_config["blocksize"],
+                                            "typesize": blosc_config["typesize"], "shuffle": shuffle})
+        self.fill = np.asarray(array.fill_value, dtype)
+
+    @classmethod
+    def for_array(cls, array: zarr.Array, folder: Path) -> "ShardFileWriter | None":
+        try:
+            meta = array.metadata.to_dict()
+            (codec,) = meta["codecs"]
+            cfg = codec["configuration"]
+            inner = tuple(cfg["chunk_shape"])
+            outer = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+            codecs = cfg["codecs"]
+            names = [c["name"] for c in codecs]
+            enc = meta["chunk_key_encoding"]
+            ok = (codec["name"] == "sharding_indexed" and len(array.shape) >= 1
+                  and inner[1:] == tuple(array.shape[1:]) and outer[1:] == inner[1:] and outer[0] % inner[0] == 0
+                  and cfg.get("index_location", "end") == "end" and names in (["bytes"], ["bytes", "blosc"])
+                  and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
+                  and enc["name"] == "default" and Path(folder).is_dir())
+            blosc = codecs[-1]["configuration"] if names[-1] == "blosc" else None
+            if not ok or (blosc is not None and not {"cname", "clevel", "blocksize", "typesize", "shuffle"} <= set(blosc)):
+                return None
+            dtype = np.dtype(array.dtype)
+            if dtype.itemsize > 1:
+                endian = (codecs[0].get("configuration") or {}).get("endian", "little")
+                dtype = dtype.newbyteorder("<" if endian == "little" else ">")
+            return cls(array, folder, outer[0], inner[0], dtype, enc.get("configuration", {}).get("separator", "/"),
+                       blosc)
+        except Exception:  # noqa: BLE001 - any surprise in the metadata: zarr writes
+            return None
+
+    def _is_fill(self, block: np.ndarray) -> bool:
+        """zarr's ``all_equal``: NaN equals NaN; a 0.0 float fill is compared bit for bit."""
+        fill = self.fill
+        if block.dtype.kind == "f" and fill == 0.0:
+            u = f"u{block.dtype.itemsize}"
+            return bool((block.view(u) == fill.view(u)).all())
+        return bool(np.array_equal(block, np.broadcast_to(fill, block.shape), equal_nan=block.dtype.kind in "fc"))
+
+    def write(self, shard: int, rows: np.ndarray) -> None:
+        """Shard ``shard``'s file from ``rows``: its first len(rows) <= rows-per-shard rows (fewer only
+        for the array's last shard)."""
+        empty = np.iinfo(np.uint64).max
+        index = np.full((self.per // self.chunk, 2), empty, "<u8")
+        chunks, off = [], 0
+        rows = np.ascontiguousarray(rows, dtype=self.dtype)
+        c = self.chunk
+        for j in range(-(-len(rows) // c)):
+            block = rows[j * c:(j + 1) * c]
+            if len(block) < c:  # past the array's end: zarr encodes the whole chunk, padded with fill
+                pad = np.empty((c,) + rows.shape[1:], self.dtype)
+                pad[...] = self.fill
+                pad[:len(block)] = block
+                block = pad
+            if self._is_fill(block):
+                continue
+            raw = block.reshape(-1).view(np.uint8)
+            enc = self.codec.encode(raw) if self.codec is not None else raw.tobytes()
+            index[j] = (off, len(enc))
+            chunks.append(enc)
+            off += len(enc)
+        path = self.folder / f"c{self.sep}{shard}{self.tail}"
+        if not chunks:
+            path.unlink(missing_ok=True)
+            return
+        raw_index = index.tobytes()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as f:
+            for ch in chunks:
+                f.write(ch)
+            f.write(raw_index)
+            f.write(google_crc32c.value(raw_index).to_bytes(4, "little"))
+
+
+class ArrayAppender:
+    """Appends rows to a pre-sized zarr array, writing whole shards only (per-frame arrays of
+    StoreWriter's layout through :class:`ShardFileWriter`, others through zarr)."""
+
+    def __init__(self, array: zarr.Array, rows_per_write: int, folder: Path | None = None):
         self.array = array
         self.rows_per_write = rows_per_write
         self.buf: list[np.ndarray] = []
         self.buffered = 0
         self.written = 0
+        self.direct = ShardFileWriter.for_array(array, folder) if folder is not None else None
 
     def append(self, rows: np.ndarray) -> None:
         rows = np.asarray(rows, dtype=self.array.dtype)
@@ -96,7 +198,11 @@ class ArrayAppender:
 
     def _flush(self, n: int) -> None:
         block = np.concatenate(self.buf) if len(self.buf) > 1 else self.buf[0]
-        self.array[self.written:self.written + n] = block[:n]
+        d = self.direct
+        if d is not None and self.written % d.per == 0 and (n == d.per or self.written + n == self.array.shape[0]):
+            d.write(self.written // d.per, block[:n])  # a whole shard (or the array's last)
+        else:
+            self.array[self.written:self.written + n] = block[:n]
         self.written += n
         rest = block[n:]
         self.buf = [rest] if len(rest) else []
@@ -149,7 +255,7 @@ class StoreWriter:
     def appender(self, name: str, shape: tuple, dtype, per_frame: bool = True, **kw) -> ArrayAppender:
         arr = self.create(name, shape, dtype, per_frame=per_frame, **kw)
         rows = arr.shards[0] if arr.shards else max(shape[0], 1)
-        ap = ArrayAppender(arr, rows)
+        ap = ArrayAppender(arr, rows, self.path / name)
         self.appenders.append(ap)
         return ap
 
