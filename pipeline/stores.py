@@ -21,6 +21,7 @@ and subclasses) refuse unfinished stores and unknown schemas.
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -148,6 +149,7 @@ class ShardFileWriter:
         chunks, off = [], 0
         rows = np.ascontiguousarray(rows, dtype=self.dtype)
         c = self.chunk
+        blocks = []
         for j in range(-(-len(rows) // c)):
             block = rows[j * c:(j + 1) * c]
             if len(block) < c:  # past the array's end: zarr encodes the whole chunk, padded with fill
@@ -155,10 +157,15 @@ class ShardFileWriter:
                 pad[...] = self.fill
                 pad[:len(block)] = block
                 block = pad
-            if self._is_fill(block):
-                continue
-            raw = block.reshape(-1).view(np.uint8)
-            enc = self.codec.encode(raw) if self.codec is not None else raw.tobytes()
+            if not self._is_fill(block):
+                blocks.append((j, block.reshape(-1).view(np.uint8)))
+        if self.codec is not None and len(blocks) > 1:
+            # blosc releases the GIL: the driver's finalize compresses on every core (the workers
+            # are idle meanwhile); each chunk is compressed alone, so the bytes are the same
+            encoded = list(_encode_pool().map(lambda jb: self.codec.encode(jb[1]), blocks))
+        else:
+            encoded = [self.codec.encode(b) if self.codec is not None else b.tobytes() for _, b in blocks]
+        for (j, _), enc in zip(blocks, encoded):
             index[j] = (off, len(enc))
             chunks.append(enc)
             off += len(enc)
@@ -173,6 +180,28 @@ class ShardFileWriter:
                 f.write(ch)
             f.write(raw_index)
             f.write(google_crc32c.value(raw_index).to_bytes(4, "little"))
+
+
+_POOL = None
+
+
+def _forget_pool() -> None:
+    global _POOL
+    _POOL = None  # a forked child has the pool object but not its threads
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
+def _encode_pool():
+    """The threads that compress shard files' chunks (one per core, made once per process)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="exaug-encode")
+    return _POOL
 
 
 class ArrayAppender:

@@ -81,3 +81,19 @@ def test_direct_shard_files_of_chunked_rows_are_zarrs_bytes(tmp_path, monkeypatc
 
     got = np.asarray(zarr.open_group(str(tmp_path / "direct.zarr"), mode="r")["clouds/points"][:])
     assert np.array_equal(got, pts, equal_nan=True)
+
+
+def test_a_forked_child_writes_with_its_own_encoding_threads(tmp_path):
+    """The encoder's thread pool made in the parent (a stage's finalize) is not the child's: a
+    forked worker that writes a store still finishes (a pool without threads would wait forever)."""
+    import multiprocessing as mp
+
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (6, 4, 4, 3), dtype=np.uint8)
+    _write(tmp_path / "parent.zarr", {"data/rgb": img}, shard_frames=4)  # makes the pool here
+    assert stores._POOL is not None
+    p = mp.get_context("fork").Process(target=_write, args=(tmp_path / "child.zarr", {"data/rgb": img}, 4))
+    p.start()
+    p.join(60)
+    assert p.exitcode == 0
+    assert _files(tmp_path / "child.zarr") == _files(tmp_path / "parent.zarr")
