@@ -1,6 +1,7 @@
 # exaug: every target a user needs, nothing installed by hand.
 #   make demo   the whole pipeline on the embedded synthetic worlds
 #   make closed-loop  the paper's closed-loop tables (manifests/runs/closed_loop.yaml)
+#   make scale  the scale table (data stages per worker count, extrapolated; out/scale/scale.md)
 #   make test   the test suite (what CI runs)
 SHELL := /bin/bash
 PYTHON ?= python3
