@@ -107,31 +107,13 @@ class ShardFileWriter:
 
     @classmethod
     def for_array(cls, array: zarr.Array, folder: Path) -> "ShardFileWriter | None":
-        try:
-            meta = array.metadata.to_dict()
-            (codec,) = meta["codecs"]
-            cfg = codec["configuration"]
-            inner = tuple(cfg["chunk_shape"])
-            outer = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
-            codecs = cfg["codecs"]
-            names = [c["name"] for c in codecs]
-            enc = meta["chunk_key_encoding"]
-            ok = (codec["name"] == "sharding_indexed" and len(array.shape) >= 1
-                  and inner[1:] == tuple(array.shape[1:]) and outer[1:] == inner[1:] and outer[0] % inner[0] == 0
-                  and cfg.get("index_location", "end") == "end" and names in (["bytes"], ["bytes", "blosc"])
-                  and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
-                  and enc["name"] == "default" and Path(folder).is_dir())
-            blosc = codecs[-1]["configuration"] if names[-1] == "blosc" else None
-            if not ok or (blosc is not None and not {"cname", "clevel", "blocksize", "typesize", "shuffle"} <= set(blosc)):
-                return None
-            dtype = np.dtype(array.dtype)
-            if dtype.itemsize > 1:
-                endian = (codecs[0].get("configuration") or {}).get("endian", "little")
-                dtype = dtype.newbyteorder("<" if endian == "little" else ">")
-            return cls(array, folder, outer[0], inner[0], dtype, enc.get("configuration", {}).get("separator", "/"),
-                       blosc)
-        except Exception:  # noqa: BLE001 - any surprise in the metadata: zarr writes
+        lay = shard_layout(array, folder)
+        if lay is None:
             return None
+        per, chunk, dtype, sep, blosc = lay
+        if blosc is not None and not {"cname", "clevel", "blocksize", "typesize", "shuffle"} <= set(blosc):
+            return None
+        return cls(array, folder, per, chunk, dtype, sep, blosc)
 
     def _is_fill(self, block: np.ndarray) -> bool:
         """zarr's ``all_equal``: NaN equals NaN; a 0.0 float fill is compared bit for bit."""
@@ -462,10 +444,11 @@ class ReplayStore:
         return out
 
 
-def frame_layout(arr: zarr.Array, folder: Path):
-    """(frames per shard, on-disk dtype, chunk key separator, blosc?) when ``arr`` (stored at
-    ``folder``) has the per-frame layout StoreWriter writes; None for any other.  The one
-    check behind the direct shard-file readers (``read_frames``, the trainer's FrameReader)."""
+def shard_layout(arr: zarr.Array, folder: Path):
+    """(rows per shard, rows per inner chunk, on-disk dtype, chunk key separator, blosc configuration
+    or None) when ``arr`` (stored at ``folder``) has a layout StoreWriter writes with shards (a
+    ``sharding_indexed`` codec over the first axis, ``bytes`` then optionally ``blosc``, the index at
+    the end with its crc32c, a local folder); None for any other."""
     try:
         meta = arr.metadata.to_dict()
         (codec,) = meta["codecs"]
@@ -475,21 +458,34 @@ def frame_layout(arr: zarr.Array, folder: Path):
         codecs = cfg["codecs"]
         names = [c["name"] for c in codecs]
         enc = meta["chunk_key_encoding"]
-        ok = (codec["name"] == "sharding_indexed" and len(arr.shape) >= 1 and inner[0] == 1
-              and inner[1:] == tuple(arr.shape[1:]) and outer[1:] == inner[1:]
+        ok = (codec["name"] == "sharding_indexed" and len(arr.shape) >= 1
+              and inner[1:] == tuple(arr.shape[1:]) and outer[1:] == inner[1:] and outer[0] % inner[0] == 0
               and cfg.get("index_location", "end") == "end"
               and names in (["bytes"], ["bytes", "blosc"])
               and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
-              and enc["name"] == "default" and folder.is_dir())
+              and enc["name"] == "default" and Path(folder).is_dir())
         if not ok:
             return None
         dtype = np.dtype(arr.dtype)
         if dtype.itemsize > 1:
             endian = (codecs[0].get("configuration") or {}).get("endian", "little")
             dtype = dtype.newbyteorder("<" if endian == "little" else ">")
-        return outer[0], dtype, enc.get("configuration", {}).get("separator", "/"), names[-1] == "blosc"
-    except Exception:  # noqa: BLE001 - any surprise in the metadata: read through zarr
+        blosc = dict(codecs[-1].get("configuration") or {}) if names[-1] == "blosc" else None
+        return outer[0], inner[0], dtype, enc.get("configuration", {}).get("separator", "/"), blosc
+    except Exception:  # noqa: BLE001 - any surprise in the metadata: zarr reads and writes
         return None
+
+
+def frame_layout(arr: zarr.Array, folder: Path):
+    """(frames per shard, on-disk dtype, chunk key separator, blosc?) when ``arr`` (stored at
+    ``folder``) has the per-frame layout StoreWriter writes (:func:`shard_layout` with one-frame
+    inner chunks); None for any other.  The one check behind the direct shard-file readers
+    (``read_frames``, the trainer's FrameReader)."""
+    lay = shard_layout(arr, folder)
+    if lay is None or lay[1] != 1:
+        return None
+    per, _chunk, dtype, sep, blosc = lay
+    return per, dtype, sep, blosc is not None
 
 
 class EpisodeStore(ReplayStore):
