@@ -92,7 +92,7 @@ class ShardFileWriter:
 
     def __init__(self, array: zarr.Array, folder: Path, rows_per_shard: int, rows_per_chunk: int, dtype, sep: str,
                  blosc_config: dict | None):
-        self.array, self.folder = array, Path(folder)
+        self.folder = Path(folder)
         self.per, self.chunk, self.dtype, self.sep = rows_per_shard, rows_per_chunk, dtype, sep
         self.tail = "".join(f"{sep}0" for _ in array.shape[1:])
         self.codec = None
@@ -128,7 +128,6 @@ class ShardFileWriter:
         for the array's last shard)."""
         empty = np.iinfo(np.uint64).max
         index = np.full((self.per // self.chunk, 2), empty, "<u8")
-        chunks, off = [], 0
         rows = np.ascontiguousarray(rows, dtype=self.dtype)
         c = self.chunk
         blocks = []
@@ -147,19 +146,19 @@ class ShardFileWriter:
             encoded = list(_encode_pool().map(lambda jb: self.codec.encode(jb[1]), blocks))
         else:
             encoded = [self.codec.encode(b) if self.codec is not None else b.tobytes() for _, b in blocks]
+        off = 0
         for (j, _), enc in zip(blocks, encoded):
             index[j] = (off, len(enc))
-            chunks.append(enc)
             off += len(enc)
         path = self.folder / f"c{self.sep}{shard}{self.tail}"
-        if not chunks:
+        if not encoded:
             path.unlink(missing_ok=True)
             return
         raw_index = index.tobytes()
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "wb") as f:
-            for ch in chunks:
-                f.write(ch)
+            for enc in encoded:
+                f.write(enc)
             f.write(raw_index)
             f.write(google_crc32c.value(raw_index).to_bytes(4, "little"))
 
