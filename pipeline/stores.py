@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import google_crc32c
+import numcodecs.blosc
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
@@ -97,12 +98,9 @@ class ShardFileWriter:
         self.tail = "".join(f"{sep}0" for _ in array.shape[1:])
         self.codec = None
         if blosc_config is not None:
-            from numcodecs import Blosc
-
             shuffle = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[blosc_config["shuffle"]]
-            self.codec = Blosc.from_config({"cname": blosc_config["cname"], "clevel": blosc_config["clevel"],
-                                            "blocksize": blosc_config["blocksize"],
-                                            "typesize": blosc_config["typesize"], "shuffle": shuffle})
+            cfg = {k: blosc_config[k] for k in ("cname", "clevel", "blocksize", "typesize")}
+            self.codec = numcodecs.Blosc.from_config({**cfg, "shuffle": shuffle})
         self.fill = np.asarray(array.fill_value, dtype)
 
     @classmethod
@@ -183,6 +181,128 @@ def _encode_pool():
 
         _POOL = ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="exaug-encode")
     return _POOL
+
+
+#: An absent inner chunk's (offset, nbytes) in a shard index (zarr: all fill values).
+_NO_CHUNK = 2 ** 64 - 1
+
+
+class ShardFileReader:
+    """Reads frames straight from the shard files of a per-frame array StoreWriter writes (what
+    :class:`ShardFileWriter` writes with one-frame inner chunks): the one reader of them, behind
+    :meth:`ReplayStore.read_frames` (frame ranges) and the trainer's ``FrameReader`` (random single
+    frames).  zarr-python re-reads a shard's index and runs its async machinery once per one-frame
+    chunk (1-4 ms a frame, more when the cores are busy); this reads and verifies each shard's index
+    once (cached), then a range's chunk bytes in one read, and decodes them as zarr does (zarr v3's
+    sharding format: the same values, tested).  :meth:`for_array` is None for any other layout.
+
+    The one damage check, each a :class:`StoreError` naming the store, the array and the file: a
+    shard file that is absent but listed in the store's manifest (``files``, ``_files.json``) is
+    missing (absent and unlisted: zarr wrote no file, the frames are fill values); a file shorter
+    than its index is truncated; an index whose crc32c does not match, a chunk entry running past
+    the chunk data, or a chunk that does not decode to exactly one frame's bytes cannot be decoded."""
+
+    def __init__(self, store: Path, name: str, array: zarr.Array, frames_per_shard: int, dtype, sep: str,
+                 blosc: bool, files: dict | None = None):
+        self.store, self.name, self.files = Path(store), name, files
+        self.per, self.dtype, self.blosc = frames_per_shard, dtype, blosc
+        self.shape = tuple(array.shape[1:])
+        self.frame_bytes = dtype.itemsize * int(np.prod(self.shape))
+        self.fill = array.fill_value
+        self.key = f"{name}/c{sep}{{}}" + "".join(f"{sep}0" for _ in self.shape)
+        self.index_bytes = 16 * frames_per_shard + 4  # (offset, nbytes) uint64 per inner chunk, then a crc32c
+        self.indexes: dict[int, tuple[Path, int, list] | None] = {}
+
+    @classmethod
+    def for_array(cls, store: str | Path, name: str, array: zarr.Array,
+                  files: dict | None = None) -> "ShardFileReader | None":
+        """The reader of array ``name`` (its path in ``store``, e.g. ``data/image``) when it has
+        :func:`shard_layout` with one-frame inner chunks; None for any other layout (zarr reads)."""
+        lay = shard_layout(array, Path(store) / name)
+        if lay is None or lay[1] != 1:
+            return None
+        per, _chunk, dtype, sep, blosc = lay
+        return cls(store, name, array, per, dtype, sep, blosc is not None, files)
+
+    def _damaged(self, rel: str, what: str) -> StoreError:
+        return StoreError(f"{self.store}: damaged store: array {self.name}: chunk file {rel} {what}; "
+                          "re-run the stage that writes it")
+
+    def _index(self, shard: int) -> tuple[Path, int, list] | None:
+        """(file, where its chunk data ends, its verified index as [offset, nbytes] pairs) of shard
+        ``shard``, read once; None when zarr wrote no file for it (all fill values)."""
+        if shard in self.indexes:
+            return self.indexes[shard]
+        rel = self.key.format(shard)
+        f = self.store / rel
+        try:
+            fh = open(f, "rb")
+        except FileNotFoundError:
+            if self.files is not None and rel in self.files:
+                raise self._damaged(rel, "is missing") from None
+            self.indexes[shard] = None
+            return None
+        with fh:
+            size = fh.seek(0, 2)
+            if size < self.index_bytes:
+                raise self._damaged(rel, "is shorter than its shard index (truncated)")
+            fh.seek(size - self.index_bytes)
+            raw = fh.read(self.index_bytes)
+        if google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+            raise self._damaged(rel, "cannot be decoded (its shard index checksum does not match)")
+        entry = (f, size - self.index_bytes, np.frombuffer(raw[:-4], "<u8").reshape(-1, 2).tolist())
+        self.indexes[shard] = entry
+        return entry
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        """Frames [a, b) (0 <= a <= b <= the array's length) as an array of the on-disk dtype."""
+        out = np.empty((b - a,) + self.shape, self.dtype)
+        per = self.per
+        for shard in range(a // per, (b - 1) // per + 1 if b > a else 0):
+            lo, hi = max(a, shard * per), min(b, (shard + 1) * per)
+            entry = self._index(shard)
+            if entry is None:
+                out[lo - a:hi - a] = self.fill
+                continue
+            f, data_end, index = entry
+            chunks = index[lo - shard * per:hi - shard * per]
+            used = [(off, nb) for off, nb in chunks if off != _NO_CHUNK]
+            raw, start = b"", 0
+            if used:
+                start = min(off for off, _ in used)
+                end = min(max(off + nb for off, nb in used), data_end)  # never reads past the data
+                try:
+                    with open(f, "rb") as fh:
+                        fh.seek(min(start, data_end))
+                        raw = fh.read(max(0, end - start))  # the frames' bytes, in one read
+                except FileNotFoundError:
+                    raise self._damaged(self.key.format(shard), "is missing") from None
+            for i, (off, nb) in enumerate(chunks, lo - a):
+                if off == _NO_CHUNK:
+                    out[i] = self.fill
+                    continue
+                try:
+                    self._decode(raw[off - start:off - start + nb], nb, out[i:i + 1])
+                except (RuntimeError, ValueError, TypeError) as e:
+                    reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                    raise self._damaged(self.key.format(shard), f"cannot be decoded ({reason})") from None
+        return out
+
+    def _decode(self, chunk: bytes, nbytes: int, row: np.ndarray) -> None:
+        """One frame's chunk bytes into ``row`` (``out[i:i + 1]``): ValueError unless they are one
+        frame's (blosc: its header says so), the codec's own error where they do not decode."""
+        if len(chunk) != nbytes:
+            raise ValueError("the chunk runs past the end of the file")
+        if self.blosc:
+            # blosc's 16-byte header: version, flags, typesize, then nbytes (uint32 LE)
+            size = int.from_bytes(chunk[4:8], "little") if len(chunk) >= 16 else -1
+            if size != self.frame_bytes:
+                raise ValueError(f"{size} bytes, not one frame's {self.frame_bytes}")
+            numcodecs.blosc.decompress(chunk, row)  # straight into the frame's row
+        else:
+            if len(chunk) != self.frame_bytes:
+                raise ValueError(f"{len(chunk)} bytes, not one frame's {self.frame_bytes}")
+            row[...] = np.frombuffer(chunk, self.dtype).reshape(row.shape)
 
 
 class ArrayAppender:
@@ -339,7 +459,7 @@ class ReplayStore:
         self.data = self.root["data"]
         self.meta = self.root["meta"]
         self.episode_ends = np.asarray(self.meta["episode_ends"][:], dtype=np.int64)
-        self._frame_layouts: dict[str, tuple] = {}  # read_frames: name -> (array, layout)
+        self._frame_readers: dict[str, tuple] = {}  # read_frames: name -> (array, ShardFileReader or None)
 
     @property
     def n_frames(self) -> int:
@@ -361,86 +481,19 @@ class ReplayStore:
         return json.loads((self.path / "_stage.json").read_text())
 
     def read_frames(self, name: str, a: int, b: int) -> np.ndarray:
-        """``data[name][a:b]`` of a per-frame array (images, depth), as a numpy array.
-
-        zarr-python runs its async machinery once per one-frame chunk (1-2 ms a frame, and
-        more when the cores are busy: each chunk is a hand-off to its event-loop thread).
-        For the layout :class:`StoreWriter` writes per-frame arrays in (a local store,
-        ``sharding_indexed`` with one-frame inner chunks, ``bytes`` then optionally
-        ``blosc``, the index at the end) this reads each shard's index once and decodes the
-        frames' bytes directly (zarr v3's sharding format: the same values, tested); any
-        other layout is read through zarr.  A chunk that cannot be decoded is a
-        :class:`StoreError` naming the store, the array and the chunk file, as zarr's reads are
-        (``zarr_decode``)."""
+        """``data[name][a:b]`` of a per-frame array (images, depth), as a numpy array: through
+        :class:`ShardFileReader` for the layout StoreWriter writes per-frame arrays in (its damage
+        checks: a StoreError naming the store, the array and the chunk file, as zarr's reads are,
+        ``zarr_decode``), through zarr for any other."""
         a, b = int(a), int(b)
-        cache = self._frame_layouts
-        if name not in cache:  # zarr's metadata lookups are async round trips too: once per array
+        readers = self._frame_readers
+        if name not in readers:  # zarr's metadata lookups are async round trips too: once per array
             arr = self.data[name]
-            cache[name] = (arr, frame_layout(arr, self.path / "data" / name))
-        arr, lay = cache[name]
-        if lay is None or not (0 <= a <= b <= arr.shape[0]):
+            readers[name] = (arr, ShardFileReader.for_array(self.path, f"data/{name}", arr, self.files))
+        arr, reader = readers[name]
+        if reader is None or not (0 <= a <= b <= arr.shape[0]):
             return np.asarray(arr[a:b])
-        per, dtype, sep, blosc = lay
-        shape = tuple(arr.shape[1:])
-        frame_bytes = dtype.itemsize * int(np.prod(shape))
-        out = np.empty((b - a,) + shape, dtype)
-        tail = "".join(f"{sep}0" for _ in shape)
-        empty = np.iinfo(np.uint64).max
-        for shard in range(a // per, (b - 1) // per + 1 if b > a else a // per):
-            rel = f"data/{name}/c{sep}{shard}{tail}"
-            f = self.path / rel
-            lo, hi = max(a, shard * per), min(b, (shard + 1) * per)
-            if not f.is_file():
-                if self.files is not None and rel in self.files:
-                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} is missing; "
-                                     "re-run the stage that writes it")
-                out[lo - a:hi - a] = arr.fill_value  # zarr writes no shard that is all fill values
-                continue
-            index_bytes = 16 * per + 4  # (offset, nbytes) uint64 per inner chunk, then a crc32c
-            with open(f, "rb") as fh:
-                size = fh.seek(0, 2)
-                if size < index_bytes:
-                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} is shorter "
-                                     "than its shard index (truncated); re-run the stage that writes it")
-                fh.seek(size - index_bytes)
-                index_raw = fh.read(index_bytes)
-                if google_crc32c.value(index_raw[:-4]) != int.from_bytes(index_raw[-4:], "little"):
-                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} cannot be "
-                                     "decoded (its shard index checksum does not match); re-run the stage that "
-                                     "writes it")
-                index = np.frombuffer(index_raw[:-4], "<u8").reshape(per, 2)[lo - shard * per:hi - shard * per]
-                used = index[:, 0] != empty
-                start = int(index[used, 0].min()) if used.any() else 0
-                end = int((index[used, 0] + index[used, 1]).max()) if used.any() else 0
-                end = min(end, size - index_bytes)  # a damaged entry fails below, never reads past the data
-                fh.seek(min(start, size))
-                raw = fh.read(max(0, end - start))  # the frames' bytes, in one read
-            for i in range(lo, hi):
-                off, nb = (int(x) for x in index[i - lo])
-                if off == empty:
-                    out[i - a] = arr.fill_value
-                    continue
-                chunk = raw[off - start:off - start + nb]
-                try:
-                    if len(chunk) != nb:
-                        raise ValueError("the chunk runs past the end of the file")
-                    if blosc:
-                        from numcodecs import blosc as _blosc
-
-                        # blosc's 16-byte header: version, flags, typesize, then nbytes (uint32 LE)
-                        size = int.from_bytes(chunk[4:8], "little") if len(chunk) >= 16 else -1
-                        if size != frame_bytes:
-                            raise ValueError(f"{size} bytes, not one frame's {frame_bytes}")
-                        _blosc.decompress(chunk, out[i - a])  # straight into the frame's row
-                    else:
-                        if len(chunk) != frame_bytes:
-                            raise ValueError(f"{len(chunk)} bytes, not one frame's {frame_bytes}")
-                        out[i - a] = np.frombuffer(chunk, dtype).reshape(shape)
-                except (RuntimeError, ValueError, TypeError) as e:
-                    reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                    raise StoreError(f"{self.path}: damaged store: array data/{name}: chunk file {rel} cannot be "
-                                     f"decoded ({reason}); re-run the stage that writes it") from None
-        return out
+        return reader.read(a, b)
 
 
 def shard_layout(arr: zarr.Array, folder: Path):
@@ -473,18 +526,6 @@ def shard_layout(arr: zarr.Array, folder: Path):
         return outer[0], inner[0], dtype, enc.get("configuration", {}).get("separator", "/"), blosc
     except Exception:  # noqa: BLE001 - any surprise in the metadata: zarr reads and writes
         return None
-
-
-def frame_layout(arr: zarr.Array, folder: Path):
-    """(frames per shard, on-disk dtype, chunk key separator, blosc?) when ``arr`` (stored at
-    ``folder``) has the per-frame layout StoreWriter writes (:func:`shard_layout` with one-frame
-    inner chunks); None for any other.  The one check behind the direct shard-file readers
-    (``read_frames``, the trainer's FrameReader)."""
-    lay = shard_layout(arr, folder)
-    if lay is None or lay[1] != 1:
-        return None
-    per, _chunk, dtype, sep, blosc = lay
-    return per, dtype, sep, blosc is not None
 
 
 class EpisodeStore(ReplayStore):

@@ -37,18 +37,14 @@ from torch.utils.data import Dataset
 from exaug.pipeline.errors import InputError, StoreError
 from exaug.pipeline.stores import (
     DEFAULT_PAIR_WINDOW,
+    ShardFileReader,
     ShardStore,
-    frame_layout,
     jgeo_reach,
     pair_window,
     trainer_v_max,
 )
 from exaug.trainer.geometry import relative_pose
 
-#: A zarr v3 shard's index (sharding spec, index at the end): per inner chunk an (offset, nbytes)
-#: pair of little-endian uint64 (16 bytes), then a 4-byte crc32c of the index.
-SHARD_INDEX_ENTRY_BYTES = 16
-SHARD_INDEX_CRC_BYTES = 4
 #: Frames per cached block when a store's image array is not sharded (the writers' shard size).
 DEFAULT_BLOCK_FRAMES = 256
 REQUIRED_KEYS = ("data/image", "data/time", "data/pose", "data/vel", "clouds/points", "clouds/weights",
@@ -102,87 +98,27 @@ class FrameReader:
     zarr-python re-reads a shard's chunk index and runs its async machinery for every
     ``array[i]`` (~4 ms a frame here): too slow for a random-access training loader.  When
     the array is laid out as :class:`~exaug.pipeline.stores.StoreWriter` writes per-frame
-    arrays (a local store, ``sharding_indexed`` with one-frame inner chunks, ``bytes`` then
-    optionally ``blosc``, index at the end), this reader caches each shard's index and reads
-    and decodes just the frame's bytes.  Any other layout falls back to ``array[i]``.  The
-    bytes and the decoding are zarr's own format (zarr v3 sharding spec), so both paths
-    return the same array (tested).
+    arrays, this reads through :class:`~exaug.pipeline.stores.ShardFileReader` (``fast``): each
+    shard's index read and verified once, then just the frame's bytes.  Any other layout falls
+    back to ``array[i]``.  Both paths return the same array (tested).
 
     ``files``: the store's file manifest (``ShardStore.files``).  A shard file that is absent
     is read as fill values only when the manifest does not list it (zarr writes no shard
-    whose frames are all fill); a listed one that has gone, or one shorter than its index
-    says, is a :class:`StoreError` naming the store and the array.
+    whose frames are all fill); a listed one that has gone, a truncated one or one whose index
+    or frame bytes are damaged is a :class:`StoreError` naming the store, the array and the file
+    (the reader's one damage check, the same as ``ReplayStore.read_frames``).
     """
 
     def __init__(self, store_path: Path, name: str, array, files: dict | None = None):
         self.array = array
-        self.store_path = Path(store_path)
-        self.name = name
-        self.files = files
-        self.fast = False
-        layout = frame_layout(array, self.store_path / name)
-        # bytes codec endianness only matters for multi-byte types: keep to uint8 / bool
-        ok = layout is not None and np.dtype(array.dtype).itemsize == 1
-        if ok:
-            per_shard, _dtype, sep, blosc = layout
-            self.fast = True
-            self.per_shard = per_shard
-            self.blosc = blosc
-            self.frame_shape = tuple(array.shape[1:])
-            self.dtype = np.dtype(array.dtype)
-            self.fill = array.fill_value
-            self.dir = store_path / name / "c"
-            self.sep = sep
-            self.tail = "".join(f"{sep}0" for _ in self.frame_shape)
-            self.indexes: dict[int, np.ndarray | None] = {}
-
-    def _damaged(self, f: Path, what: str) -> StoreError:
-        return StoreError(f"{self.store_path}: damaged store: array {self.name}: chunk file "
-                          f"{f.relative_to(self.dir.parent).as_posix()} {what}; re-run the stage that writes it")
-
-    def _index(self, shard: int):
-        if shard not in self.indexes:
-            f = self.dir.parent / ("c" + f"{self.sep}{shard}{self.tail}")
-            if not f.is_file():
-                rel = f.relative_to(self.store_path).as_posix()
-                if self.files is not None and rel in self.files:
-                    raise self._damaged(f, "is missing")
-                self.indexes[shard] = None
-            else:
-                n = self.per_shard
-                with open(f, "rb") as fh:
-                    try:
-                        fh.seek(-(SHARD_INDEX_ENTRY_BYTES * n + SHARD_INDEX_CRC_BYTES), 2)
-                    except OSError:
-                        raise self._damaged(f, "is shorter than its shard index (truncated)") from None
-                    idx = np.frombuffer(fh.read(SHARD_INDEX_ENTRY_BYTES * n), "<u8").reshape(n, 2)
-                self.indexes[shard] = (f, idx)
-        return self.indexes[shard]
+        self.shards = ShardFileReader.for_array(store_path, name, array, files)
+        self.fast = self.shards is not None
 
     def __getitem__(self, i: int) -> np.ndarray:
-        if not self.fast:
-            return np.asarray(self.array[int(i)])
-        shard, k = divmod(int(i), self.per_shard)
-        ent = self._index(shard)
-        if ent is None or ent[1][k, 0] == np.iinfo(np.uint64).max:
-            return np.full(self.frame_shape, self.fill, self.dtype)
-        f, idx = ent
-        off, nb = int(idx[k, 0]), int(idx[k, 1])
-        with open(f, "rb") as fh:
-            fh.seek(off)
-            raw = fh.read(nb)
-        if len(raw) != nb:
-            raise self._damaged(f, f"ends before frame {int(i)}'s bytes (truncated)")
-        if self.blosc:
-            from numcodecs import blosc
-
-            try:
-                raw = blosc.decompress(raw)
-            except RuntimeError as e:  # damaged bytes of the same size: the manifest's sizes pass
-                raise self._damaged(f, f"holds frame {int(i)}'s bytes that cannot be decoded ({e})") from None
-        if len(raw) != self.dtype.itemsize * int(np.prod(self.frame_shape)):
-            raise self._damaged(f, f"holds frame {int(i)} with {len(raw)} bytes, not one frame's")
-        return np.frombuffer(raw, self.dtype).reshape(self.frame_shape)
+        i = int(i)
+        if self.shards is None or not 0 <= i < self.array.shape[0]:
+            return np.asarray(self.array[i])
+        return self.shards.read(i, i + 1)[0]
 
 
 def check_cloud_reach(ix: "_SourceIndex", largest_radius: float) -> None:
