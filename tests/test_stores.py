@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 
 from exaug.pipeline import stores
 from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter
@@ -20,6 +21,14 @@ def _files(root: Path) -> dict:
             p = Path(r) / f
             out[p.relative_to(root).as_posix()] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
+
+
+def _assert_zarrs_bytes(direct: Path, via_zarr: Path) -> None:
+    got, want = _files(direct), _files(via_zarr)
+    differ = sorted(k for k in got.keys() | want.keys() if got.get(k) != want.get(k))
+    assert not differ, (f"zarr {zarr.__version__} writes other shard bytes than ShardFileWriter "
+                        f"({', '.join(differ)}): update the encoder (pipeline/stores.py) or the zarr pin "
+                        "(pyproject.toml)")
 
 
 def _write(root: Path, arrays: dict, shard_frames: int) -> None:
@@ -55,7 +64,7 @@ def test_direct_shard_files_are_zarrs_bytes(tmp_path, monkeypatch):
     _write(via_zarr, arrays, shard_frames=4)
     want = _files(via_zarr)
     assert "data/rgb/c/1/0/0/0" not in want and "data/rgb/c/2/0/0/0" in want  # the cases are there
-    assert _files(direct) == want
+    _assert_zarrs_bytes(direct, via_zarr)
 
 
 def test_direct_shard_files_of_chunked_rows_are_zarrs_bytes(tmp_path, monkeypatch):
@@ -76,9 +85,7 @@ def test_direct_shard_files_of_chunked_rows_are_zarrs_bytes(tmp_path, monkeypatc
     assert write(tmp_path / "direct.zarr").direct is not None
     monkeypatch.setattr(stores.ShardFileWriter, "for_array", classmethod(lambda cls, a, f: None))
     write(tmp_path / "zarr.zarr")
-    assert _files(tmp_path / "direct.zarr") == _files(tmp_path / "zarr.zarr")
-    import zarr
-
+    _assert_zarrs_bytes(tmp_path / "direct.zarr", tmp_path / "zarr.zarr")
     got = np.asarray(zarr.open_group(str(tmp_path / "direct.zarr"), mode="r")["clouds/points"][:])
     assert np.array_equal(got, pts, equal_nan=True)
 
