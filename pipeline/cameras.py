@@ -61,8 +61,31 @@ _RY180 = np.diag([-1.0, 1.0, -1.0])
 
 
 def _rz(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
+    s, c = geo.portable_sincos(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b of 4x4 float64 transforms, each entry summed in a fixed order.  A camera's constants
+    (its mount) then do not depend on which BLAS kernel numpy's matmul picks on this CPU."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.array([[((a[i, 0] * b[0, j] + a[i, 1] * b[1, j]) + a[i, 2] * b[2, j]) + a[i, 3] * b[3, j]
+                      for j in range(4)] for i in range(4)], np.float64)
+
+
+def _transform(R) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+def _invert(m: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid 4x4 transform, (R^T, -R^T t), summed in a fixed order."""
+    out = np.eye(4)
+    out[:3, :3] = m[:3, :3].T
+    for i in range(3):
+        out[i, 3] = -((m[0, i] * m[0, 3] + m[1, i] * m[1, 3]) + m[2, i] * m[2, 3])
+    return out
 
 
 def _wrap(a: float) -> float:
@@ -107,9 +130,12 @@ def _monotone_limit(k: tuple[float, ...], upper: float) -> float:
     if not any(k):
         return upper
     t = np.linspace(0.0, upper, 200001)
+    t2 = t * t
     d = np.ones_like(t)
+    power = np.ones_like(t)
     for i, kk in enumerate(k):
-        d += (2 * i + 3) * kk * t ** (2 * i + 2)
+        power = power * t2  # products, not np.power (libm / SVML by CPU): the same bits everywhere
+        d += (2 * i + 3) * kk * power
     bad = np.nonzero(d <= 0)[0]
     return float(upper if len(bad) == 0 else t[max(bad[0] - 1, 0)])
 
@@ -136,6 +162,29 @@ def learned_profile(slopes: torch.Tensor, widths: torch.Tensor, eps: float = 1e-
     r_k = torch.cumsum(widths, dim=-1) - widths  # left knots
     b = h_k - a * r_k
     return a, b
+
+
+def _lines_fixed_order(slopes, widths) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """:func:`learned_profile`'s lines (a, b) in float64, every sum taken left to right in Python
+    (torch's reductions change their order with the CPU's vector width)."""
+    c, acc = [], 0.0
+    for x in slopes:
+        acc += float(x)
+        c.append(acc)
+    total = 0.0
+    for ck, wk in zip(c, widths):
+        total += ck * float(wk)
+    total = max(total, 1e-12)
+    a, b, dh_sum, r_sum = [], [], 0.0, 0.0
+    for ck, wk in zip(c, widths):
+        wk = float(wk)
+        ak, dh = -ck / total, ck * wk / total
+        hk = 1.0 - dh_sum  # h at the bin's left knot r_sum
+        a.append(ak)
+        b.append(hk - ak * r_sum)
+        dh_sum += dh
+        r_sum += wk
+    return tuple(a), tuple(b)
 
 
 def learned_height(r: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -263,9 +312,9 @@ class Camera:
         elif model == "double_sphere":
             p.update(xi=d["xi"], alpha=d["alpha"])
         mount = d["mount"]
-        robot_from_body = geo.make_transform(geo.rpy_to_matrix(np.asarray(mount["rpy"], dtype=np.float64)),
+        robot_from_body = geo.make_transform(geo.portable_rpy_to_matrix(mount["rpy"]),
                                              np.asarray(mount["xyz"], dtype=np.float64))
-        robot_from_optical = robot_from_body @ geo.make_transform(geo.BODY_FROM_OPTICAL, np.zeros(3))
+        robot_from_optical = _compose(robot_from_body, _transform(geo.BODY_FROM_OPTICAL))
         return cls(model, W, H, p, robot_from_optical, d.get("name"), d.get("description"))
 
     @classmethod
@@ -362,7 +411,8 @@ class Camera:
             k = (float(p["k1"]), float(p["k2"]), float(p["k3"]))
             self._k = k
             # Radial monotone range in rho = tan(incidence); rho up to tan(89.9 deg).
-            self._rho_lim = _monotone_limit(k, math.tan(math.radians(89.9)))
+            sn, cs = geo.portable_sincos(math.radians(89.9))
+            self._rho_lim = _monotone_limit(k, sn / cs)
             self._distorted = any(k) or p["p1"] != 0 or p["p2"] != 0
         elif self.model == "learned":
             a, b = learned_profile(torch.tensor(p["slopes"], dtype=_F64), torch.tensor(p["widths"], dtype=_F64))
@@ -383,7 +433,39 @@ class Camera:
 
     @property
     def optical_from_robot(self) -> torch.Tensor:
-        return torch.as_tensor(geo.invert_transform(self._mount), dtype=_F64)
+        return torch.as_tensor(_invert(self._mount), dtype=_F64)
+
+    def mount_rows(self) -> np.ndarray:
+        """(3, 4) float64: the robot-from-optical transform's first three rows (R | t)."""
+        return self._mount[:3].copy()
+
+    def optical_from_robot_rows(self) -> np.ndarray:
+        """(3, 4) float64: the optical-from-robot transform's first three rows."""
+        return _invert(self._mount)[:3]
+
+    def model_constants(self) -> dict:
+        """Everything the projection and unprojection of a single-lens camera use (the public
+        description the render kernel reads, ``splat_kernel.describe``): model, width, height,
+        fx fy cx cy, and per model: pinhole ``k`` (k1, k2, k3), ``p1``, ``p2``, ``distorted``,
+        ``rho_lim`` (monotone radial range, in tan(incidence)); kannala_brandt ``k`` (k1..k4),
+        ``theta_lim`` [rad], ``rd_lim`` (normalised); ucm / eucm ``alpha``, ``beta`` (1 for UCM),
+        ``w`` (the FoV bound w1); double_sphere ``alpha``, ``xi``, ``w`` (w2); learned
+        ``ellipse`` and ``lines`` (a, b), Depth360's lines summed in a fixed order."""
+        p = self.params
+        out = {"model": self.model, "width": self.width, "height": self.height,
+               "fx": float(p["fx"]), "fy": float(p["fy"]), "cx": float(p["cx"]), "cy": float(p["cy"])}
+        if self.model == "pinhole":
+            out.update(k=self._k, p1=float(p["p1"]), p2=float(p["p2"]), distorted=bool(self._distorted),
+                       rho_lim=self._rho_lim)
+        elif self.model in ("kannala_brandt", "dual_fisheye"):
+            out.update(k=self._k, theta_lim=self._theta_lim, rd_lim=self._rd_lim)
+        elif self.model in ("ucm", "eucm"):
+            out.update(alpha=float(p["alpha"]), beta=1.0 if self.model == "ucm" else float(p["beta"]), w=self._w1)
+        elif self.model == "double_sphere":
+            out.update(alpha=float(p["alpha"]), xi=float(p["xi"]), w=self._w2)
+        elif self.model == "learned":
+            out.update(ellipse=tuple(float(e) for e in p["ellipse"]), lines=_lines_fixed_order(p["slopes"], p["widths"]))
+        return out
 
     @property
     def fx(self) -> float:
@@ -454,7 +536,7 @@ class Camera:
             p = self.params
             R = _rz(math.pi)
             return self._replace(cx=self.width - 1 - p["cx"], cy=self.height - 1 - p["cy"],
-                                 mount=self._mount @ geo.make_transform(R.T, np.zeros(3)))
+                                 mount=_compose(self._mount, _transform(R.T)))
         for _ in range(k):
             cam = cam._rotate_cw()
         return cam
@@ -476,7 +558,7 @@ class Camera:
         elif self.model == "learned":
             ex, ey, ax, ay = p["ellipse"]
             upd["ellipse"] = [-ey, ex, ay, ax]
-        mount = self._mount @ geo.make_transform(_RZ90.T, np.zeros(3))
+        mount = _compose(self._mount, _transform(_RZ90.T))
         return self._replace(width=H, height=W, mount=mount, **upd)
 
     def with_mount(self, mount) -> "Camera":
@@ -499,14 +581,14 @@ class Camera:
         cx, cy = (p["cx"], p["cy"]) if which == "front" else (p["cx_rear"], p["cy_rear"])
         q = {k: p[k] for k in ("fx", "fy", "k1", "k2", "k3", "k4", "max_theta", "rd_max")}
         q.update(cx=cx, cy=cy)
-        mount = self._mount @ geo.make_transform(L.T, np.zeros(3))
+        mount = _compose(self._mount, _transform(L.T))
         return Camera("kannala_brandt", self.width, self.height, q, mount, f"{self.name}_{which}", self.description)
 
     def _lens_from_cam(self, which: str) -> np.ndarray:
         p = self.params
         if which == "front":
             return _rz(-p["roll_front"])
-        return _rz(-p["roll_rear"]) @ _RY180
+        return _compose(_transform(_rz(-p["roll_rear"])), _transform(_RY180))[:3, :3]
 
     # ------------------------------------------------------------------ pixels
 
@@ -535,6 +617,10 @@ class Camera:
                 sign = torch.where(self._front_pixels(self.pixel_grid(device=device)), sign, -sign)
             self._cache[key] = sign
         return self._cache[key]
+
+    def front_pixels(self) -> np.ndarray:
+        """dual_fisheye: (H, W) bool, the pixels that belong to the front lens (nearer its centre)."""
+        return self._front_pixels(self.pixel_grid()).numpy()
 
     def _front_pixels(self, uv: torch.Tensor) -> torch.Tensor:
         """dual_fisheye: True where a pixel belongs to the front lens (nearer its centre)."""
@@ -835,7 +921,7 @@ class Camera:
                                         (theta_r, -1.0, rcx, rcy, p["roll_rear"])):
             rd = _poly_odd(theta, self._k)
             valid = (theta <= self._theta_lim + 1e-12) & (rd <= self._rd_lim + 1e-12) & (rho > 0)
-            c, s = math.cos(roll), math.sin(roll)
+            s, c = geo.portable_sincos(roll)
             # lens coordinates: Rz(-roll) applied to (sx * x, y)
             xl = c * sx * x + s * y
             yl = -s * sx * x + c * y

@@ -25,6 +25,8 @@ __all__ = [
     "BODY_FROM_OPTICAL",
     "OPTICAL_FROM_BODY",
     "rpy_to_matrix",
+    "portable_rpy_to_matrix",
+    "portable_sincos",
     "matrix_to_rpy",
     "rot_x",
     "rot_y",
@@ -138,6 +140,49 @@ def rpy_to_matrix(rpy):
     rpy = _as_array(rpy)
     r, p, y = rpy[..., 0], rpy[..., 1], rpy[..., 2]
     return rot_z(y) @ rot_y(p) @ rot_x(r)
+
+
+# sin and cos as a fixed sequence of IEEE operations (the polynomial of the render kernel's
+# p_sincos in pipeline/splat_kernel.c): a camera's constants, which every rendered pixel depends
+# on, must not depend on which libm or SIMD variant of numpy this CPU runs.
+_PIO2_HI = float.fromhex("0x1.921fb544p+0")
+_PIO2_LO = float.fromhex("0x1.0b4611a626331p-34")
+_SIN = (-0.16666666666666666, 0.008333333333333333, -0.0001984126984126984, 2.7557319223985893e-06,
+        -2.505210838544172e-08, 1.6059043836821613e-10, -7.647163731819816e-13, 2.8114572543455206e-15,
+        -8.22063524662433e-18)
+_COS = (0.041666666666666664, -0.001388888888888889, 2.48015873015873e-05, -2.755731922398589e-07,
+        2.08767569878681e-09, -1.1470745597729725e-11, 4.779477332387385e-14, -1.5619206968586225e-16,
+        4.110317623312165e-19)
+
+
+def portable_sincos(x: float) -> tuple[float, float]:
+    """(sin x, cos x) of a float (|x| < 2^20 rad), the same bits on every machine (~1 ulp)."""
+    x = float(x)
+    k = float(round(x * (2.0 / math.pi)))  # round half to even, as the kernel's rint
+    r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    z = r * r
+    sp, cp = _SIN[-1], _COS[-1]
+    for c in reversed(_SIN[:-1]):
+        sp = c + z * sp
+    for c in reversed(_COS[:-1]):
+        cp = c + z * cp
+    sn = r + (r * z) * sp
+    cs = (1.0 - 0.5 * z) + (z * z) * cp
+    q = int(k) & 3
+    s1, c1 = (cs, sn) if q & 1 else (sn, cs)
+    return (-s1 if q in (2, 3) else s1), (-c1 if q in (1, 2) else c1)
+
+
+def portable_rpy_to_matrix(rpy) -> np.ndarray:
+    """:func:`rpy_to_matrix` of one (3,) roll-pitch-yaw, float64, from :func:`portable_sincos`
+    with every entry's products summed in a fixed order (numpy's matmul picks a BLAS kernel by
+    CPU)."""
+    (sr, cr), (sp, cp), (sy, cy) = (portable_sincos(a) for a in rpy)
+    return np.array([
+        [cy * cp, (cy * sp) * sr - sy * cr, (cy * sp) * cr + sy * sr],
+        [sy * cp, (sy * sp) * sr + cy * cr, (sy * sp) * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ], np.float64)
 
 
 def matrix_to_rpy(R):
