@@ -43,6 +43,9 @@ HEIGHT_BAND = DEFAULT_HEIGHT_BAND
 #: range amplifies z-depth errors 5.8x; beyond, clouds were unusable.
 MAX_INCIDENCE_DEG = 80.0
 
+#: cos(MAX_INCIDENCE_DEG), the literal the render kernel uses (splat_kernel.c).
+COS_MAX_INCIDENCE = float.fromhex("0x1.63a1a7e0b738cp-3")
+
 #: z-depth (m) at which :func:`colored_cloud` places rays that hit nothing (sky), when asked.
 SKY_DEPTH = 1.0e4
 
@@ -97,19 +100,32 @@ def _rays(camera: Camera, device=None) -> tuple:
         if hit is not None:
             _RAYS.move_to_end(key)
             return hit
-    rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
-    rz = rays[..., 2]
-    ok = ok & (rz > np.cos(np.radians(MAX_INCIDENCE_DEG)))
-    z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
-    T = camera.mount.to(device=rays.device, dtype=torch.float64)
-    dirs = (z1 @ T[:3, :3].T).to(torch.float32)
-    sky = ok & camera.valid_mask().to(rays.device)  # (the lens test on the CPU, as it always was)
-    hit = (dirs, T[:3, 3].to(torch.float32), ok, sky)
+    from exaug.pipeline import splat_kernel
+
+    if splat_kernel.available():
+        # the render kernel's rays are the definition (the same bits on every CPU); CUDA gets them too
+        d, o, k, lens_ok = splat_kernel.rays_cpu(camera)
+        hit = tuple(torch.from_numpy(np.ascontiguousarray(a)).to(device) for a in (d, o, k, k & lens_ok))
+    else:
+        hit = _torch_rays(camera, device)
     with _RAYS_LOCK:
         _RAYS[key] = hit
         while len(_RAYS) > _RAYS_MAX:
             _RAYS.popitem(last=False)
     return hit
+
+
+def _torch_rays(camera: Camera, device=None) -> tuple:
+    """The torch path's rays (no C compiler): ``Camera.ray_grid`` through the mount, within
+    ``splat_kernel.TORCH_UV_TOLERANCE_PX``-level agreement with the kernel's."""
+    rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
+    rz = rays[..., 2]
+    ok = ok & (rz > COS_MAX_INCIDENCE)
+    z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
+    T = camera.mount.to(device=rays.device, dtype=torch.float64)
+    dirs = (z1 @ T[:3, :3].T).to(torch.float32)
+    sky = ok & camera.valid_mask().to(rays.device)
+    return dirs, T[:3, 3].to(torch.float32), ok, sky
 
 
 def robot_rays(camera: Camera, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -143,7 +159,7 @@ def robot_points(depth, camera: Camera, *, remove_flying: bool = True, rel_jump:
     valid = ray_ok & torch.isfinite(d) & (d > 0)
     if remove_flying:
         valid &= ~flying_pixels(d, rel_jump, ratio)
-    robot = torch.addcmul(origin, d.unsqueeze(-1), dirs)
+    robot = d.unsqueeze(-1) * dirs + origin  # a product, then a sum: the kernel's order (no fused addcmul)
     robot.masked_fill_(~valid.unsqueeze(-1), float("nan"))
     return robot, valid
 
@@ -168,7 +184,7 @@ def colored_cloud(depth, rgb, camera: Camera, *, sky_depth: float | None = None,
         d = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.asarray(depth))
         dirs, origin, _ = robot_rays(camera, pts.device)
         sky = sky_rays(camera, pts.device) & ~torch.isfinite(d.to(pts.device).float())
-        pts = torch.where(sky.unsqueeze(-1), torch.addcmul(origin, dirs, torch.tensor(float(sky_depth))), pts)
+        pts = torch.where(sky.unsqueeze(-1), dirs * torch.tensor(float(sky_depth)) + origin, pts)
         valid = valid | sky
     col = rgb if isinstance(rgb, torch.Tensor) else torch.as_tensor(np.asarray(rgb))
     if tuple(col.shape[:-1]) != tuple(pts.shape[:-1]) or col.shape[-1] != 3:
@@ -188,25 +204,41 @@ def area_weights(points: torch.Tensor, valid: torch.Tensor, max_step: float = 0.
     edge does not claim the gap to the surface behind it as its own area.
     Invalid pixels get 0.
     """
-    P = points.float()
-    v = valid.bool()
+    # numpy: its sqrt is correctly rounded and nothing is fused, so the weights are the same bits
+    # on every CPU (torch's vectorised norm sums and rounds by instruction set)
+    dev = points.device
+    P = points.detach().float().cpu().numpy()
+    v = valid.detach().bool().cpu().numpy()
     factors = []
     for dim in (-2, -1):  # along W, then along H (dims of the (..., H, W) grid)
-        pd = dim - 1  # the same axis in the (..., H, W, 3) points tensor
+        pd = dim - 1  # the same axis in the (..., H, W, 3) points array
         n = P.shape[pd]
-        prev_p = torch.cat([P.narrow(pd, 0, 1), P.narrow(pd, 0, n - 1)], dim=pd)
-        next_p = torch.cat([P.narrow(pd, 1, n - 1), P.narrow(pd, n - 1, 1)], dim=pd)
-        false = torch.zeros_like(v.narrow(dim, 0, 1))
-        prev_v = torch.cat([false, v.narrow(dim, 0, n - 1)], dim=dim)
-        next_v = torch.cat([v.narrow(dim, 1, n - 1), false], dim=dim)
-        central = (next_p - prev_p).norm(dim=-1)
-        fwd = 2 * (next_p - P).norm(dim=-1)
-        bwd = 2 * (P - prev_p).norm(dim=-1)
-        f = torch.where(prev_v & next_v, central, torch.where(next_v, fwd, torch.where(prev_v, bwd, 0.0)))
-        f = torch.nan_to_num(f, nan=0.0).clamp(max=2 * max_step)
+        prev_p = np.concatenate([_take(P, pd, 0, 1), _take(P, pd, 0, n - 1)], axis=pd)
+        next_p = np.concatenate([_take(P, pd, 1, n), _take(P, pd, n - 1, n)], axis=pd)
+        false = np.zeros_like(_take(v, dim, 0, 1))
+        prev_v = np.concatenate([false, _take(v, dim, 0, n - 1)], axis=dim)
+        next_v = np.concatenate([_take(v, dim, 1, n), false], axis=dim)
+        central = _norm(next_p - prev_p)
+        fwd = np.float32(2) * _norm(next_p - P)
+        bwd = np.float32(2) * _norm(P - prev_p)
+        with np.errstate(invalid="ignore"):
+            f = np.where(prev_v & next_v, central, np.where(next_v, fwd, np.where(prev_v, bwd, np.float32(0))))
+        f = np.minimum(np.nan_to_num(f, nan=0.0), np.float32(2 * max_step)).astype(np.float32)
         factors.append(f)
-    w = factors[0] * factors[1]
-    return torch.where(v, w, 0.0)
+    w = np.where(v, factors[0] * factors[1], np.float32(0)).astype(np.float32)
+    return torch.from_numpy(w).to(dev)
+
+
+def _take(a: np.ndarray, axis: int, lo: int, hi: int) -> np.ndarray:
+    idx = [slice(None)] * a.ndim
+    idx[axis] = slice(lo, hi)
+    return a[tuple(idx)]
+
+
+def _norm(d: np.ndarray) -> np.ndarray:
+    """|d| over the last axis of (..., 3) float32: sqrt((x^2 + y^2) + z^2), in that order."""
+    with np.errstate(invalid="ignore"):
+        return np.sqrt((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2])
 
 
 def jgeo_cloud(points: torch.Tensor, valid: torch.Tensor, radius: float, band=HEIGHT_BAND,

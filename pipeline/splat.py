@@ -214,7 +214,7 @@ def splat(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, height: i
     if backend != "torch" and _use_kernel(uv, depth, colors, C, backend):
         from exaug.pipeline import splat_kernel
 
-        img, valid = splat_kernel.splat_cpu(uv, depth, colors, _weight_table("cpu"), H, W, method == "paper",
+        img, valid = splat_kernel.splat_cpu(uv, depth, colors, H, W, method == "paper",
                                             fill_holes, max_fill_distance, fill_min_neighbours,
                                             vis_r, _vis_factor(visibility_tol))
         return _apply_mask(img, valid, mask, B, H, W)
@@ -246,7 +246,7 @@ def _use_kernel(uv, depth, colors, C, backend) -> bool:
         if not ok:
             raise ValueError("backend='kernel' needs CPU tensors, float32 colours and at most 16 channels")
         if not splat_kernel.available():
-            raise RuntimeError("the splat kernel is not available (no C compiler, or EXAUG_SPLAT_KERNEL=0)")
+            raise RuntimeError(f"the render kernel is not available: {splat_kernel.build_error()}")
         return True
     return ok and splat_kernel.available()
 

@@ -7,8 +7,9 @@ points in the robot frame (x forward, y left, z up), metres; images RGB uint8 HW
 
 :func:`render_frames` renders clouds; :func:`synthesize` is the render stage's whole
 per-frame work from source depth and images (back-projection included), on the CPU in one
-compiled pass per frame (``splat_kernel.synth_cpu``, the same bytes as the torch functions
-it replaces there); :func:`render_range` is the stage's work on a partition of stores.
+compiled pass per frame (``splat_kernel.synth_cpu``: the definition of the rendered bytes,
+the same on every CPU; the torch functions do the same maths on CUDA and without a C
+compiler, within a tolerance); :func:`render_range` is the stage's work on a partition of stores.
 """
 
 from __future__ import annotations
@@ -20,38 +21,45 @@ import numpy as np
 
 
 def target_lenses(camera):
-    """[(lens camera, (H, W) bool mask of the pixels it owns)] of a target camera.
+    """[(lens camera, (H, W) bool tensor mask of the pixels it owns)] of a target camera.
 
     A ``dual_fisheye`` camera gives its two Kannala-Brandt lenses (full-image pixel
     coordinates), each owning the valid pixels nearer its own lens centre; any other
-    camera is one lens owning its valid pixels."""
+    camera is one lens owning its valid pixels.  The masks are the render kernel's
+    (``splat_kernel.unit_rays_cpu``, the same on every CPU) when it is built, else torch's."""
     import torch
 
+    from exaug.pipeline import splat_kernel
+
+    def valid(lens):
+        if splat_kernel.available():
+            return torch.from_numpy(splat_kernel.unit_rays_cpu(lens)[1])
+        return lens.valid_mask()
+
     if camera.model != "dual_fisheye":
-        return [(camera, camera.valid_mask())]
-    p = camera.params
-    uv = camera.pixel_grid()
-    df = (uv[..., 0] - p["cx"]) ** 2 + (uv[..., 1] - p["cy"]) ** 2
-    dr = (uv[..., 0] - p["cx_rear"]) ** 2 + (uv[..., 1] - p["cy_rear"]) ** 2
-    front = df <= dr
+        return [(camera, valid(camera))]
+    front = torch.from_numpy(camera.front_pixels())
     f, r = camera.lens("front"), camera.lens("rear")
-    return [(f, f.valid_mask() & front), (r, r.valid_mask() & torch.logical_not(front))]
+    return [(f, valid(f) & front), (r, valid(r) & torch.logical_not(front))]
 
 
 def lens_keys(points, ok, lens):
     """(B, N, 3) float32 robot-frame points and (B, N) validity -> target pixels (B, N, 2)
     float32 and splat keys (B, N) float32: the range from the lens's optical centre [m],
-    NaN where the point is invalid or the lens does not see it.  On the device of ``points``.
-
-    (Projecting in chunks of 64k points, to keep ``Camera.project``'s float64 temporaries in
-    cache, gave the same bits but was not faster on the 2-core machine: measured and dropped.)"""
+    NaN where the point is invalid or the lens does not see it.  On the device of ``points``."""
     import torch
 
-    B = points.shape[0]
     T = lens.optical_from_robot.to(device=points.device, dtype=torch.float32)
-    P = (points.reshape(-1, 3) @ T[:3, :3].T).add_(T[:3, 3]).view(B, -1, 3)
+    px, py, pz = points[..., 0], points[..., 1], points[..., 2]
+    # the render kernel's order, one rounding per operation (a matmul and torch's fused norm round
+    # by CPU), so that the points and keys are the kernel's bits and the z-buffer picks the same
+    # winners; the square root in float64, rounded once to float32: torch's vectorised float32
+    # sqrt is not correctly rounded (it differed from IEEE's in 878 of 2,600 keys of one test)
+    P = torch.stack([((T[r, 0] * px + T[r, 1] * py) + T[r, 2] * pz) + T[r, 3] for r in range(3)], dim=-1)
     uv, vis = lens.project(P)
-    key = torch.where(vis & ok, P.norm(dim=-1), torch.full_like(P[..., 0], float("nan")))
+    X, Y, Z = P[..., 0], P[..., 1], P[..., 2]
+    rng = torch.sqrt(((X * X + Y * Y) + Z * Z).double()).float()
+    key = torch.where(vis & ok, rng, torch.full_like(rng, float("nan")))
     return uv, key
 
 
@@ -111,17 +119,16 @@ def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bo
     Args:
         depth: (B, H, W) z-depth of the source camera [m], tensor (its device is where torch runs).
         rgb: (B, H, W, 3) uint8 tensor, the source images.
-        backend: "torch" (those two functions, any device), "kernel" (``splat_kernel.synth_cpu``:
-            the whole chain in one compiled pass per frame, the same bytes) or "auto" (the kernel
-            for CPU work it covers: pinhole and Kannala-Brandt lenses, so also ``dual_fisheye``,
-            uint8 images, at least 16 points per batch; else torch).
+        backend: "kernel" (``splat_kernel.synth_cpu``: the whole chain in one compiled pass per
+            frame; the definition of the rendered bytes), "torch" (those two functions, any
+            device; within ``splat_kernel.TORCH_UV_TOLERANCE_PX`` of the kernel's pixel
+            coordinates) or "auto" (the kernel for CPU tensors when it is built, else torch).
     Returns:
         images (B, h, w, 3) uint8 numpy, valid (B, h, w) bool numpy.
     """
     import torch
 
     from exaug.pipeline import splat_kernel
-    from exaug.pipeline.backproject import robot_rays, sky_rays
     from exaug.pipeline.splat import _vis_factor
 
     if backend not in ("auto", "torch", "kernel"):
@@ -137,14 +144,12 @@ def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bo
         c = rgb if isinstance(rgb, torch.Tensor) else torch.as_tensor(np.asarray(rgb))
         why = _kernel_refusal(d, c, source, lenses)
         if why is None and not splat_kernel.available():
-            why = "the kernel is not available (no C compiler, or EXAUG_SPLAT_KERNEL=0)"
+            why = f"the render kernel is not available: {splat_kernel.build_error()}"
         if why is None:
-            dirs, origin, ray_ok = robot_rays(source)
             return splat_kernel.synth_cpu(
-                d, c, dirs, origin, ray_ok, sky_rays(source), lenses, camera.height, camera.width,
-                method == "paper", fill_holes, max_fill_distance, fill_min_neighbours,
-                int(visibility_radius), _vis_factor(visibility_tol), flying=remove_flying, rel_jump=rel_jump,
-                ratio=ratio, sky_depth=sky_depth)
+                d, c, source, lenses, camera.height, camera.width, method == "paper", fill_holes, max_fill_distance,
+                fill_min_neighbours, int(visibility_radius), _vis_factor(visibility_tol), flying=remove_flying,
+                rel_jump=rel_jump, ratio=ratio, sky_depth=sky_depth)
         if backend == "kernel":
             raise ValueError(f"backend='kernel': {why}")
     from exaug.pipeline.backproject import colored_cloud
@@ -159,8 +164,6 @@ def _kernel_refusal(depth, rgb, source, lenses) -> str | None:
     """Why ``synthesize`` cannot use the kernel for these inputs (None: it can)."""
     import torch
 
-    from exaug.pipeline import splat_kernel
-
     if depth.device.type != "cpu" or rgb.device.type != "cpu":
         return "CPU tensors only"
     if depth.ndim != 3 or tuple(depth.shape[1:]) != (source.height, source.width):
@@ -169,16 +172,8 @@ def _kernel_refusal(depth, rgb, source, lenses) -> str | None:
         return f"rgb must be uint8 (B, H, W, 3) matching depth, got {rgb.dtype} {tuple(rgb.shape)}"
     if not depth.is_floating_point():
         return f"depth must be floating point, got {depth.dtype}"
-    bad = [lens.model for lens, _ in lenses if lens.model not in splat_kernel.LENS_MODELS]
-    if bad:
-        return f"no kernel projection for {bad[0]} lenses"
-    n = depth.shape[0] * depth.shape[1] * depth.shape[2]
-    # torch's 3x3 matmul (the one lens_keys rounds as) is a chain of FMAs from 11 rows up; below
-    # 16 points per batch torch does it alone
-    if n < 16:
-        return "fewer than 16 points per batch"
-    if n * 3 >= 1 << 31:
-        return "too many points per batch"
+    if depth.shape[1] * depth.shape[2] * 3 >= 1 << 31:
+        return "too many source pixels per frame"
     return None
 
 
@@ -223,7 +218,7 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
                 rgb = torch.from_numpy(source_rgb(es, c0, c1, depth.shape[1:])).to(device)
                 d = torch.from_numpy(depth).to(device)
                 # on the CPU: back-projection, projection and splat in one compiled pass per frame
-                # (the bytes of torch's colored_cloud + render_frames, which run elsewhere)
+                # (the render kernel; torch's colored_cloud + render_frames elsewhere)
                 im, v = synthesize(d, rgb, cam, target, method, True, max_fill_distance, fill_min_neighbours,
                                    lenses, visibility_radius, visibility_tol, sky_depth=SKY_DEPTH if sky else None,
                                    rel_jump=rel_jump, ratio=ratio)

@@ -66,6 +66,7 @@ def test_the_wheel_holds_every_module_and_shipped_manifest_of_the_tree(wheel):
     for kind in ("cameras", "robots", "datasets"):
         expected |= {f"exaug/manifests/{p.relative_to(REPO / 'manifests')}"
                      for p in (REPO / "manifests" / kind).rglob("*.yaml")}
+    expected.add("exaug/pipeline/splat_kernel.c")  # the render kernel's source, compiled where it is installed
     assert expected, "nothing expected: the mapping was not read"
     assert sorted(expected - names) == []
     assert not any(n.startswith(("pipeline/", "stages/", "trainer/", "tests/")) for n in names), \
