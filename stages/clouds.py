@@ -84,7 +84,7 @@ class CloudStage(Stage):
     """episodes + depth -> exaug.clouds/1 (see the module docstring)."""
 
     name = "clouds"
-    version = "2"
+    version = "3"  # 3: rays from the render kernel, area weights in a fixed order (the same bits on every CPU)
     PARAMS = CLOUD_PARAMS
 
     def _n_frames(self) -> int:

@@ -11,9 +11,10 @@ unless ``sky: false``; without it the hole fill smears foreground into the sky. 
 ``dual_fisheye`` target renders each lens separately into its half of the image.
 Points are ordered by range (distance to the target's optical centre), which
 is the z-buffer order along a ray and stays defined beyond 90 deg of incidence.
-On the CPU the whole chain runs as one compiled pass per frame
-(``viewsynth.synthesize``, ``splat_kernel.synth_cpu``: the bytes of the torch code, which
-runs elsewhere); the partition's work is ``viewsynth.render_range``.
+On the CPU the whole chain runs as one compiled pass per frame (``viewsynth.synthesize``,
+``splat_kernel.synth_cpu``: the definition of the rendered bytes); torch does the same maths on
+CUDA and without a C compiler, within a tolerance.  The partition's work is
+``viewsynth.render_range``.
 
 The output is the self-contained shard store described in
 :class:`exaug.pipeline.stores.ShardStore`: target images and masks, copies of
@@ -36,6 +37,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from exaug.pipeline import splat_kernel
 from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
@@ -86,7 +88,7 @@ class RenderStage(Stage):
     """
 
     name = "render"
-    version = "3"  # 3: sky splatted behind everything, the paper variant's see-through test
+    version = "4"  # 4: the render kernel defines the bytes (rays and projection: every model, every CPU)
     PARAMS = RENDER_PARAMS
 
     def __init__(self, out, inputs=None, params=None, config=None, label=None, device: str = "cpu"):
@@ -132,8 +134,11 @@ class RenderStage(Stage):
                                      sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
                                      batch=p["batch"], device=self.device)
         np.savez(work / "render.npz", image=images, valid=valid)
+        kernel = self.device == "cpu" and splat_kernel.available()
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
-                          extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0})
+                          extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0,
+                                 "render_backend": "kernel" if kernel else "torch",
+                                 "render_build": splat_kernel.backend_name() if kernel else "torch"})
 
     def finalize(self, results, parts, final: Path) -> dict:
         es, ds = open_inputs(self)
@@ -146,6 +151,10 @@ class RenderStage(Stage):
         target = self._camera()
         attrs = shard_attrs(self, es, ds, cs, self._camera_dict(), self.config.get("camera_name"),
                             {"method": self.params["method"]})
+        # which path rendered the partitions: "kernel" (the definition of the bytes, whichever build
+        # variant: they give the same bytes; the report names it) or "torch" (within tolerance)
+        attrs["provenance"]["render_backend"] = sorted({r.extra.get("render_backend", "torch")
+                                                        for r in results.values()})
         write_shard(final, attrs, es, cs, (target.height, target.width), self.params["block_frames"],
                     (parts[k] / "render.npz" for k in parts))
         vf = [r.extra.get("valid_fraction", 0.0) * r.counts.get("frames_out", 0) for r in results.values()]
