@@ -255,23 +255,15 @@ def test_render_cli_refuses_non_metric_depth_with_a_message(tmp_path):
 
 
 # ----------------------------------------------------------------------------
-# the compiled synthesis (splat_kernel.synth_cpu) against the torch path it replaces on the CPU
-
-
-def _kernel_available() -> bool:
-    from exaug.pipeline import splat_kernel
-
-    return splat_kernel.available()
-
-
-needs_kernel = pytest.mark.skipif(not _kernel_available(), reason="no C compiler for the synthesis kernel")
+# the torch path (CUDA, no C compiler) against the render kernel, which defines the bytes
+# (tests/test_render_bytes.py holds the kernel to golden sha256s)
 
 #: A distorted fisheye source (RECON's ELP at a small working size, tilted down), 20 % off-axis.
 FISH_SRC = {"model": "kannala_brandt", "width": 64, "height": 40, "fx": 22.0, "fy": 21.0, "cx": 31.7, "cy": 19.6,
             "k1": 0.03, "k2": -0.01, "k3": 0.002, "k4": -0.0003, "max_theta": 1.6, "name": "fish_src",
             "mount": {"xyz": [0.05, 0.01, 0.45], "rpy": [0.0, 0.12, 0.03]}}
 
-#: Target cameras: every model the kernel projects, the shapes the paper uses and harder ones.
+#: Target cameras: every camera model, the shapes the paper uses and harder ones.
 SYNTH_TARGETS = {
     "pinhole": {"model": "pinhole", "width": 32, "height": 24, "fx": 23.0, "fy": 30.0, "cx": 15.8, "cy": 11.4,
                 "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}},
@@ -288,6 +280,17 @@ SYNTH_TARGETS = {
                      "cy": 15.5, "cx_rear": 47.5, "cy_rear": 15.5, "k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0,
                      "lens_roll": 0.0, "lens_roll_rear": 0.0, "max_theta": 1.658, "lens_radius": 16.6,
                      "mount": {"xyz": [0.2, 0.0, 0.6], "rpy": [0.0, 0.15, 0.0]}},
+    "ucm": {"model": "ucm", "width": 32, "height": 28, "fx": 14.0, "fy": 14.5, "cx": 15.6, "cy": 13.7, "alpha": 0.6,
+            "mount": {"xyz": [0.2, 0.0, 0.4], "rpy": [0.0, 0.1, 0.0]}},
+    "eucm": {"model": "eucm", "width": 32, "height": 28, "fx": 13.0, "fy": 13.5, "cx": 15.6, "cy": 13.7,
+             "alpha": 0.62, "beta": 1.1, "mount": {"xyz": [0.2, 0.0, 0.4], "rpy": [0.0, 0.1, 0.0]}},
+    "double_sphere": {"model": "double_sphere", "width": 34, "height": 30, "fx": 11.0, "fy": 11.0, "cx": 16.6,
+                      "cy": 14.6, "xi": -0.2, "alpha": 0.59, "mount": {"xyz": [0.25, 0.0, 0.45], "rpy": [0.0, 0.17, 0.0]}},
+    "equirectangular": {"model": "equirectangular", "width": 48, "height": 24, "fx": 48 / (2 * math.pi),
+                        "fy": 24 / math.pi, "cx": 23.5, "cy": 11.5, "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}},
+    "learned": {"model": "learned", "width": 36, "height": 28, "slopes": [0.2, 0.1, 0.3, 0.05],
+                "widths": [0.3, 0.3, 0.2, 0.2], "sx": 0.95, "sy": 0.9, "ox": 0.02, "oy": -0.01,
+                "mount": {"xyz": [0.2, 0.0, 0.4], "rpy": [0.0, 0.05, 0.0]}},
 }
 
 
@@ -307,9 +310,16 @@ def _synth_inputs(src: Camera, B: int = 3, seed: int = 0):
     return d, rgb
 
 
-@needs_kernel
+def _agreeing(a, av, b, bv) -> float:
+    """The share of pixels valid in either image that are valid in both with the same colour."""
+    either = av | bv
+    same = av & bv & (a == b).all(-1)
+    return float(same.sum() / max(1, either.sum()))
+
+
+@pytest.mark.usefixtures("render_kernel")
 @pytest.mark.parametrize("name", list(SYNTH_TARGETS))
-def test_compiled_synthesis_gives_the_torch_bytes_for_every_target_model(name):
+def test_torch_synthesis_agrees_with_the_kernel_for_every_target_model(name):
     from exaug.pipeline.backproject import SKY_DEPTH
     from exaug.pipeline.viewsynth import synthesize
 
@@ -320,56 +330,58 @@ def test_compiled_synthesis_gives_the_torch_bytes_for_every_target_model(name):
         kw = dict(sky_depth=sky, rel_jump=0.04, ratio=2.5)
         a, av = synthesize(depth, rgb, src, cam, method, backend="torch", **kw)
         b, bv = synthesize(depth, rgb, src, cam, method, backend="kernel", **kw)
-        assert av.mean() > 0.2, (name, method)  # a real render, not an empty one
-        assert np.array_equal(av, bv) and np.array_equal(a, b), (name, method)
+        assert bv.mean() > 0.2, (name, method)  # a real render, not an empty one
+        assert _agreeing(a, av, b, bv) >= 0.999, (name, method)
 
 
-@needs_kernel
+@pytest.mark.usefixtures("render_kernel")
 @pytest.mark.parametrize("name", list(SYNTH_TARGETS))
-def test_compiled_back_projection_and_projection_give_the_torch_bits(name):
+def test_torch_back_projection_and_projection_agree_with_the_kernel_within_tolerance(name):
     from exaug.pipeline import splat_kernel
-    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud, robot_rays, sky_rays
+    from exaug.pipeline.backproject import SKY_DEPTH, _torch_rays, colored_cloud, robot_rays
     from exaug.pipeline.viewsynth import lens_keys, target_lenses
 
     src = Camera.from_manifest(FISH_SRC)
+    kd, ko, kok, _ = splat_kernel.rays_cpu(src)
+    td, to, tok, _ = _torch_rays(src)
+    assert np.array_equal(tok.numpy(), kok) and np.abs(td.numpy() - kd)[kok].max() < 1e-6
     depth, rgb = _synth_inputs(src, seed=1)
     pts, col, ok = colored_cloud(depth, rgb, src, sky_depth=SKY_DEPTH)
     dirs, origin, ray_ok = robot_rays(src)
-    p2, c2, o2 = splat_kernel.cloud_cpu(depth, rgb, dirs, origin, ray_ok, sky_rays(src), sky_depth=SKY_DEPTH)
+    p2, c2, o2 = splat_kernel.cloud_cpu(depth, rgb, dirs, origin, ray_ok, sky_depth=SKY_DEPTH)
     B = depth.shape[0]
     pts, col, ok = pts.reshape(B, -1, 3), col.reshape(B, -1, 3), ok.reshape(B, -1)
+    # the points are products and sums of the same rays: the same bits on both paths
     assert torch.equal(ok, o2) and torch.equal(col, c2)
     assert torch.equal(pts[ok], p2[ok]) and torch.isnan(p2[~ok]).all()
     n_seen = 0
     for lens, _ in target_lenses(Camera.from_manifest(SYNTH_TARGETS[name])):
         uv, key = lens_keys(pts, ok, lens)
         uv2, key2 = splat_kernel.lens_keys_cpu(pts, ok, lens)
-        seen = torch.isfinite(key)
-        n_seen += int(seen.sum())
-        assert torch.equal(seen, torch.isfinite(key2))
-        # bit for bit: the splat orders by the key's bits and rounds uv to 1/256 px
-        assert torch.equal(key[seen].view(torch.int32), key2[seen].view(torch.int32))
-        assert torch.equal(uv[seen].view(torch.int32), uv2[seen].view(torch.int32))
+        seen, seen2 = torch.isfinite(key), torch.isfinite(key2)
+        both = seen & seen2
+        n_seen += int(seen2.sum())
+        assert int((seen != seen2).sum()) <= 1e-3 * max(1, int(seen2.sum())), name  # only at the image's edge
+        if both.any():
+            assert float((uv - uv2)[both].abs().max()) <= splat_kernel.TORCH_UV_TOLERANCE_PX, name
+            assert float(((key - key2) / key2)[both].abs().max()) < 1e-6, name
     assert n_seen > 1000
 
 
-def test_synthesis_renders_any_target_model_and_refuses_a_forced_kernel_it_lacks():
+def test_synthesis_refuses_a_forced_kernel_for_inputs_it_does_not_take():
     from exaug.pipeline.viewsynth import synthesize
 
     src = Camera.from_manifest(FISH_SRC)
-    pano = Camera.from_manifest({"model": "equirectangular", "width": 48, "height": 24, "fx": 48 / (2 * math.pi),
-                                 "fy": 24 / math.pi, "cx": 23.5, "cy": 11.5,
-                                 "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}})
+    cam = Camera.from_manifest(SYNTH_TARGETS["pinhole"])
     depth, rgb = _synth_inputs(src)
-    a, av = synthesize(depth, rgb, src, pano)  # auto: torch for a model the kernel has no projection for
-    b, bv = synthesize(depth, rgb, src, pano, backend="torch")
-    assert av.any() and np.array_equal(a, b) and np.array_equal(av, bv)
-    with pytest.raises(ValueError, match="equirectangular"):
-        synthesize(depth, rgb, src, pano, backend="kernel")
+    with pytest.raises(ValueError, match="uint8"):
+        synthesize(depth, rgb.float(), src, cam, backend="kernel")
+    a, av = synthesize(depth, rgb.float(), src, cam)  # auto: torch takes it
+    assert av.any()
 
 
-@needs_kernel
-def test_render_stage_bytes_do_not_depend_on_the_compiled_synthesis(tmp_path, monkeypatch):
+@pytest.mark.usefixtures("render_kernel")
+def test_the_render_stage_on_torch_agrees_with_the_kernel_and_the_shard_says_which_ran(tmp_path, monkeypatch):
     from exaug.pipeline import splat_kernel
 
     ep, dp, _ = make_stores(tmp_path)
@@ -382,9 +394,12 @@ def test_render_stage_bytes_do_not_depend_on_the_compiled_synthesis(tmp_path, mo
         run_stage(cs, progress=False)
         run_stage(rs, progress=False)
         sh = ShardStore(rs.out)
-        outs.append((np.asarray(sh.data["image"][:]), np.asarray(sh.data["valid"][:])))
-    (a, av), (b, bv) = outs
-    assert av.mean() > 0.2 and np.array_equal(av, bv) and np.array_equal(a, b)
+        outs.append((np.asarray(sh.data["image"][:]), np.asarray(sh.data["valid"][:]),
+                     sh.attrs["provenance"]["render_backend"]))
+    (a, av, ka), (b, bv, kb) = outs
+    assert ka == ["kernel"], ka
+    assert kb == ["torch"], kb
+    assert av.mean() > 0.2 and _agreeing(a, av, b, bv) >= 0.999
 
 
 def test_read_frames_gives_zarrs_values_across_shards_and_names_a_damaged_chunk(tmp_path):

@@ -43,9 +43,9 @@ def test_identity_grid_is_reproduced_exactly(method):
 
 
 @pytest.mark.parametrize("backend", ["torch", "kernel"])
-def test_background_showing_through_a_sparse_surface_is_replaced(backend):
-    if backend == "kernel" and not _kernel_available():
-        pytest.skip("no C compiler for the splat kernel")
+def test_background_showing_through_a_sparse_surface_is_replaced(backend, request):
+    if backend == "kernel":
+        request.getfixturevalue("render_kernel")
     # A near wall (depth 1, colour 1) magnified: its points 3 px apart along rows, so the
     # four corner images leave column gaps.  A far wall (depth 5, colour 0) behind it, dense,
     # fills those gaps in the merge ("bleeding").  Right of u = 12 only the far wall.
@@ -180,15 +180,9 @@ def test_cuda_matches_cpu_exactly():
         assert torch.equal(av, bv.cpu()) and torch.equal(a, b.cpu())
 
 
-def _kernel_available() -> bool:
-    from exaug.pipeline import splat_kernel
-
-    return splat_kernel.available()
-
-
-@pytest.mark.skipif(not _kernel_available(), reason="no C compiler for the splat kernel")
+@pytest.mark.usefixtures("render_kernel")
 @pytest.mark.parametrize("method", ["paper", "nearest"])
-def test_compiled_kernel_matches_torch_bit_for_bit(method):
+def test_the_torch_splat_gives_the_kernels_bits_from_the_same_pixel_coordinates(method):
     uv, d, c, H, W = random_case(seed=5, B=3, N=3000, H=20, W=31)
     uv[:, 50] = float("nan")
     uv[:, 51] = 1e30
