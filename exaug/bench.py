@@ -31,6 +31,7 @@ BENCHES = {
     "fidelity": "exaug.stages.fidelity:bench",
     "trainer": "exaug.trainer.bench:bench",
     "navigate": "exaug.stages.navigate:bench",
+    "reproducibility": "exaug.reproducibility:bench",
 }
 
 
