@@ -95,12 +95,37 @@ def _finite(x):
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_.-]+")
 
 
+def name_problem(name) -> str | None:
+    """Why ``name`` may not name an output folder, a file or a config key (None: it may).
+
+    Letters, digits, ``_ . -`` only, not starting with ``.``: no ``/`` or ``..`` (nothing is
+    written outside ``out``) and no newline or ``:`` (no line is injected into a YAML config)."""
+    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name) or name.startswith("."):
+        return ("expected a name of letters, digits, '_', '.' and '-' not starting with '.' "
+                f"(it names output folders), got {name!r}")
+    return None
+
+
 def check_name(name: str, file, key: str) -> str:
-    """A dataset/camera ``name`` becomes a folder or file name under a run's ``out``: letters, digits,
-    ``_ . -`` only, not starting with ``.`` (no ``/``, no ``..``), so no run writes outside ``out``."""
-    if not _SAFE_NAME.fullmatch(name) or name.startswith("."):
-        raise ManifestError(file, key, "expected a name of letters, digits, '_', '.' and '-' not starting with '.' "
-                            f"(it names output folders), got {name!r}")
+    """A dataset/camera ``name`` becomes a folder or file name under a run's ``out``: see :func:`name_problem`."""
+    err = name_problem(name)
+    if err:
+        raise ManifestError(file, key, err)
+    return name
+
+
+def stored_name(attrs: dict, key: str, store, default: str) -> str:
+    """The name attribute ``key`` of a store (``dataset``, ``camera_name``), where it becomes a path or a
+    config line.  A store's attributes are untrusted (it may come from elsewhere, or from an exaug that
+    did not check its ``--name``), so they pass the manifest's rule, :func:`name_problem`; a bad one is
+    :class:`~exaug.pipeline.errors.StoreError` naming the store and the attribute."""
+    from exaug.pipeline.errors import StoreError
+
+    name = attrs.get(key)
+    name = default if name is None else name
+    err = name_problem(name)
+    if err:
+        raise StoreError(f"{store}: attribute '{key}': {err}; re-ingest it with a valid --name")
     return name
 
 

@@ -55,7 +55,7 @@ import numpy as np
 
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
 from exaug.pipeline.executors import make_executor
-from exaug.pipeline.manifests import Field, ManifestError
+from exaug.pipeline.manifests import Field, ManifestError, stored_name
 from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
 from exaug.pipeline.stores import ShardStore
 from exaug.stages import export_formats as fmt
@@ -88,7 +88,10 @@ class ExportStage(Stage):
         return ShardStore(self.inputs["shard"].path)
 
     def _tag(self, store: ShardStore) -> tuple[str, str]:
-        return str(store.attrs.get("dataset", "dataset")), str(store.attrs.get("camera_name", "camera"))
+        """(dataset, camera): the shard's names, which become tar names, sample keys and ViNT's config
+        keys, so they pass the manifest's name rule (a store's attributes are untrusted)."""
+        return (stored_name(store.attrs, "dataset", store.path, "dataset"),
+                stored_name(store.attrs, "camera_name", store.path, "camera"))
 
     def _window(self, w: int, h: int):
         """The gnm images' crop / pad window (x0, y0, w, h), or None."""
@@ -124,6 +127,7 @@ class ExportStage(Stage):
         store = self._store()
         h, w = store.data["image"].shape[1:3]
         self._window(w, h)  # a bad --crop / --pad is refused before any work
+        self._tag(store)  # and so is a shard whose names would leave --out or break a config line
         if self.params["format"] == "gnm":
             return [f"episode-{e:05d}" for e in range(store.n_episodes)]
         n = store.n_frames
@@ -325,6 +329,7 @@ def export_cmd(shard, out_format, out, frames_per_tar, cloud_points, crop, pad, 
     stage = ExportStage(Path(out), inputs={"shard": Input.finished_store(shard)},
                         params={"format": out_format, "frames_per_tar": frames_per_tar, "crop": crop, "pad": pad,
                                 "cloud_points": cloud_points, "dataset_name": dataset_name})
+    stage._tag(store)  # ... and names that would leave --out, before the output's lock and partial folder
     outcome = run_stage(stage, make_executor(workers), overwrite=overwrite)
     click.echo(summary_table([outcome]))
     click.echo(f"exported {store.n_frames} frames as {out_format} to {os.fspath(out)}")

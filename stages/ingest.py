@@ -47,13 +47,16 @@ import numpy as np
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
 from exaug.pipeline.errors import InputError, StageError
 from exaug.pipeline.manifests import (
+    DATASET_SCHEMA,
     DEFAULT_SOURCE_CAMERA,
     Field,
+    check_name,
     default_source_camera,
     default_source_robot,
     load_camera,
     load_dataset,
     load_robot,
+    validate,
 )
 from exaug.pipeline.runner import Input, PartResult, Stage
 from exaug.pipeline.schemas import SERIES, empty_series
@@ -393,8 +396,13 @@ def stage_from_args(fmt: str, src: Path, out: Path, camera: dict, robot: dict, r
     if fmt in ("recon", "gnm") and rate is None:
         raise StageError(f"ingest: format {fmt} stores no timestamps; give the frame rate (--rate HZ or the "
                          "dataset manifest's rate)")
+    # --rate and --name get the dataset manifest's checks: a NaN rate would be stored as every frame's
+    # time, and the name is stored as the dataset attribute that exports turn into file names.
+    if rate is not None:  # a check only: the value (and so the fingerprint) stays the caller's
+        validate({"rate": rate}, {"rate": DATASET_SCHEMA["rate"]}, "exaug ingest", Path("."), "--")
     config = {"format": fmt, "name": name or Path(out).stem.removesuffix(".zarr"), "rate": rate, "robot": robot,
               "camera": camera, "options": opts}
+    check_name(config["name"], "exaug ingest", "--name" if name else "--out (its name is the dataset's name)")
     return IngestStage(out, inputs={"source": Input(Path(src), producer=producer)}, params=params or {},
                        config=config, label=f"ingest:{config['name']}")
 

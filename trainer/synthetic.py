@@ -69,7 +69,7 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
                           size: tuple[int, int] = (64, 64), rate: float = 3.0, speed: float = 0.5,
                           pair_window: int = 12, seed: int = 0, boxes=DEFAULT_BOXES, with_truth: bool = True,
                           cloud_radius: float = 3.0, band: tuple[float, float] | None = None,
-                          robot: dict | None = None, image_fn=None) -> Path:
+                          robot: dict | None = None, image_fn=None, camera_name: str = "synthetic") -> Path:
     """Write a finished synthetic shard store at ``path`` (a ``.zarr`` folder) and return it.
 
     ``size`` is the image (w, h) [px]; ``boxes`` see :data:`DEFAULT_BOXES`.  ``image_fn(pose)``,
@@ -117,7 +117,7 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
     robot = robot or {"name": "turtlebot2", "radius": 0.18, "v_max": speed, "w_max": 1.5}
     camera = {"model": "pinhole", "width": w_px, "height": h_px, "fx": w_px / 2, "fy": w_px / 2,
               "cx": (w_px - 1) / 2, "cy": (h_px - 1) / 2, "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0, 0, 0]}}
-    attrs = {"camera": camera, "camera_name": "synthetic", "dataset": dataset, "rate": rate, "robot": robot,
+    attrs = {"camera": camera, "camera_name": camera_name, "dataset": dataset, "rate": rate, "robot": robot,
              "pair_window": pair_window, "depth_estimator": "gt", "depth_metric": True,
              "height_band": list(band), "cloud_radius": cloud_radius, "fingerprints": {},
              "provenance": {"writer": "exaug.trainer.synthetic", "seed": seed},
