@@ -26,6 +26,11 @@ work folder.  The runner does the rest:
   ``fcntl.flock`` for the whole run of the stage (the OS drops it when the process dies, so
   a killed run leaves no stale lock); a second writer says which PID holds it and waits,
   then finds the output cached.
+* **Links**: the lock and the partial folder have predictable names, so the runner never
+  follows a link there: the lock is opened with ``O_NOFOLLOW`` and must be a regular file with
+  one name (it is truncated), and a link where the runner deletes or creates (the partial folder
+  and its ``tmp/``, ``parts/``, ``final/``, ``old/``, ``state/``) is refused with
+  :class:`OutputError`, so nothing outside ``OUT`` is emptied or written.
 
 Disk layout while a stage runs::
 
@@ -40,10 +45,13 @@ Disk layout while a stage runs::
 from __future__ import annotations
 
 import contextlib
+import errno
+import glob
 import hashlib
 import json
 import os
 import shutil
+import stat
 import sys
 import time
 import uuid
@@ -310,7 +318,8 @@ def check_output(stage: Stage, overwrite: bool = False) -> None:
         return
     if out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
         return
-    rep = read_report(out) if out.is_dir() else None
+    # A link is never this stage's own output, even to one: its target is not the runner's to replace.
+    rep = read_report(out) if out.is_dir() and not out.is_symlink() else None
     if rep is not None and rep.get("stage") == stage.name:
         return
     if overwrite:
@@ -325,18 +334,48 @@ def check_output(stage: Stage, overwrite: bool = False) -> None:
                       "--overwrite to replace it")
 
 
+def _own_dir(path: Path, label: str) -> Path:
+    """``path``, a folder of the runner's own (a partial folder and what it holds), or
+    :class:`OutputError` when what is there is a symbolic link or not a folder.
+
+    The runner deletes and writes in these folders; their names are predictable, so a link
+    planted at one would otherwise turn an ``rmtree`` or a write into one outside ``OUT``.
+    """
+    if path.is_symlink():
+        raise OutputError(f"{label}: {path} is a symbolic link (to {os.readlink(path)}), where exaug keeps its "
+                          "own partial work; exaug never deletes or writes through a link it did not make: "
+                          "remove the link and run again")
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{label}: {path} is not a folder, where exaug keeps its own partial work: remove it "
+                          "and run again")
+    return path
+
+
 @contextlib.contextmanager
 def output_lock(out: Path, label: str):
     """Hold the exclusive lock of output ``out`` (``.NAME.lock`` beside it); wait while another holds it.
 
     The lock file is left in place: removing it would let a third writer lock a new file
-    while a second still waits on the old one.
+    while a second still waits on the old one.  It is opened without following a link and
+    must be a regular file with one name: it is truncated, and a link (symbolic or hard)
+    planted at its predictable name would truncate its target.
     """
     import fcntl
 
     out.parent.mkdir(parents=True, exist_ok=True)
     lock = out.parent / f".{out.name}.lock"
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except OSError as e:
+        if e.errno != errno.ELOOP:
+            raise
+        raise OutputError(f"{label}: {lock} is a symbolic link (to {os.readlink(lock)}), not exaug's lock file; "
+                          "exaug never writes through a link it did not make: remove the link and run again") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+        os.close(fd)
+        what = "not a regular file" if not stat.S_ISREG(st.st_mode) else f"a file with {st.st_nlink} names (a hard link)"
+        raise OutputError(f"{label}: {lock} is {what}, not exaug's lock file; remove it and run again")
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -404,10 +443,13 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
     if getattr(executor, "partition_frames", None):
         stage.partition_frames = executor.partition_frames
     t0 = time.perf_counter()
-    root = stage.partial_dir
-    # Partial work of other fingerprints of the same output is obsolete.
-    for other in stage.out.parent.glob(f".{stage.out.name}.partial-*"):
-        if other != root:
+    root = _own_dir(stage.partial_dir, stage.label)
+    for sub in ("tmp", "parts", "final", "old", "state"):
+        _own_dir(root / sub, stage.label)
+    # Partial work of other fingerprints of the same output is obsolete (the name escaped: an
+    # output named 'gs*' is not a pattern; a link there is not ours to follow).
+    for other in stage.out.parent.glob(f".{glob.escape(stage.out.name)}.partial-*"):
+        if other != root and not other.is_symlink():
             shutil.rmtree(other, ignore_errors=True)
     shutil.rmtree(root / "tmp", ignore_errors=True)  # in-flight work of a killed run
     (root / "parts").mkdir(parents=True, exist_ok=True)
@@ -418,7 +460,7 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
     results: dict[str, PartResult] = {}
     todo = []
     for k in keys:
-        pr = root / "parts" / k / PART_REPORT
+        pr = _own_dir(root / "parts" / k, stage.label) / PART_REPORT
         if pr.is_file():
             results[k] = PartResult.from_json(json.loads(pr.read_text()))
         else:

@@ -108,3 +108,93 @@ def test_ingest_refuses_a_rate_that_is_not_a_positive_finite_number(recon, tmp_p
     res = CliRunner().invoke(main, args + ["--rate", rate, "--out", str(tmp_path / "ep.zarr")])
     refused(res, 2, "--rate", "expected a")
     assert tree(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------
+# 4, 5. A link planted where the runner creates or deletes is refused, never followed
+
+
+@pytest.fixture
+def victim(tmp_path):
+    """A folder and a file of the user's, outside any output."""
+    v = tmp_path / "victim"
+    v.mkdir()
+    (v / "thesis.tex").write_text("two years of work")
+    (v / "notes").mkdir()
+    (v / "notes" / "a.txt").write_text("keep me")
+    return v
+
+
+def ingest_args(recon, out: Path) -> list[str]:
+    return recon[1] + ["--rate", "4", "--out", str(out)]
+
+
+@pytest.mark.parametrize("link", ["symbolic", "hard"])
+def test_a_link_planted_at_the_lock_is_refused_and_its_target_kept(recon, tmp_path, victim, link):
+    import os
+
+    out = tmp_path / "run" / "ep.zarr"
+    out.parent.mkdir()
+    lock = out.parent / ".ep.zarr.lock"
+    target = victim / "thesis.tex"
+    os.symlink(target, lock) if link == "symbolic" else os.link(target, lock)
+    before = tree(victim)
+    res = CliRunner().invoke(main, ingest_args(recon, out))
+    refused(res, 2, str(lock), "not exaug's lock file")
+    assert tree(victim) == before and not out.exists()
+
+
+def _fingerprint_of(recon, tmp_path) -> str:
+    """The ingest's fingerprint (its partial folder's name), from a run of the same command elsewhere:
+    the fingerprint holds no output path."""
+    import json
+
+    probe = tmp_path / "probe" / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, probe)).exit_code == 0
+    return json.loads((probe / "_stage.json").read_text())["fingerprint"]
+
+
+def test_a_link_planted_at_the_partial_folder_is_refused_and_its_target_kept(recon, tmp_path, victim):
+    fp = _fingerprint_of(recon, tmp_path)
+    out = tmp_path / "run" / "ep.zarr"
+    out.parent.mkdir()
+    partial = out.parent / f".ep.zarr.partial-{fp[:16]}"
+    partial.symlink_to(victim, target_is_directory=True)
+    before = tree(victim)
+    res = CliRunner().invoke(main, ingest_args(recon, out))
+    refused(res, 2, str(partial), "symbolic link")
+    assert tree(victim) == before and not out.exists()
+
+
+def test_a_link_planted_inside_the_partial_folder_is_refused_and_its_target_kept(recon, tmp_path, victim):
+    fp = _fingerprint_of(recon, tmp_path)
+    out = tmp_path / "run" / "ep.zarr"
+    partial = out.parent / f".ep.zarr.partial-{fp[:16]}"
+    partial.mkdir(parents=True)
+    (partial / "tmp").symlink_to(victim, target_is_directory=True)  # the runner empties tmp/ on resume
+    before = tree(victim)
+    res = CliRunner().invoke(main, ingest_args(recon, out))
+    refused(res, 2, str(partial / "tmp"), "symbolic link")
+    assert tree(victim) == before and not out.exists()
+
+
+def test_a_link_named_like_another_fingerprints_partial_folder_is_not_followed(recon, tmp_path, victim):
+    """Obsolete partial folders are deleted; a link with such a name is left alone, and so is its target."""
+    out = tmp_path / "run" / "ep.zarr"
+    out.parent.mkdir()
+    (out.parent / ".ep.zarr.partial-0000000000000000").symlink_to(victim, target_is_directory=True)
+    before = tree(victim)
+    assert CliRunner().invoke(main, ingest_args(recon, out)).exit_code == 0
+    assert tree(victim) == before
+
+
+def test_an_output_that_is_a_link_is_not_the_stages_own(recon, tmp_path):
+    """A link to an episode store is not replaced as the stage's own stale output: it is refused."""
+    real = tmp_path / "real" / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, real)).exit_code == 0
+    before = tree(real)
+    link = tmp_path / "ep.zarr"
+    link.symlink_to(real, target_is_directory=True)
+    res = CliRunner().invoke(main, recon[1] + ["--rate", "5", "--out", str(link)])  # another fingerprint
+    refused(res, 2, str(link), "not a folder", "--overwrite")
+    assert tree(real) == before
