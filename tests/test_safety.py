@@ -198,3 +198,101 @@ def test_an_output_that_is_a_link_is_not_the_stages_own(recon, tmp_path):
     res = CliRunner().invoke(main, recon[1] + ["--rate", "5", "--out", str(link)])  # another fingerprint
     refused(res, 2, str(link), "not a folder", "--overwrite")
     assert tree(real) == before
+
+
+# ----------------------------------------------------------------------------
+# 6. exaug verify checks the tree both ways, reads only the store's own regular files, and binds
+#    _files.json to _stage.json
+
+
+@pytest.fixture
+def shard(tmp_path):
+    return Path(write_synthetic_shard(tmp_path / "s.zarr", episodes=2, frames=12, size=(16, 12), with_truth=False))
+
+
+def verify(*paths):
+    return CliRunner().invoke(main, ["verify", *map(str, paths)])
+
+
+def test_verify_refuses_a_valid_chunk_file_the_manifest_does_not_list(shard, tmp_path):
+    """An all-False collision array has no chunk; a valid one added beside it makes every frame a
+    collision for zarr, and verify must say so (a copy or rsync without --delete leaves such files)."""
+    import shutil
+
+    import numpy as np
+    import zarr
+
+    from exaug.pipeline.stores import ShardStore
+
+    assert verify(shard).exit_code == 0
+    col = shard / "data" / "collision"
+    assert not [p for p in col.rglob("*") if p.name != "zarr.json" and p.is_file()], "all fill: no chunk file"
+    # A valid chunk: written by zarr into a copy of the array's own metadata, then copied in.
+    donor = tmp_path / "donor"
+    donor.mkdir()
+    shutil.copy(col / "zarr.json", donor / "zarr.json")
+    arr = zarr.open_array(str(donor), mode="r+")
+    arr[:] = True
+    chunks = [p for p in donor.rglob("*") if p.is_file() and p.name != "zarr.json"]
+    assert chunks
+    for src in chunks:
+        dst = col / src.relative_to(donor)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, dst)
+    assert np.asarray(ShardStore(shard).data["collision"][:]).all()  # what a reader would now train on
+    res = verify(shard)
+    assert res.exit_code == 1, res.output
+    rel = chunks[0].relative_to(donor).as_posix()
+    assert f"array data/collision: chunk file {rel} is not listed in _files.json" in res.output, res.output
+
+
+def test_verify_reads_no_link_fifo_or_path_outside_the_store(shard, tmp_path):
+    import json
+    import os
+
+    from exaug.pipeline.integrity import manifest_digest
+
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not the store's")
+    m = json.loads((shard / "_files.json").read_text())
+    m["files"]["../secret.txt"] = {"size": secret.stat().st_size, "sha256": hashlib.sha256(b"not the store's").hexdigest()}
+    m["files"]["fifo"] = {"size": 0, "sha256": hashlib.sha256(b"").hexdigest()}
+    m["files"]["zero"] = {"size": 0, "sha256": hashlib.sha256(b"").hexdigest()}
+    (shard / "_files.json").write_text(json.dumps(m))
+    rep = json.loads((shard / "_stage.json").read_text())
+    rep["file_manifest"]["sha256"] = manifest_digest(shard)  # a consistent but hostile pair
+    (shard / "_stage.json").write_text(json.dumps(rep))
+    os.mkfifo(shard / "fifo")
+    (shard / "zero").symlink_to("/dev/zero")
+    (shard / "data" / "out").symlink_to(tmp_path, target_is_directory=True)
+    res = verify(shard)  # a read of the FIFO or /dev/zero would hang here
+    assert res.exit_code == 1, res.output
+    assert "file '../secret.txt' is recorded with a path outside the store (not read)" in res.output
+    assert "file fifo is a FIFO, not a regular file" in res.output
+    assert "file zero is a symbolic link, not a regular file" in res.output
+    assert "array data: chunk file out is a symbolic link: an output holds regular files only" in res.output
+
+
+def test_verify_refuses_a_files_json_that_its_stage_report_does_not_record(shard):
+    import json
+
+    m = json.loads((shard / "_files.json").read_text())
+    rel = next(r for r in m["files"] if r.startswith("data/image/c"))
+    (shard / rel).write_bytes(b"\0" * 7)
+    m["files"][rel] = {"size": 7, "sha256": hashlib.sha256(b"\0" * 7).hexdigest()}  # the damage, "recorded"
+    (shard / "_files.json").write_text(json.dumps(m))
+    res = verify(shard)
+    assert res.exit_code == 1, res.output
+    assert "_files.json does not match the sha256 its _stage.json records" in res.output, res.output
+
+
+def test_the_runner_records_the_manifest_digest_and_verify_passes_its_outputs(recon, tmp_path):
+    import json
+
+    from exaug.pipeline.integrity import manifest_digest
+
+    out = tmp_path / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, out)).exit_code == 0
+    assert json.loads((out / "_stage.json").read_text())["file_manifest"]["sha256"] == manifest_digest(out)
+    res = verify(out)
+    assert res.exit_code == 0 and "ok" in res.output and "note" not in res.output, res.output

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.integrity import manifest_digest
 from exaug.pipeline.stores import SHARD_SCHEMA, StoreWriter
 from exaug.trainer.geometry import relative_pose
 
@@ -140,7 +141,8 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
     wr.write("clouds/weights", np.concatenate(cl_w))
     wr.write("clouds/offsets", np.asarray(offsets, np.int64))
     wr.close()
-    (path / "_stage.json").write_text(json.dumps({"stage": "synthetic-shard", "fingerprint": f"synthetic-{seed}"}))
+    (path / "_stage.json").write_text(json.dumps({"stage": "synthetic-shard", "fingerprint": f"synthetic-{seed}",
+                                                  "file_manifest": {"sha256": manifest_digest(path)}}))
     return path
 
 
