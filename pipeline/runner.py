@@ -57,7 +57,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 from exaug.pipeline.errors import InputError, OutputError, StageError
 from exaug.pipeline.integrity import FILES_MANIFEST, intact, write_manifest
@@ -233,6 +233,12 @@ class Stage:
     def report(self) -> dict | None:
         return read_report(self.out)
 
+    def owns(self, out: Path) -> bool:
+        """True when ``out`` (an existing, non-empty folder, not a link) is this stage's own output, which
+        :func:`check_output` lets it replace without ``overwrite``: its ``_stage.json`` names this stage."""
+        rep = read_report(out)
+        return rep is not None and rep.get("stage") == self.name
+
     def status(self) -> str:
         """'done' | 'stale' | 'partial k/n' | 'missing'."""
         rep = self.report()
@@ -319,9 +325,9 @@ def check_output(stage: Stage, overwrite: bool = False) -> None:
     if out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
         return
     # A link is never this stage's own output, even to one: its target is not the runner's to replace.
-    rep = read_report(out) if out.is_dir() and not out.is_symlink() else None
-    if rep is not None and rep.get("stage") == stage.name:
+    if out.is_dir() and not out.is_symlink() and stage.owns(out):
         return
+    rep = read_report(out) if out.is_dir() else None
     if overwrite:
         return
     if not out.is_dir() or out.is_symlink():
@@ -332,6 +338,37 @@ def check_output(stage: Stage, overwrite: bool = False) -> None:
         what = "a folder that is not an exaug output (no _stage.json)"
     raise OutputError(f"{stage.label}: refusing to replace {out}: it is {what}; choose another --out, or pass "
                       "--overwrite to replace it")
+
+
+class JobOutput(Stage):
+    """The output folder of a job that writes it itself, not through :func:`run_stage` (``exaug train``,
+    ``exaug depth-train``: one long process that resumes from its own checkpoints), described so that
+    :func:`claim_output` guards it with :func:`check_output`, as every stage's output is guarded.
+
+    ``inputs``: name -> path of what the job reads; ``owns(out)``: whether the job's own files are
+    in the existing folder ``out`` (it resumes there, so it is not replaced).
+    """
+
+    def __init__(self, name: str, out: Path, inputs: dict[str, Path], owns: Callable[[Path], bool]):
+        super().__init__(out, {k: Input(Path(p)) for k, p in inputs.items()}, label=f"{name}:{Path(out).name}")
+        self.name = name
+        self._owns = owns
+
+    def owns(self, out: Path) -> bool:
+        return self._owns(out)
+
+
+def claim_output(job: JobOutput, overwrite: bool = False) -> Path:
+    """Check a job's output as :func:`check_output` checks a stage's (never an input, never a folder it
+    does not own unless ``overwrite``); with ``overwrite``, a foreign folder is replaced (removed, a link
+    itself, never its target) before the job writes.  Returns the folder."""
+    check_output(job, overwrite)
+    out = job.out
+    if out.is_symlink() or out.is_file():
+        out.unlink()
+    elif out.is_dir() and any(out.iterdir()) and not job.owns(out):
+        shutil.rmtree(out)
+    return out
 
 
 def _own_dir(path: Path, label: str) -> Path:
@@ -553,7 +590,7 @@ def format_skips(outcomes: list[StageOutcome], limit: int = 20) -> str:
 
 
 __all__ = [
-    "Field", "Input", "InputError", "ManifestError", "OutputError", "PartResult", "Stage", "StageError",
-    "StageOutcome", "check_output", "output_lock", "run_stage", "summary_table", "raw_fingerprint",
+    "Field", "Input", "InputError", "JobOutput", "ManifestError", "OutputError", "PartResult", "Stage", "StageError",
+    "StageOutcome", "check_output", "claim_output", "output_lock", "run_stage", "summary_table", "raw_fingerprint",
     "read_report",
 ]

@@ -15,17 +15,28 @@ from pathlib import Path
 
 import click
 
+from exaug.pipeline.cliutil import overwrite_option
 
-def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: str = "auto", **options) -> dict:
-    """Run (or resume) a depth training; returns the summary written to OUT/train.json."""
+
+def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: str = "auto", overwrite: bool = False,
+                **options) -> dict:
+    """Run (or resume) a depth training; returns the summary written to OUT/train.json.
+
+    ``out`` gets the runner's output checks (:func:`~exaug.pipeline.runner.claim_output`): never an
+    episode store it reads or a folder holding one, never a folder without this trainer's
+    ``checkpoint.pt`` unless ``overwrite`` (which replaces it)."""
     import torch
 
-    from exaug.depthnet.train import TrainConfig, Trainer
+    from exaug.depthnet.train import CHECKPOINT, TrainConfig, Trainer
     from exaug.pipeline.errors import StageError
+    from exaug.pipeline.runner import JobOutput, claim_output
     from exaug.pipeline.stores import EpisodeStore
 
     if not episodes:
         raise StageError("depth-train needs at least one --episodes store")
+    claim_output(JobOutput("depth-train", Path(out), {f"episodes[{i}]": p for i, p in enumerate(episodes)},
+                           owns=lambda o: (o / CHECKPOINT).is_file() and not (o / CHECKPOINT).is_symlink()),
+                 overwrite)
     first = EpisodeStore(episodes[0])
     h, w = first.data["rgb"].shape[1:3]
     cfg = TrainConfig(episodes=[str(Path(p).resolve()) for p in episodes], width=int(w), height=int(h),
@@ -80,8 +91,9 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda, or auto.")
 @click.option("--threads", type=int, default=None,
               help="CPU threads for torch (default: all cores; 1 on a busy shared machine).")
+@overwrite_option
 def depth_train_cmd(episodes, preset, arch, photo_res, out, epochs, steps, batch, lr, camera_mode, pose_weight,
-                    frame_stride, target_baseline, pose_source, val_every, seed, resume, device, threads):
+                    frame_stride, target_baseline, pose_source, val_every, seed, resume, device, threads, overwrite):
     """Self-supervised depth + pose training with an odometry pose loss (metric depth)."""
     from exaug.pipeline.cliutil import handle_errors
 
@@ -110,7 +122,7 @@ def depth_train_cmd(episodes, preset, arch, photo_res, out, epochs, steps, batch
                      camera_mode=camera_mode, pose_weight=pose_weight, frame_stride=frame_stride,
                      target_baseline=target_baseline, pose_source=pose_source, val_every=val_every, seed=seed)
         opts.update({k: v for k, v in given.items() if v is not None})  # explicit options override a preset
-        s = train_depth(eps, out, resume=resume, device=device, **opts)
+        s = train_depth(eps, out, resume=resume, device=device, overwrite=overwrite, **opts)
         click.echo(f"trained {s['trained_steps']} steps (now {s['steps']}), {s['frames_per_s']:.1f} frames/s; "
                    f"checkpoint: {Path(out) / 'checkpoint.pt'}; inference model (float16): {Path(out) / 'model.pt'}")
 

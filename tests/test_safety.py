@@ -296,3 +296,70 @@ def test_the_runner_records_the_manifest_digest_and_verify_passes_its_outputs(re
     assert json.loads((out / "_stage.json").read_text())["file_manifest"]["sha256"] == manifest_digest(out)
     res = verify(out)
     assert res.exit_code == 0 and "ok" in res.output and "note" not in res.output, res.output
+
+
+# ----------------------------------------------------------------------------
+# 2, 3. train and depth-train get the runner's output checks
+
+
+@pytest.fixture
+def train_config(tmp_path):
+    """A tiny train config on one synthetic shard; returns (config path, shard)."""
+    shard = write_synthetic_shard(tmp_path / "shards" / "gs.zarr", episodes=2, frames=12, size=(16, 16),
+                                  with_truth=False)
+    cfg = {"shards": [str(shard)], "steps": 1, "batch_size": 2, "image_size": [16, 16], "workers": 0,
+           "model": {"width": 0.25, "hidden": 8}, "log_every": 1, "checkpoint_every": 1, "threads": 1}
+    (tmp_path / "train.yaml").write_text(yaml.safe_dump(cfg))
+    return tmp_path / "train.yaml", shard
+
+
+@pytest.mark.parametrize("where,how", [("shard", "is the input"), ("inside", "lies inside the input")])
+def test_train_refuses_an_out_that_is_or_lies_inside_its_input_shard(train_config, where, how):
+    config, shard = train_config
+    before = tree(shard)
+    out = shard if where == "shard" else shard / "run"
+    res = CliRunner().invoke(main, ["train", str(config), "--out", str(out)])
+    refused(res, 2, str(out), how, "destroy that input")
+    assert tree(shard) == before
+
+
+def test_train_refuses_a_foreign_folder_and_an_episode_store_and_keeps_them(train_config, recon, tmp_path):
+    config, _shard = train_config
+    dataset = tmp_path / "dataset"
+    dataset.mkdir()
+    (dataset / "config.json").write_text('{"robot": "jackal"}')  # a source dataset's own config.json
+    episodes = tmp_path / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, episodes)).exit_code == 0
+    for out, what in ((dataset, "not an exaug output"), (episodes, "another stage ('ingest'")):
+        before = tree(out)
+        res = CliRunner().invoke(main, ["train", str(config), "--out", str(out)])
+        refused(res, 2, str(out), what, "--overwrite")
+        assert tree(out) == before
+
+
+def test_train_overwrite_replaces_a_foreign_folder_and_its_own_run_resumes_without_it(train_config, tmp_path):
+    config, _shard = train_config
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("old")
+    res = CliRunner().invoke(main, ["train", str(config), "--out", str(out), "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert (out / "model.pt").is_file() and not (out / "notes.txt").exists()
+    res = CliRunner().invoke(main, ["train", str(config), "--out", str(out)])  # its own run: found finished
+    assert res.exit_code == 0, res.output
+
+
+def test_depth_train_refuses_its_input_store_and_a_folder_with_a_users_model(recon, tmp_path):
+    episodes = tmp_path / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, episodes)).exit_code == 0
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "model.pt").write_bytes(b"a user's model")
+    for out, words in ((episodes, ("is the input", "destroy that input")),
+                       (episodes / "run", ("lies inside the input",)),
+                       (mine, ("not an exaug output", "--overwrite"))):
+        before = tree(episodes), tree(mine)
+        res = CliRunner().invoke(main, ["depth-train", "--episodes", str(episodes), "--out", str(out),
+                                        "--arch", "small", "--steps", "1", "--device", "cpu"])
+        refused(res, 2, str(out), *words)
+        assert (tree(episodes), tree(mine)) == before

@@ -74,7 +74,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from exaug.pipeline.checkpoints import load_torch
-from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.cliutil import handle_errors, overwrite_option
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.pipeline.stores import shard_path
@@ -335,12 +335,28 @@ def build_policy(cfg: dict) -> Policy:
                   predict_trav=cfg["variant"] != "imitation", cond=str(cfg["model"].get("cond", "scales")))
 
 
-def train(config: dict, run_dir: str | Path | None = None, base: Path | None = None, progress: bool = True) -> Path:
+def is_run_folder(out: Path) -> bool:
+    """True when ``out`` holds a run of this trainer (to resume or to find finished): its
+    ``config.json``, written before anything else of the run, is a train config."""
+    try:
+        cfg = json.loads((Path(out) / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(cfg, dict) and {"variant", "shards", "steps", "seed"} <= set(cfg)
+
+
+def train(config: dict, run_dir: str | Path | None = None, base: Path | None = None, progress: bool = True,
+          overwrite: bool = False) -> Path:
     """Train a policy; returns the run folder (see the module docstring for its contents).
 
     ``config``: a train config dict (validated with defaults; relative shard paths are taken
     relative to ``base``, default the current folder).  ``run_dir`` overrides ``config['out']``.
+    The run folder gets the runner's output checks (:func:`~exaug.pipeline.runner.claim_output`):
+    never a shard it reads or a folder holding one, never a folder that is not a run of this
+    trainer unless ``overwrite`` (which replaces it).
     """
+    from exaug.pipeline.runner import JobOutput, claim_output
+
     cfg = resolve_config(config, base)
     if run_dir is not None:
         cfg["out"] = str(Path(run_dir).resolve())
@@ -348,10 +364,17 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
         raise ManifestError(None, "out", "expected the run folder (config 'out' or run_dir=)")
     out = Path(cfg["out"])
     cfg["name"] = cfg["name"] or out.name
+    claim_output(JobOutput("train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
+                           owns=is_run_folder), overwrite)
     out.mkdir(parents=True, exist_ok=True)
     summary = out / "train.json"
     if summary.is_file():
-        done = json.loads(summary.read_text())
+        try:
+            done = json.loads(summary.read_text())
+        except ValueError:
+            done = None
+        if not isinstance(done, dict):
+            raise StageError(f"{summary}: not a train summary (a JSON mapping); delete it to resume the run")
         if (compat_key(done.get("learning_key"), ADDED_LEARNING_DEFAULTS) == learning_key(cfg)
                 and done.get("steps") == cfg["steps"]):
             return out
@@ -493,14 +516,15 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
 @click.option("--workers", type=int, default=None, help="DataLoader workers (overrides 'workers').")
 @click.option("--threads", type=int, default=None, help="Intra-op CPU threads (overrides 'threads').")
 @click.option("--device", default=None, help="auto | cpu | cuda (overrides 'device').")
+@overwrite_option
 @handle_errors
-def train_cmd(config, out, steps, workers, threads, device):
+def train_cmd(config, out, steps, workers, threads, device, overwrite):
     """Train a policy from a train config (or a run manifest's params.train) on shard stores."""
     cfg = load_config(config)
     for k, v in (("steps", steps), ("workers", workers), ("threads", threads), ("device", device)):
         if v is not None:
             cfg[k] = v
-    run = train(cfg, run_dir=out)
+    run = train(cfg, run_dir=out, overwrite=overwrite)
     s = json.loads((run / "train.json").read_text())
     click.echo(f"{run}: {s['steps']} steps ({s['variant']}), {s['steps_per_s']:.2f} steps/s, "
                f"final loss {s['final'].get('loss', float('nan')):.4g}", file=sys.stdout)
