@@ -21,7 +21,9 @@ work folder.  The runner does the rest:
 * **Ownership**: an existing ``OUT`` is replaced only when its ``_stage.json`` says this
   stage wrote it (or it is an empty folder); anything else, and an ``OUT`` that is, holds
   or lies inside an input, is refused with :class:`OutputError` (``overwrite=True``
-  replaces a foreign folder, never an input).
+  replaces a foreign folder, never an input).  Jobs that write their folder themselves
+  (``exaug train``, ``exaug depth-train``) get the same check through :class:`JobOutput`
+  and :func:`claim_output`: their own folder is the one holding their run, to resume.
 * **Lock**: one writer per output.  ``.OUT.lock`` beside it holds an exclusive
   ``fcntl.flock`` for the whole run of the stage (the OS drops it when the process dies, so
   a killed run leaves no stale lock); a second writer says which PID holds it and waits,
