@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -32,6 +33,36 @@ JPEG_SOI = b"\xff\xd8"
 JPEG_EOI = b"\xff\xd9"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_IEND = b"IEND\xaeB`\x82"
+
+
+#: Larger than any frame file of a supported dataset (an 8K PNG is about 100 MB): a bigger one is
+#: refused before it is read, so a link to a huge file cannot exhaust memory.
+MAX_FRAME_FILE_BYTES = 512 << 20
+
+
+def read_frame_file(path: Path, what: str, frame: int | None) -> bytes:
+    """The bytes of one frame's image file, or :class:`InputError` naming it and the frame.
+
+    Opened without blocking and checked before it is read: it must be a regular file (a FIFO
+    would hang the read, ``/dev/zero`` would never end) of at most :data:`MAX_FRAME_FILE_BYTES`.
+    ``what`` is what was expected, e.g. ``"a readable JPEG file"``."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as e:
+        raise InputError(path, f"{what}: {e.strerror or e}", frame=frame) from None
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or \
+                stat.S_ISBLK(st.st_mode) else "not a regular file"
+            raise InputError(path, f"{what} (a regular file), got {kind}", frame=frame)
+        if st.st_size > MAX_FRAME_FILE_BYTES:
+            raise InputError(path, f"{what} of at most {MAX_FRAME_FILE_BYTES >> 20} MB, got {st.st_size} bytes",
+                             frame=frame)
+        try:
+            return fh.read(MAX_FRAME_FILE_BYTES + 1)
+        except OSError as e:
+            raise InputError(path, f"{what}: {e.strerror or e}", frame=frame) from None
 
 
 def is_hidden(name: str) -> bool:

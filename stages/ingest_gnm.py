@@ -26,6 +26,7 @@ from exaug.stages.ingest_common import (
     Source,
     SourceRef,
     is_hidden,
+    read_frame_file,
     safe_key,
     unique_keys,
     validate_poses,
@@ -195,10 +196,7 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     issues: list[FrameIssue] = validate_poses(pose, str(pkl))
 
     def encoded(k: int) -> bytes:
-        try:
-            return files[k].read_bytes()
-        except OSError as e:
-            raise InputError(files[k], f"a readable JPEG file: {e}", frame=k) from None
+        return read_frame_file(files[k], "a readable JPEG file", k)
 
     return Source(
         rel=ref.rel, n=T, time=np.arange(T, dtype=np.float64) / float(rate), pose=pose,

@@ -26,6 +26,7 @@ from exaug.stages.ingest_common import (
     SourceRef,
     image_size,
     is_hidden,
+    read_frame_file,
     read_text_lines,
     validate_poses,
     validate_times,
@@ -233,10 +234,7 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     rate = 1.0 / float(np.median(dt[np.isfinite(dt) & (dt > 0)])) if n > 1 and np.any(dt > 0) else None
 
     def encoded(k: int) -> bytes:
-        try:
-            return images[k].read_bytes()
-        except OSError as e:
-            raise InputError(images[k], f"a readable PNG file: {e}", frame=k) from None
+        return read_frame_file(images[k], "a readable PNG file", k)
 
     return Source(
         rel=ref.rel, n=n, time=time, pose=pose, cmd=np.full((n, 2), np.nan), collision=np.zeros(n, bool),

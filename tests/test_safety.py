@@ -363,3 +363,29 @@ def test_depth_train_refuses_its_input_store_and_a_folder_with_a_users_model(rec
                                         "--arch", "small", "--steps", "1", "--device", "cpu"])
         refused(res, 2, str(out), *words)
         assert (tree(episodes), tree(mine)) == before
+
+
+# ----------------------------------------------------------------------------
+# Hangs: a frame file that is a FIFO or a link to /dev/zero is refused by name, never read
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero"])
+def test_a_frame_file_that_is_not_a_regular_file_is_refused_without_reading_it(tmp_path, kind):
+    import os
+
+    from exaug.pipeline.manifests import validate_camera
+    from fixtures_formats import write_gnm_traj
+
+    src = tmp_path / "src"
+    t = write_gnm_traj(src, "traj", frames=6)
+    jpg = t["dir"] / "0.jpg"
+    jpg.unlink()
+    os.mkfifo(jpg) if kind == "fifo" else jpg.symlink_to("/dev/zero")
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(validate_camera(
+        {"model": "kannala_brandt", "width": 64, "height": 48, "fx": 25.6, "fy": 25.6, "cx": 32, "cy": 24})))
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump({"radius": 0.25, "v_max": 2.0, "w_max": 1.5}))
+    res = CliRunner().invoke(main, ["ingest", "--format", "gnm", "--src", str(src), "--out", str(tmp_path / "o.zarr"),
+                                    "--camera", str(tmp_path / "cam.yaml"), "--robot", str(tmp_path / "robot.yaml"),
+                                    "--rate", "4"])
+    refused(res, 1, f"{jpg} frame 0", "a readable JPEG file (a regular file), got a")
+    assert not (tmp_path / "o.zarr").exists()
