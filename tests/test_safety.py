@@ -1,0 +1,391 @@
+"""Nothing outside what exaug owns is changed, and wrong data never passes (issue 27, the serious cases).
+
+Each test plants what a careless or hostile user would (a name with ``../`` or a newline, a
+symlink where exaug creates or deletes, a file a store does not list, an ``--out`` over an input)
+and checks the promise: one line naming the path and what was wrong, exit 1 or 2, nothing lost and
+nothing written outside exaug's own outputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from exaug.cli import main
+from exaug.trainer.synthetic import write_synthetic_shard
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fixtures_formats import write_recon  # noqa: E402
+
+
+def tree(root: Path) -> dict:
+    """Every path under ``root`` (links not followed) with its bytes' digest (files) or its kind."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_symlink():
+            out[rel] = f"link -> {p.readlink()}"
+        elif p.is_file():
+            out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+        else:
+            out[rel] = "dir"
+    return out
+
+
+def refused(res, code: int, *words: str) -> None:
+    """One error line (no traceback) with the expected exit code, naming ``words``."""
+    assert res.exit_code == code, res.output
+    assert "Traceback" not in res.output, res.output
+    errors = [line for line in res.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, res.output
+    for w in words:
+        assert w in errors[0], (w, res.output)
+
+
+@pytest.fixture
+def recon(tmp_path):
+    """A RECON-layout source and the ingest arguments for it, minus --out."""
+    src = tmp_path / "src"
+    write_recon(src, name="jackal_2019-08-02-16-23-30_0_r00", frames=10)
+    cam = {"model": "pinhole", "width": 80, "height": 60, "fx": 40.0, "fy": 40.0, "cx": 39.5, "cy": 29.5,
+           "mount": {"xyz": [0.2, 0.0, 0.5], "rpy": [0.0, 0.0, 0.0]}}
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(cam))
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump({"radius": 0.25, "v_max": 1.0, "w_max": 1.5}))
+    args = ["ingest", "--format", "recon", "--src", str(src), "--camera", str(tmp_path / "cam.yaml"),
+            "--robot", str(tmp_path / "robot.yaml"), "--min-episode-frames", "2", "--width", "32", "--height", "16"]
+    return src, args
+
+
+# ----------------------------------------------------------------------------
+# 1. A stored name never becomes a path outside --out or a line of a config
+
+
+@pytest.mark.parametrize("name", ["../../x", "a\nb: 1", ".hidden", "a/b"])
+def test_ingest_refuses_a_name_that_is_not_a_plain_name(recon, tmp_path, name):
+    _src, args = recon
+    before = tree(tmp_path)
+    res = CliRunner().invoke(main, args + ["--rate", "4", "--name", name, "--out", str(tmp_path / "ep.zarr")])
+    refused(res, 2, "--name", "expected a name of letters")
+    assert tree(tmp_path) == before  # no store, no lock, no partial folder
+
+
+def test_ingest_refuses_an_out_whose_name_is_not_a_plain_name(recon, tmp_path):
+    """Without --name the store's name is the dataset's: it gets the same check."""
+    _src, args = recon
+    res = CliRunner().invoke(main, args + ["--rate", "4", "--out", str(tmp_path / "a\nb.zarr")])
+    refused(res, 2, "--out", "expected a name of letters")
+
+
+@pytest.mark.parametrize("fmt,attr,value", [("webdataset", "dataset", "../../escaped"),
+                                            ("gnm", "dataset", "gs\ninjected: 1"),
+                                            ("webdataset", "camera_name", "../cam")])
+def test_export_refuses_a_shard_whose_stored_name_would_leave_out_or_break_a_config(tmp_path, fmt, attr, value):
+    """A shard's attributes are untrusted: one written elsewhere, or by an exaug that did not check
+    --name, must not make the export write outside --out or inject a line into data_config.yaml."""
+    shard = write_synthetic_shard(tmp_path / "work" / "s.zarr", episodes=2, frames=4, size=(8, 8), with_truth=False,
+                                  **{"dataset" if attr == "dataset" else "camera_name": value})
+    (tmp_path / "work" / "export").mkdir()
+    before = tree(tmp_path)
+    res = CliRunner().invoke(main, ["export", "--shard", str(shard), "--format", fmt,
+                                    "--out", str(tmp_path / "work" / "export" / "out")])
+    refused(res, 1, str(shard), f"attribute '{attr}'", repr(value))
+    assert tree(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------
+# 7. --rate is checked as the manifest checks it
+
+
+@pytest.mark.parametrize("rate", ["nan", "inf", "-3", "0"])
+def test_ingest_refuses_a_rate_that_is_not_a_positive_finite_number(recon, tmp_path, rate):
+    _src, args = recon
+    before = tree(tmp_path)
+    res = CliRunner().invoke(main, args + ["--rate", rate, "--out", str(tmp_path / "ep.zarr")])
+    refused(res, 2, "--rate", "expected a")
+    assert tree(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------
+# 4, 5. A link planted where the runner creates or deletes is refused, never followed
+
+
+@pytest.fixture
+def victim(tmp_path):
+    """A folder and a file of the user's, outside any output."""
+    v = tmp_path / "victim"
+    v.mkdir()
+    (v / "thesis.tex").write_text("two years of work")
+    (v / "notes").mkdir()
+    (v / "notes" / "a.txt").write_text("keep me")
+    return v
+
+
+def ingest_args(recon, out: Path) -> list[str]:
+    return recon[1] + ["--rate", "4", "--out", str(out)]
+
+
+@pytest.mark.parametrize("link", ["symbolic", "hard"])
+def test_a_link_planted_at_the_lock_is_refused_and_its_target_kept(recon, tmp_path, victim, link):
+    import os
+
+    out = tmp_path / "run" / "ep.zarr"
+    out.parent.mkdir()
+    lock = out.parent / ".ep.zarr.lock"
+    target = victim / "thesis.tex"
+    os.symlink(target, lock) if link == "symbolic" else os.link(target, lock)
+    before = tree(victim)
+    res = CliRunner().invoke(main, ingest_args(recon, out))
+    refused(res, 2, str(lock), "not exaug's lock file")
+    assert tree(victim) == before and not out.exists()
+
+
+def _fingerprint_of(recon, tmp_path) -> str:
+    """The ingest's fingerprint (its partial folder's name), from a run of the same command elsewhere:
+    the fingerprint holds no output path."""
+    import json
+
+    probe = tmp_path / "probe" / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, probe)).exit_code == 0
+    return json.loads((probe / "_stage.json").read_text())["fingerprint"]
+
+
+def test_a_link_planted_at_the_partial_folder_is_refused_and_its_target_kept(recon, tmp_path, victim):
+    fp = _fingerprint_of(recon, tmp_path)
+    out = tmp_path / "run" / "ep.zarr"
+    out.parent.mkdir()
+    partial = out.parent / f".ep.zarr.partial-{fp[:16]}"
+    partial.symlink_to(victim, target_is_directory=True)
+    before = tree(victim)
+    res = CliRunner().invoke(main, ingest_args(recon, out))
+    refused(res, 2, str(partial), "symbolic link")
+    assert tree(victim) == before and not out.exists()
+
+
+def test_a_link_planted_inside_the_partial_folder_is_refused_and_its_target_kept(recon, tmp_path, victim):
+    fp = _fingerprint_of(recon, tmp_path)
+    out = tmp_path / "run" / "ep.zarr"
+    partial = out.parent / f".ep.zarr.partial-{fp[:16]}"
+    partial.mkdir(parents=True)
+    (partial / "tmp").symlink_to(victim, target_is_directory=True)  # the runner empties tmp/ on resume
+    before = tree(victim)
+    res = CliRunner().invoke(main, ingest_args(recon, out))
+    refused(res, 2, str(partial / "tmp"), "symbolic link")
+    assert tree(victim) == before and not out.exists()
+
+
+def test_a_link_named_like_another_fingerprints_partial_folder_is_not_followed(recon, tmp_path, victim):
+    """Obsolete partial folders are deleted; a link with such a name is left alone, and so is its target."""
+    out = tmp_path / "run" / "ep.zarr"
+    out.parent.mkdir()
+    (out.parent / ".ep.zarr.partial-0000000000000000").symlink_to(victim, target_is_directory=True)
+    before = tree(victim)
+    assert CliRunner().invoke(main, ingest_args(recon, out)).exit_code == 0
+    assert tree(victim) == before
+
+
+def test_an_output_that_is_a_link_is_not_the_stages_own(recon, tmp_path):
+    """A link to an episode store is not replaced as the stage's own stale output: it is refused."""
+    real = tmp_path / "real" / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, real)).exit_code == 0
+    before = tree(real)
+    link = tmp_path / "ep.zarr"
+    link.symlink_to(real, target_is_directory=True)
+    res = CliRunner().invoke(main, recon[1] + ["--rate", "5", "--out", str(link)])  # another fingerprint
+    refused(res, 2, str(link), "not a folder", "--overwrite")
+    assert tree(real) == before
+
+
+# ----------------------------------------------------------------------------
+# 6. exaug verify checks the tree both ways, reads only the store's own regular files, and binds
+#    _files.json to _stage.json
+
+
+@pytest.fixture
+def shard(tmp_path):
+    return Path(write_synthetic_shard(tmp_path / "s.zarr", episodes=2, frames=12, size=(16, 12), with_truth=False))
+
+
+def verify(*paths):
+    return CliRunner().invoke(main, ["verify", *map(str, paths)])
+
+
+def test_verify_refuses_a_valid_chunk_file_the_manifest_does_not_list(shard, tmp_path):
+    """An all-False collision array has no chunk; a valid one added beside it makes every frame a
+    collision for zarr, and verify must say so (a copy or rsync without --delete leaves such files)."""
+    import shutil
+
+    import numpy as np
+    import zarr
+
+    from exaug.pipeline.stores import ShardStore
+
+    assert verify(shard).exit_code == 0
+    col = shard / "data" / "collision"
+    assert not [p for p in col.rglob("*") if p.name != "zarr.json" and p.is_file()], "all fill: no chunk file"
+    # A valid chunk: written by zarr into a copy of the array's own metadata, then copied in.
+    donor = tmp_path / "donor"
+    donor.mkdir()
+    shutil.copy(col / "zarr.json", donor / "zarr.json")
+    arr = zarr.open_array(str(donor), mode="r+")
+    arr[:] = True
+    chunks = [p for p in donor.rglob("*") if p.is_file() and p.name != "zarr.json"]
+    assert chunks
+    for src in chunks:
+        dst = col / src.relative_to(donor)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, dst)
+    assert np.asarray(ShardStore(shard).data["collision"][:]).all()  # what a reader would now train on
+    res = verify(shard)
+    assert res.exit_code == 1, res.output
+    rel = chunks[0].relative_to(donor).as_posix()
+    assert f"array data/collision: chunk file {rel} is not listed in _files.json" in res.output, res.output
+
+
+def test_verify_reads_no_link_fifo_or_path_outside_the_store(shard, tmp_path):
+    import json
+    import os
+
+    from exaug.pipeline.integrity import manifest_digest
+
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not the store's")
+    m = json.loads((shard / "_files.json").read_text())
+    m["files"]["../secret.txt"] = {"size": secret.stat().st_size, "sha256": hashlib.sha256(b"not the store's").hexdigest()}
+    m["files"]["fifo"] = {"size": 0, "sha256": hashlib.sha256(b"").hexdigest()}
+    m["files"]["zero"] = {"size": 0, "sha256": hashlib.sha256(b"").hexdigest()}
+    (shard / "_files.json").write_text(json.dumps(m))
+    rep = json.loads((shard / "_stage.json").read_text())
+    rep["file_manifest"]["sha256"] = manifest_digest(shard)  # a consistent but hostile pair
+    (shard / "_stage.json").write_text(json.dumps(rep))
+    os.mkfifo(shard / "fifo")
+    (shard / "zero").symlink_to("/dev/zero")
+    (shard / "data" / "out").symlink_to(tmp_path, target_is_directory=True)
+    res = verify(shard)  # a read of the FIFO or /dev/zero would hang here
+    assert res.exit_code == 1, res.output
+    assert "file '../secret.txt' is recorded with a path outside the store (not read)" in res.output
+    assert "file fifo is a FIFO, not a regular file" in res.output
+    assert "file zero is a symbolic link, not a regular file" in res.output
+    assert "array data: chunk file out is a symbolic link: an output holds regular files only" in res.output
+
+
+def test_verify_refuses_a_files_json_that_its_stage_report_does_not_record(shard):
+    import json
+
+    m = json.loads((shard / "_files.json").read_text())
+    rel = next(r for r in m["files"] if r.startswith("data/image/c"))
+    (shard / rel).write_bytes(b"\0" * 7)
+    m["files"][rel] = {"size": 7, "sha256": hashlib.sha256(b"\0" * 7).hexdigest()}  # the damage, "recorded"
+    (shard / "_files.json").write_text(json.dumps(m))
+    res = verify(shard)
+    assert res.exit_code == 1, res.output
+    assert "_files.json does not match the sha256 its _stage.json records" in res.output, res.output
+
+
+def test_the_runner_records_the_manifest_digest_and_verify_passes_its_outputs(recon, tmp_path):
+    import json
+
+    from exaug.pipeline.integrity import manifest_digest
+
+    out = tmp_path / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, out)).exit_code == 0
+    assert json.loads((out / "_stage.json").read_text())["file_manifest"]["sha256"] == manifest_digest(out)
+    res = verify(out)
+    assert res.exit_code == 0 and "ok" in res.output and "note" not in res.output, res.output
+
+
+# ----------------------------------------------------------------------------
+# 2, 3. train and depth-train get the runner's output checks
+
+
+@pytest.fixture
+def train_config(tmp_path):
+    """A tiny train config on one synthetic shard; returns (config path, shard)."""
+    shard = write_synthetic_shard(tmp_path / "shards" / "gs.zarr", episodes=2, frames=12, size=(16, 16),
+                                  with_truth=False)
+    cfg = {"shards": [str(shard)], "steps": 1, "batch_size": 2, "image_size": [16, 16], "workers": 0,
+           "model": {"width": 0.25, "hidden": 8}, "log_every": 1, "checkpoint_every": 1, "threads": 1}
+    (tmp_path / "train.yaml").write_text(yaml.safe_dump(cfg))
+    return tmp_path / "train.yaml", shard
+
+
+@pytest.mark.parametrize("where,how", [("shard", "is the input"), ("inside", "lies inside the input")])
+def test_train_refuses_an_out_that_is_or_lies_inside_its_input_shard(train_config, where, how):
+    config, shard = train_config
+    before = tree(shard)
+    out = shard if where == "shard" else shard / "run"
+    res = CliRunner().invoke(main, ["train", str(config), "--out", str(out)])
+    refused(res, 2, str(out), how, "destroy that input")
+    assert tree(shard) == before
+
+
+def test_train_refuses_a_foreign_folder_and_an_episode_store_and_keeps_them(train_config, recon, tmp_path):
+    config, _shard = train_config
+    dataset = tmp_path / "dataset"
+    dataset.mkdir()
+    (dataset / "config.json").write_text('{"robot": "jackal"}')  # a source dataset's own config.json
+    episodes = tmp_path / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, episodes)).exit_code == 0
+    for out, what in ((dataset, "not an exaug output"), (episodes, "another stage ('ingest'")):
+        before = tree(out)
+        res = CliRunner().invoke(main, ["train", str(config), "--out", str(out)])
+        refused(res, 2, str(out), what, "--overwrite")
+        assert tree(out) == before
+
+
+def test_train_overwrite_replaces_a_foreign_folder_and_its_own_run_resumes_without_it(train_config, tmp_path):
+    config, _shard = train_config
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("old")
+    res = CliRunner().invoke(main, ["train", str(config), "--out", str(out), "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert (out / "model.pt").is_file() and not (out / "notes.txt").exists()
+    res = CliRunner().invoke(main, ["train", str(config), "--out", str(out)])  # its own run: found finished
+    assert res.exit_code == 0, res.output
+
+
+def test_depth_train_refuses_its_input_store_and_a_folder_with_a_users_model(recon, tmp_path):
+    episodes = tmp_path / "ep.zarr"
+    assert CliRunner().invoke(main, ingest_args(recon, episodes)).exit_code == 0
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "model.pt").write_bytes(b"a user's model")
+    for out, words in ((episodes, ("is the input", "destroy that input")),
+                       (episodes / "run", ("lies inside the input",)),
+                       (mine, ("not an exaug output", "--overwrite"))):
+        before = tree(episodes), tree(mine)
+        res = CliRunner().invoke(main, ["depth-train", "--episodes", str(episodes), "--out", str(out),
+                                        "--arch", "small", "--steps", "1", "--device", "cpu"])
+        refused(res, 2, str(out), *words)
+        assert (tree(episodes), tree(mine)) == before
+
+
+# ----------------------------------------------------------------------------
+# Hangs: a frame file that is a FIFO or a link to /dev/zero is refused by name, never read
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero"])
+def test_a_frame_file_that_is_not_a_regular_file_is_refused_without_reading_it(tmp_path, kind):
+    import os
+
+    from exaug.pipeline.manifests import validate_camera
+    from fixtures_formats import write_gnm_traj
+
+    src = tmp_path / "src"
+    t = write_gnm_traj(src, "traj", frames=6)
+    jpg = t["dir"] / "0.jpg"
+    jpg.unlink()
+    os.mkfifo(jpg) if kind == "fifo" else jpg.symlink_to("/dev/zero")
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(validate_camera(
+        {"model": "kannala_brandt", "width": 64, "height": 48, "fx": 25.6, "fy": 25.6, "cx": 32, "cy": 24})))
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump({"radius": 0.25, "v_max": 2.0, "w_max": 1.5}))
+    res = CliRunner().invoke(main, ["ingest", "--format", "gnm", "--src", str(src), "--out", str(tmp_path / "o.zarr"),
+                                    "--camera", str(tmp_path / "cam.yaml"), "--robot", str(tmp_path / "robot.yaml"),
+                                    "--rate", "4"])
+    refused(res, 1, f"{jpg} frame 0", "a readable JPEG file (a regular file), got a")
+    assert not (tmp_path / "o.zarr").exists()
