@@ -235,7 +235,37 @@ def describe(camera) -> tuple[np.ndarray, np.ndarray]:
     return c, T
 
 
+_RAYS: dict = {}  # (variant, the lenses' descriptions, mounts and ownership) -> _rays_uncached's arrays
+_RAYS_MAX = 16
+_RAYS_LOCK = threading.Lock()
+
+
 def _rays(camera, variant: str | None = None):
+    """``_rays_uncached``, cached: the render stage calls the kernel once per batch of frames with
+    the same source camera, and its rays cost a tenth of a 16-frame batch's synthesis.  The
+    arrays are shared between callers: read them, never write them."""
+    parts = [camera] if camera.model != "dual_fisheye" else [camera.lens("front"), camera.lens("rear")]
+    h = hashlib.sha256(repr((variant, camera.model, camera.height, camera.width)).encode())
+    for lens in parts:
+        c, T = describe(lens)
+        h.update(c.tobytes())
+        h.update(T.tobytes())
+        h.update(np.asarray(lens.mount_rows(), np.float64).tobytes())
+    if camera.model == "dual_fisheye":
+        h.update(np.packbits(camera.front_pixels()).tobytes())
+    key = h.digest()
+    with _RAYS_LOCK:
+        hit = _RAYS.get(key)
+    if hit is None:
+        hit = _rays_uncached(camera, variant)
+        with _RAYS_LOCK:
+            _RAYS[key] = hit
+            while len(_RAYS) > _RAYS_MAX:
+                _RAYS.pop(next(iter(_RAYS)))
+    return hit
+
+
+def _rays_uncached(camera, variant: str | None = None):
     lib = _lib(variant)
     H, W = camera.height, camera.width
     dirs = np.empty((H, W, 3), np.float32)
