@@ -224,12 +224,15 @@ def decode_rgb(data: bytes, codec: str, file: str, frame: int | None,
                size: tuple[int, int] | None = None) -> np.ndarray:
     """Decode one JPEG/PNG to an (H, W, 3) uint8 RGB array; ``size`` = expected (W, H) or None.
 
-    Strict: a decoder warning that the data is damaged (see :data:`DECODER_DAMAGE`) is an
-    InputError for the frame, as is a decoded size other than ``size``.
+    Strict: a header declaring a size other than ``size``, or more than
+    :data:`MAX_IMAGE_PIXELS`, is an InputError for the frame before anything is decoded; so is a
+    decoder warning that the data is damaged (see :data:`DECODER_DAMAGE`), and a decoded size
+    other than ``size``.
     """
     import cv2
 
     check_encoded(data, codec, file, frame)
+    check_header(data, codec, file, frame, size)
     img, messages = imdecode_messages(data, cv2.IMREAD_COLOR)
     damage = [ln.strip() for ln in messages.splitlines() if any(d in ln for d in DECODER_DAMAGE)]
     other = [ln for ln in messages.splitlines() if ln.strip() and ln.strip() not in damage]
@@ -247,20 +250,62 @@ def decode_rgb(data: bytes, codec: str, file: str, frame: int | None,
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+#: The largest image ingest decodes: 2^26 pixels (8192 x 8192; 192 MiB as RGB).  A header that
+#: claims more is refused before the decoder allocates for it (a 30000^2 JPEG header would make
+#: it allocate 2.5 GB); no camera of the supported datasets comes near.
+MAX_IMAGE_PIXELS = 1 << 26
+
+_JPEG_SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
+
+
+def header_size(data: bytes, codec: str) -> tuple[int, int] | None:
+    """(W, H) that an encoded image's header declares (PNG IHDR, JPEG SOF), or None where the
+    header cannot be found (the decoder then judges the bytes)."""
+    if codec == "png":
+        if data.startswith(PNG_SIGNATURE) and len(data) >= 24 and data[12:16] == b"IHDR":
+            return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        return None
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # a fill byte before a marker
+            i += 1
+            continue
+        if marker == 0xDA:  # start of scan before any frame header
+            return None
+        if marker in _JPEG_SOF:
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return None
+
+
+def check_header(data: bytes, codec: str, file: str, frame: int | None,
+                 size: tuple[int, int] | None = None) -> tuple[int, int] | None:
+    """The header's (W, H), refused before any pixel is decoded when it is not ``size`` (the
+    expected (W, H)) or exceeds :data:`MAX_IMAGE_PIXELS`: memory stays bounded by the expected
+    size whatever a header claims."""
+    hs = header_size(data, codec)
+    if hs is None:
+        return None
+    w, h = hs
+    if size is not None and (w, h) != tuple(size):
+        raise InputError(file, f"an image of {size[0]}x{size[1]} px (the source camera's size), got a "
+                         f"{codec.upper()} header declaring {w}x{h}", frame=frame)
+    if w * h > MAX_IMAGE_PIXELS or w == 0 or h == 0:
+        raise InputError(file, f"an image of 1 to {MAX_IMAGE_PIXELS} pixels, got a {codec.upper()} header "
+                         f"declaring {w}x{h}", frame=frame)
+    return hs
+
+
 def image_size(data: bytes, codec: str, file: str, frame: int | None) -> tuple[int, int]:
-    """(W, H) of an encoded image without decoding its pixels (PNG IHDR / JPEG SOF)."""
-    if codec == "png" and data.startswith(PNG_SIGNATURE) and len(data) >= 24:
-        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    if codec == "jpeg":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
-                break
-            marker = data[i + 1]
-            length = int.from_bytes(data[i + 2:i + 4], "big")
-            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-                return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
-            i += 2 + length
+    """(W, H) of an encoded image without decoding its pixels (PNG IHDR / JPEG SOF), checked
+    against :data:`MAX_IMAGE_PIXELS`; decoded only where the header cannot be found."""
+    check_encoded(data, codec, file, frame)
+    hs = check_header(data, codec, file, frame)
+    if hs is not None:
+        return hs
     img = decode_rgb(data, codec, file, frame)
     return img.shape[1], img.shape[0]
 

@@ -49,6 +49,34 @@ def recon_damaged_jpeg(tmp):
     return "recon", cam(80, 60), ROBOT, 4.0, {}, fx["path"].name, 3, False, 1
 
 
+def huge_header(data: bytes, w: int = 30000, h: int = 30000) -> bytes:
+    """The image with its header (JPEG SOF / PNG IHDR) claiming w x h pixels; the pixels unchanged.
+    A decoder would allocate for the claim (2.5 GB RGB for 30000^2) before finding the data short."""
+    b = bytearray(data)
+    if data.startswith(b"\x89PNG"):
+        b[16:20], b[20:24] = w.to_bytes(4, "big"), h.to_bytes(4, "big")
+        return bytes(b)
+    i = 2
+    while b[i + 1] not in (0xC0, 0xC1, 0xC2):
+        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+    b[i + 5:i + 7], b[i + 7:i + 9] = h.to_bytes(2, "big"), w.to_bytes(2, "big")
+    return bytes(b)
+
+
+def gnm_huge_jpeg_header(tmp):
+    t = write_gnm_traj(tmp, "t0", frames=N)
+    p = t["dir"] / "5.jpg"
+    p.write_bytes(huge_header(p.read_bytes()))
+    return "gnm", cam(64, 48), ROBOT, 4.0, {}, "5.jpg", 5, False, 1
+
+
+def kitti_huge_png_header(tmp):
+    fx = write_kitti(tmp, frames=N, size=KSIZE)
+    p = fx["seq_dir"] / "image_2" / "000003.png"
+    p.write_bytes(huge_header(p.read_bytes()))
+    return "kitti", KCAM, CAR, None, {}, "000003.png", 3, False, 1
+
+
 def _edit_pose(fx, k: int, index: int, value: str):
     lines = fx["pose_file"].read_text().splitlines()
     parts = lines[k].split()
@@ -90,8 +118,8 @@ def kitti_nonfinite_p2(tmp):
     return "kitti", KCAM, CAR, None, {}, "calib.txt", None, True, 1
 
 
-CASES = [gnm_damaged_jpeg, recon_damaged_jpeg, kitti_nan_rotation, kitti_inf_rotation, kitti_singular_p2,
-         kitti_nonfinite_p2]
+CASES = [gnm_damaged_jpeg, recon_damaged_jpeg, gnm_huge_jpeg_header, kitti_huge_png_header, kitti_nan_rotation,
+         kitti_inf_rotation, kitti_singular_p2, kitti_nonfinite_p2]
 
 
 def _stage(case, tmp_path):
@@ -180,3 +208,22 @@ def test_velodyne_truth_reads_calib_through_the_same_checked_parser(tmp_path):
     _edit_p2(fx, ["0"] * 12)
     with pytest.raises(InputError, match="singular"):
         read_kitti_calib(fx["seq_dir"] / "calib.txt")
+
+
+@pytest.mark.parametrize("codec", ["jpeg", "png"])
+def test_a_header_claiming_a_huge_image_is_refused_before_anything_is_decoded(codec, monkeypatch):
+    """Memory stays bounded by the expected size: a 60000^2 claim (10 GB as RGB) never reaches the
+    decoder, with or without an expected size (the first frame of a source sets it)."""
+    import exaug.stages.ingest_common as ic
+
+    img = frame_image(1, (64, 48))
+    ok, buf = cv2.imencode(".jpg" if codec == "jpeg" else ".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    data = huge_header(buf.tobytes(), 60000, 60000)
+    monkeypatch.setattr(ic, "imdecode_messages", lambda *a: pytest.fail("the decoder was called"))
+    with pytest.raises(InputError, match="header declaring 60000x60000") as ei:
+        decode_rgb(data, codec, "f.img", 7)
+    assert "f.img" in str(ei.value) and ei.value.frame == 7
+    with pytest.raises(InputError, match="64x48 px .*declaring 60000x60000"):
+        decode_rgb(data, codec, "f.img", 7, size=(64, 48))
+    with pytest.raises(InputError, match="header declaring 60000x60000"):
+        ic.image_size(data, codec, "f.img", 0)
