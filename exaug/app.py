@@ -41,6 +41,7 @@ from exaug.pipeline.executors import make_executor
 from exaug.pipeline.manifests import ManifestError, RunManifest, load_run, validate
 from exaug.pipeline.runner import Input, Stage, format_skips, run_stage, summary_table
 from exaug.pipeline.stores import CLOUDS_DIR, DEPTH_DIR, EPISODES_DIR, shard_path
+from exaug.stages.ingest import ingest_options
 
 #: Under a run's out: the true-view shards of its evaluation datasets (stages/truth_views.py).
 TRUTH_DIR = "truth"
@@ -100,7 +101,7 @@ def render_params(run: RunManifest, schema: dict) -> dict:
 def dataset_config(ds) -> dict:
     """What ingest needs of a dataset manifest (all of it is fingerprinted)."""
     return {"format": ds.format, "name": ds.name, "rate": ds.rate, "robot": ds.robot, "camera": ds.camera,
-            "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in ds.options.items()}}
+            "options": ingest_options(ds.options)}
 
 
 def build_plan(run: RunManifest, device: str = "cpu") -> Plan:

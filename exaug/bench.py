@@ -24,6 +24,7 @@ BENCHES = {
     "cameras": "exaug.pipeline.cameras:bench",
     "synth": "exaug.stages.synth:bench",
     "ingest": "exaug.stages.ingest_bench:bench",
+    "ingest_damage": "exaug.stages.ingest_bench:damage_bench",
     "depth": "exaug.stages.depth:bench",
     "splat": "exaug.pipeline.splat:bench",
     "viewsynth": "exaug.pipeline.viewsynth:bench",

@@ -509,6 +509,8 @@ DATASET_SCHEMA = {
     "lens": Field("choice", default="front", choices=("front", "rear")),
     # pairing window for the trainer (frames); GS/RECON 12, KITTI 2 in the paper
     "pair_window": Field("int", check=_positive),
+    # a sha256sum list of source files that ingest verifies (stages/source_checksums.py)
+    "checksums": Field("path"),
 }
 
 
@@ -558,6 +560,8 @@ def load_dataset(path: str | Path) -> DatasetManifest:
         raise ManifestError(path, "rate", f"missing required key for format {d['format']}: the frame rate (Hz) "
                             "is not stored in the files")
     options = {k: d[k] for k in ("sequences", "split", "split_dir", "image_kind", "lens", "pair_window")}
+    if d["checksums"] is not None:
+        options["checksums"] = d["checksums"]
     return DatasetManifest(
         name=check_name(d["name"] or path.stem, path, "name"), format=d["format"], source=d["source"], rate=d["rate"],
         robot=robot, camera=camera, file=path, synth=synth, options=options,

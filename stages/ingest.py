@@ -60,7 +60,7 @@ from exaug.pipeline.manifests import (
 )
 from exaug.pipeline.runner import Input, PartResult, Stage
 from exaug.pipeline.schemas import SERIES, empty_series
-from exaug.stages import ingest_gnm, ingest_gs, ingest_kitti, ingest_recon
+from exaug.stages import ingest_gnm, ingest_gs, ingest_kitti, ingest_recon, source_checksums
 from exaug.stages.ingest_common import (
     apply_camera_ops,
     apply_image_ops,
@@ -115,6 +115,7 @@ class IngestStage(Stage):
         if fmt not in READERS:
             raise StageError(f"ingest: unknown format {fmt!r}; expected one of {', '.join(READERS)}")
         self._listing = None
+        self._checksums = None
 
     # --- sources -------------------------------------------------------------
 
@@ -164,10 +165,20 @@ class IngestStage(Stage):
                 extra={"source": ref.rel, "split": ref.split, "episodes": []},
             )
 
+    def checksums(self) -> dict[str, str] | None:
+        """The ``options.checksums`` list (:mod:`exaug.stages.source_checksums`), read once per process."""
+        path = (self.config.get("options") or {}).get("checksums")
+        if path and self._checksums is None:
+            self._checksums = source_checksums.read_checksums(path)
+        return self._checksums if path else None
+
     def _process(self, ref, work: Path) -> PartResult:
         p = self.params
         src = self.reader.open_source(self.src, ref, self._reader_config())
         n = src.n
+        table = self.checksums()
+        files_verified = 0 if table is None else source_checksums.verify_source(
+            self.src, ref.rel, table, str(self.config["options"]["checksums"]), frames=n)
         skipped: list[dict] = []
         bad = np.zeros(n, bool)
         for issue in sorted(src.issues, key=lambda i: i.frame):
@@ -232,6 +243,8 @@ class IngestStage(Stage):
         assert n_bad + dropped == frames_skipped, (n_bad, dropped, frames_skipped)  # every frame accounted for
         counts = {"frames_in": n, "frames_out": frames_out, "frames_skipped": frames_skipped, "frames_bad": n_bad,
                   "sources_in": 1, "sources_skipped": 0, "episodes_out": len(cl.episodes), **cl.counts}
+        if table is not None:
+            counts["files_verified"] = files_verified
         extra = {
             "source": ref.rel, "split": ref.split, "truth_id": truth_id,
             "episodes": [[int(a), int(b)] for a, b in cl.episodes], "native_camera": src.camera,
@@ -387,12 +400,26 @@ def working_camera(native: dict, ops: list) -> dict:
 # Building the stage from the command line or a dataset manifest
 
 
+def ingest_options(options: dict) -> dict:
+    """A dataset's options as the stage's config holds them (all of it is fingerprinted): paths as
+    strings, and a ``checksums`` list (absolute) with the sha256 of its content beside it, since
+    the list's content, not only its path, decides whether an earlier ingest still holds."""
+    opts = {k: (str(v) if isinstance(v, Path) else v) for k, v in options.items()}
+    if opts.get("checksums") is None:
+        opts.pop("checksums", None)  # absent, not None: ingests without a list keep their fingerprint
+    else:
+        opts["checksums"] = str(Path(opts["checksums"]).resolve())
+        opts["checksums_sha256"] = source_checksums.digest(source_checksums.read_checksums(opts["checksums"]))
+    return opts
+
+
 def stage_from_args(fmt: str, src: Path, out: Path, camera: dict, robot: dict, rate: float | None,
                     name: str | None = None, options: dict | None = None, params: dict | None = None,
                     producer: Stage | None = None) -> IngestStage:
     opts = {"sequences": None, "split": "all", "split_dir": None, "image_kind": "auto", "lens": "front",
             "pair_window": None}
-    opts.update({k: (str(v) if isinstance(v, Path) else v) for k, v in (options or {}).items()})
+    opts.update(options or {})
+    opts = ingest_options(opts)
     if fmt in ("recon", "gnm") and rate is None:
         raise StageError(f"ingest: format {fmt} stores no timestamps; give the frame rate (--rate HZ or the "
                          "dataset manifest's rate)")
@@ -408,10 +435,11 @@ def stage_from_args(fmt: str, src: Path, out: Path, camera: dict, robot: dict, r
 
 
 def stage_from_manifest(path: Path, out: Path, params: dict | None = None, producer: Stage | None = None,
-                        src: Path | None = None) -> IngestStage:
+                        src: Path | None = None, checksums: Path | None = None) -> IngestStage:
     ds = load_dataset(path)
+    options = dict(ds.options, checksums=checksums) if checksums is not None else ds.options
     return stage_from_args(ds.format, src or ds.source, out, ds.camera, ds.robot, ds.rate, name=ds.name,
-                           options=ds.options, params=params, producer=producer)
+                           options=options, params=params, producer=producer)
 
 
 @click.command("ingest")
@@ -433,6 +461,9 @@ def stage_from_manifest(path: Path, out: Path, params: dict | None = None, produ
               help="GS: raw dual-fisheye frames or cropped front fisheye (auto: from the image size).")
 @click.option("--lens", type=click.Choice(["front", "rear"]), default="front", show_default=True,
               help="GS raw frames: which lens to keep.")
+@click.option("--checksums", type=click.Path(dir_okay=False, path_type=Path),
+              help="A sha256sum list of source files (paths relative to --src): each source's listed files "
+                   "are verified before its frames are decoded.")
 @click.option("--width", type=int, default=416, show_default=True, help="Working width (px).")
 @click.option("--height", type=int, default=128, show_default=True, help="Working height (px).")
 @click.option("--min-episode-frames", type=int, default=8, show_default=True,
@@ -443,14 +474,14 @@ def stage_from_manifest(path: Path, out: Path, params: dict | None = None, produ
 @overwrite_option
 @handle_errors
 def ingest_cmd(manifest, fmt, src, out, camera, robot, rate, name, sequences, split, split_dir, image_kind,
-                lens, width, height, min_episode_frames, on_error, workers, overwrite):
+                lens, checksums, width, height, min_episode_frames, on_error, workers, overwrite):
     """Ingest a GS / RECON / KITTI / GNM-format dataset into an episode store."""
     from exaug.pipeline.executors import make_executor
     from exaug.pipeline.runner import format_skips, run_stage, summary_table
 
     params = {"width": width, "height": height, "min_episode_frames": min_episode_frames}
     if manifest is not None:
-        stage = stage_from_manifest(manifest, out, params=params, src=src)
+        stage = stage_from_manifest(manifest, out, params=params, src=src, checksums=checksums)
     else:
         if fmt is None or src is None:
             raise click.UsageError("give --manifest DATASET.yaml, or --format and --src")
@@ -460,7 +491,7 @@ def ingest_cmd(manifest, fmt, src, out, camera, robot, rate, name, sequences, sp
         rob = load_robot(robot) if robot else default_source_robot(fmt)
         options = {"sequences": [s.strip() for s in sequences.split(",") if s.strip()] if sequences else None,
                    "split": split, "split_dir": str(split_dir.resolve()) if split_dir else None,
-                   "image_kind": image_kind, "lens": lens}
+                   "image_kind": image_kind, "lens": lens, "checksums": checksums}
         stage = stage_from_args(fmt, src, out, cam, rob,
                                 rate if rate is not None else DEFAULT_RATES.get(fmt), name=name, options=options,
                                 params=params)

@@ -156,3 +156,47 @@ def bench(frames: int = 150, files: int = 4, workers: int = 2) -> dict:
             out[f"ingest_{fmt}_cpu_ms_per_frame_{workers}w"] = round(1e3 * cpu / m, 2)
         out["load_average_1min"] = round(os.getloadavg()[0], 2)
         return out
+
+
+def damage_bench(trials: int = 60, seed: int = 0) -> dict:
+    """What ingest's strict decode catches of damage inside a JPEG's entropy-coded data, on a
+    GS-size frame (the bench texture, 1280x720, quality 90; SOI, tables, SOS and EOI intact, so
+    only the decoder can tell).  JPEG has no checksum: a change the decoder cannot notice passes.
+
+    Per damage kind (``bitflip``: one bit; ``zero64`` / ``zero512``: a run of 64 / 512 bytes set
+    to zero), ``trials`` positions drawn with ``seed``: ``ingest_damage_<kind>_caught`` the share
+    refused (InputError), and of those not refused ``_missed_wrong_px_mean`` / ``_max`` the share
+    of pixels more than 8 grey levels off the intact decode (the harm that passes).
+    """
+    import cv2
+
+    from exaug.pipeline.errors import InputError
+    from exaug.stages.ingest_common import decode_rgb
+
+    img = _bench_texture((1280, 720), 1)
+    jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    ref = decode_rgb(jpeg, "jpeg", "bench.jpg", 0).astype(np.int16)
+    sos = jpeg.index(b"\xff\xda")
+    start, end = sos + 2 + int.from_bytes(jpeg[sos + 2:sos + 4], "big"), len(jpeg) - 2
+    rng = np.random.default_rng(seed)
+    out: dict = {"ingest_damage_trials": trials, "ingest_damage_jpeg_bytes": len(jpeg)}
+    for kind, run in (("bitflip", 0), ("zero64", 64), ("zero512", 512)):
+        caught, wrong = 0, []
+        for _ in range(trials):
+            b = bytearray(jpeg)
+            if run == 0:
+                i = int(rng.integers(start, end))
+                b[i] ^= 1 << int(rng.integers(0, 8))
+            else:
+                i = int(rng.integers(start, end - run))
+                b[i:i + run] = bytes(run)
+            try:
+                got = decode_rgb(bytes(b), "jpeg", "bench.jpg", 0, size=(1280, 720))
+            except InputError:
+                caught += 1
+                continue
+            wrong.append(float(np.mean(np.abs(got.astype(np.int16) - ref).max(axis=2) > 8)))
+        out[f"ingest_damage_{kind}_caught"] = caught / trials
+        out[f"ingest_damage_{kind}_missed_wrong_px_mean"] = float(np.mean(wrong)) if wrong else 0.0
+        out[f"ingest_damage_{kind}_missed_wrong_px_max"] = float(np.max(wrong)) if wrong else 0.0
+    return out
