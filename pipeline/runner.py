@@ -390,9 +390,45 @@ def _own_dir(path: Path, label: str) -> Path:
     return path
 
 
+def _process_state(pid: str) -> str | None:
+    """The state letter of process ``pid`` on this machine (R, S, D, T stopped, t traced, Z), or
+    None where it cannot be read (no such process, another machine's PID, no /proc)."""
+    try:
+        stat_line = Path(f"/proc/{int(pid)}/stat").read_text()
+    except (OSError, ValueError):
+        return None
+    return stat_line.rsplit(")", 1)[-1].split()[0]
+
+
+def _wait_for_lock(fd: int, holder: str, out: Path, lock: Path, label: str, stopped_grace_s: float) -> None:
+    """Wait for the lock on ``fd``; an OutputError when its holder has been stopped (SIGSTOP, a
+    debugger) for ``stopped_grace_s``: a stopped writer never finishes, and waiting on it would
+    hang this run with no word of why."""
+    import fcntl
+
+    stopped_since = None
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            pass
+        state = _process_state(holder)
+        if state in ("T", "t"):
+            stopped_since = stopped_since or time.monotonic()
+            if time.monotonic() - stopped_since >= stopped_grace_s:
+                raise OutputError(f"{label}: {out} is locked by PID {holder} (lock {lock}), which is stopped "
+                                  f"(state {state}) and cannot finish; resume it (kill -CONT {holder}) or end it, "
+                                  "then run again")
+        else:
+            stopped_since = None
+        time.sleep(0.2)
+
+
 @contextlib.contextmanager
-def output_lock(out: Path, label: str):
-    """Hold the exclusive lock of output ``out`` (``.NAME.lock`` beside it); wait while another holds it.
+def output_lock(out: Path, label: str, stopped_grace_s: float = 10.0):
+    """Hold the exclusive lock of output ``out`` (``.NAME.lock`` beside it); wait while another holds it,
+    unless the holder is a process of this machine that stays stopped for ``stopped_grace_s``.
 
     The lock file is left in place: removing it would let a third writer lock a new file
     while a second still waits on the old one.  It is opened without following a link and
@@ -422,7 +458,7 @@ def output_lock(out: Path, label: str):
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
             print(f"{label}: {out} is being written by PID {holder} (lock {lock}); waiting for it to finish",
                   file=sys.stderr, flush=True)
-            fcntl.flock(fd, fcntl.LOCK_EX)
+            _wait_for_lock(fd, holder, out, lock, label, stopped_grace_s)
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield

@@ -389,3 +389,35 @@ def test_a_frame_file_that_is_not_a_regular_file_is_refused_without_reading_it(t
                                     "--rate", "4"])
     refused(res, 1, f"{jpg} frame 0", "a readable JPEG file (a regular file), got a")
     assert not (tmp_path / "o.zarr").exists()
+
+
+def test_a_writer_waiting_on_a_stopped_lock_holder_stops_naming_its_pid(tmp_path):
+    """A second writer does not hang behind a holder that is stopped (SIGSTOP): it gives up after
+    the grace time naming the PID and how to resume it, and the output is not touched."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from exaug.pipeline.errors import OutputError
+    from exaug.pipeline.runner import output_lock
+
+    out = tmp_path / "x.zarr"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from pathlib import Path; from exaug.pipeline.runner import output_lock\n"
+        f"with output_lock(Path({str(out)!r}), 'holder'):\n"
+        "    print('locked', flush=True); time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        os.kill(holder.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        with pytest.raises(OutputError, match=rf"locked by PID {holder.pid} .* stopped .*kill -CONT {holder.pid}"):
+            with output_lock(out, "second", stopped_grace_s=1.0):
+                pytest.fail("took a lock that a stopped process holds")
+        assert time.monotonic() - t0 < 10
+        assert not out.exists()
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    with output_lock(out, "third", stopped_grace_s=1.0):  # the holder's death released it
+        pass
