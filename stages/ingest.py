@@ -62,6 +62,7 @@ from exaug.pipeline.runner import Input, PartResult, Stage
 from exaug.pipeline.schemas import SERIES, empty_series
 from exaug.stages import ingest_gnm, ingest_gs, ingest_kitti, ingest_recon, source_checksums
 from exaug.stages.ingest_common import (
+    allocated_memmap,
     apply_camera_ops,
     apply_image_ops,
     clean_episodes,
@@ -197,7 +198,7 @@ class IngestStage(Stage):
         W, H = p["width"], p["height"]
 
         # Decode and convert every usable frame.  Rows of rgb.npy are source frame indices.
-        rgb = np.lib.format.open_memmap(work / RGB_FILE, mode="w+", dtype=np.uint8, shape=(n, H, W, 3))
+        rgb = allocated_memmap(work / RGB_FILE, np.uint8, (n, H, W, 3))
         for k in range(n):
             if bad[k]:
                 continue
@@ -276,7 +277,7 @@ class IngestStage(Stage):
             raise InputError(path, f"true depth of shape {want} (one native-size map per source frame), got "
                              f"{depth.shape}", frames=src.n)
         W, H = self.params["width"], self.params["height"]
-        out = np.lib.format.open_memmap(work / DEPTH_FILE, mode="w+", dtype=np.float16, shape=(len(rows), H, W))
+        out = allocated_memmap(work / DEPTH_FILE, np.float16, (len(rows), H, W))
         for i, k in enumerate(rows.tolist()):
             out[i] = apply_image_ops(np.asarray(depth[k]), ops, nearest=True)
         out.flush()

@@ -65,6 +65,26 @@ def read_frame_file(path: Path, what: str, frame: int | None) -> bytes:
             raise InputError(path, f"{what}: {e.strerror or e}", frame=frame) from None
 
 
+def allocated_memmap(path: Path, dtype, shape: tuple) -> np.ndarray:
+    """``np.lib.format.open_memmap(path, "w+", dtype, shape)`` with its blocks allocated up front.
+
+    A memory map over a sparse file on a full disk does not fail on a write: the kernel kills the
+    process with SIGBUS ("Bus error") when a page cannot be stored.  ``posix_fallocate`` reserves
+    every block first, so a full disk is an OSError (ENOSPC) naming ``path``, reported in one
+    line like any other write."""
+    arr = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+    try:
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+        finally:
+            os.close(fd)
+    except OSError as e:
+        del arr
+        raise OSError(e.errno, e.strerror, str(path)) from None
+    return arr
+
+
 def is_hidden(name: str) -> bool:
     """Names starting with ``_`` or ``.`` are ours (``_truth``) or the OS's, never source data."""
     return name.startswith(("_", "."))

@@ -147,6 +147,32 @@ def test_disk_full_while_writing_is_one_line_naming_the_path_and_nothing_is_publ
     assert str(tmp_path) in line  # the chunk file being written
     assert not out.exists()
 
+def test_disk_full_under_ingests_memory_maps_is_one_line_not_a_bus_error(tmp_path, monkeypatch):
+    """Ingest's per-source arrays are memory maps; on a full disk a sparse map dies of SIGBUS at
+    the first page the kernel cannot store.  Their blocks are reserved first, so the full disk
+    surfaces at the reservation: one line naming the file."""
+    import os
+
+    import exaug.stages.ingest_common as ic
+
+    def full(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ic.os, "posix_fallocate", full)
+    src = tmp_path / "src"
+    write_recon(src, frames=N)
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump(ROBOT))
+    out = tmp_path / "r.zarr"
+    line = _one_line_error(CliRunner().invoke(main, _ingest_args(tmp_path, src, robot, out)), 1)
+    assert "disk is full" in line and "rgb.npy" in line, line
+    assert not out.exists()
+    monkeypatch.undo()
+    arr = ic.allocated_memmap(tmp_path / "a.npy", np.uint8, (64, 1024))
+    st = os.stat(tmp_path / "a.npy")
+    assert st.st_blocks * 512 >= st.st_size >= arr.nbytes  # every block reserved, none left sparse
+
+
 
 # ----------------------------------------------------------------------------
 # A damaged chunk (same size: the file manifest's sizes pass, the decoder does not)
