@@ -135,10 +135,16 @@ def list_sources(src: Path, options: dict, dataset: str = "") -> tuple[list[Sour
     splits = _split_files(options, dataset)
     split_of: dict[str, str] = {}
     for s, f in splits.items():
-        for line in f.read_text().splitlines():
+        for i, line in enumerate(f.read_text().splitlines(), 1):
             name = line.strip()
-            if name:
-                split_of.setdefault(name, s)
+            if not name:
+                continue
+            # a trajectory is a folder of the dataset root: a name that is a path could reach a
+            # folder outside --src, which the input fingerprint does not cover
+            if "/" in name or "\\" in name or name in (".", "..") or "\x00" in name:
+                raise InputError(f, f"line {i}: a trajectory folder name of the dataset root (no '/', "
+                                 f"'..'), got {name[:80]!r}", frames=0)
+            split_of.setdefault(name, s)
     want = options.get("split") or "all"
     if want == "all":
         names = present

@@ -421,3 +421,25 @@ def test_a_writer_waiting_on_a_stopped_lock_holder_stops_naming_its_pid(tmp_path
         holder.wait()
     with output_lock(out, "third", stopped_grace_s=1.0):  # the holder's death released it
         pass
+
+
+@pytest.mark.parametrize("entry", ["../outside", "a/../../outside", "/tmp/abs", ".."])
+def test_a_split_entry_that_is_a_path_is_refused_and_nothing_outside_src_is_read(tmp_path, entry):
+    """traj_names.txt names trajectory folders of the dataset root; an entry that is a path would
+    ingest a folder outside --src that the input fingerprint does not cover."""
+    from fixtures_formats import write_gnm_traj, write_splits
+
+    data = tmp_path / "gnm"
+    write_gnm_traj(data, "t0", frames=6)
+    write_gnm_traj(tmp_path, "outside", frames=6, seed=1)
+    write_splits(tmp_path / "splits", "gnm", train=["t0", entry], test=[])
+    cam = tmp_path / "cam.yaml"
+    cam.write_text(yaml.safe_dump({"model": "pinhole", "width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 32.0,
+                                   "cy": 24.0, "mount": {"xyz": [0.0, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}}))
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump({"radius": 0.2, "v_max": 2.0, "w_max": 1.5}))
+    res = CliRunner().invoke(main, ["ingest", "--format", "gnm", "--src", str(data), "--out", str(tmp_path / "g.zarr"),
+                                    "--camera", str(cam), "--robot", str(robot), "--rate", "4", "--split", "train",
+                                    "--split-dir", str(tmp_path / "splits"), "--name", "gnm"])
+    refused(res, 1, "traj_names.txt", "line 2", "a trajectory folder name")
+    assert not (tmp_path / "g.zarr").exists()
