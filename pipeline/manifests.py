@@ -364,9 +364,25 @@ CAMERA_MODEL_PARAMS: dict[str, tuple[tuple[str, ...], dict[str, Any]]] = {
                      "ellipse": None}),
 }
 
+#: Bounds no real camera comes near; values beyond them are typos or attacks (fx = 1e-300 renders
+#: all-black shards; a 200000^2 camera asks the render for 160 GB).
+MAX_CAMERA_SIDE = 16384
+MAX_CAMERA_PIXELS = 1 << 26  # also the largest image ingest decodes (stages/ingest_common)
+FOCAL_RANGE_PX = (1e-3, 1e6)
+
+
+def _side(x) -> str | None:
+    return None if 0 < x <= MAX_CAMERA_SIDE else f"an integer in 1..{MAX_CAMERA_SIDE} (px)"
+
+
+def _focal(x) -> str | None:
+    lo, hi = FOCAL_RANGE_PX
+    return None if lo <= x <= hi else f"a focal length in [{lo:g}, {hi:g}] px"
+
+
 _CAMERA_PARAM_CHECKS: dict[str, Callable[[Any], str | None]] = {
-    "fx": _positive,
-    "fy": _positive,
+    "fx": _focal,
+    "fy": _focal,
     "max_theta": _positive,
     "lens_radius": _positive,
     # A cropped or resized learned camera may have a range outside the network's (0, 1).
@@ -381,8 +397,8 @@ def camera_schema(model: str) -> dict[str, Field]:
     schema = {
         "model": Field("choice", required=True, choices=tuple(CAMERA_MODEL_PARAMS)),
         "name": Field("str"),
-        "width": Field("int", required=True, check=_positive),
-        "height": Field("int", required=True, check=_positive),
+        "width": Field("int", required=True, check=_side),
+        "height": Field("int", required=True, check=_side),
         "mount": Field("mapping", default={}),
         "description": Field("str"),
     }
@@ -413,6 +429,14 @@ def validate_camera(data: Any, file=None, base: Path | None = None, prefix: str 
                             f"expected a camera model, one of {', '.join(CAMERA_MODEL_PARAMS)}; got {model!r}")
     out = validate(data, camera_schema(model), file, base, prefix)
     out["mount"] = validate(out["mount"] or {}, MOUNT_SCHEMA, file, base, prefix + "mount.")
+    if out["width"] * out["height"] > MAX_CAMERA_PIXELS:
+        raise ManifestError(file, prefix + "width", f"a camera of at most {MAX_CAMERA_PIXELS} pixels, got "
+                            f"{out['width']}x{out['height']}")
+    for p, side in (("cx", "width"), ("cy", "height"), ("cx_rear", "width"), ("cy_rear", "height")):
+        # a principal point may lie outside a cropped image, but not a hundred images away
+        if out.get(p) is not None and abs(out[p]) > 100 * out[side]:
+            raise ManifestError(file, prefix + p, f"a principal point within 100 image {side}s of the image, "
+                                f"got {out[p]!r}")
     if model == "learned":
         for p in ("slopes", "widths", "sx", "sy"):
             if out[p] is None:

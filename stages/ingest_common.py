@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from exaug.pipeline.errors import InputError
+from exaug.pipeline.manifests import MAX_CAMERA_PIXELS
 
 JPEG_SOI = b"\xff\xd8"
 JPEG_EOI = b"\xff\xd9"
@@ -270,10 +271,10 @@ def decode_rgb(data: bytes, codec: str, file: str, frame: int | None,
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-#: The largest image ingest decodes: 2^26 pixels (8192 x 8192; 192 MiB as RGB).  A header that
-#: claims more is refused before the decoder allocates for it (a 30000^2 JPEG header would make
-#: it allocate 2.5 GB); no camera of the supported datasets comes near.
-MAX_IMAGE_PIXELS = 1 << 26
+#: The largest image ingest decodes: the largest camera a manifest may describe, 2^26 pixels
+#: (8192 x 8192; 192 MiB as RGB).  A header that claims more is refused before the decoder
+#: allocates for it (a 30000^2 JPEG header would make it allocate 2.5 GB).
+MAX_IMAGE_PIXELS = MAX_CAMERA_PIXELS
 
 _JPEG_SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
 

@@ -60,6 +60,19 @@ def test_an_unsafe_camera_name_is_a_manifest_error(name, tmp_path):
     assert ei.value.key == "name" and str(p) in str(ei.value)
 
 
+@pytest.mark.parametrize("edit,key", [({"fx": 1e-300}, "fx"), ({"fy": 1e9}, "fy"), ({"cx": 1e308}, "cx"),
+                                      ({"cy": -1e6}, "cy"), ({"width": 200000}, "width"),
+                                      ({"width": 16000, "height": 16000}, "width")])
+def test_a_camera_no_real_lens_has_is_a_manifest_error_naming_the_key(edit, key, tmp_path):
+    """fx = 1e-300 or cx = 1e308 would render all-black shards with exit 0; a 200000^2 camera would
+    end in an allocation traceback."""
+    p = tmp_path / "cam.yaml"
+    p.write_text(yaml.safe_dump(dict(CAMERA, **edit)))
+    with pytest.raises(ManifestError) as ei:
+        load_camera(p)
+    assert ei.value.key == key and str(p) in str(ei.value)
+
+
 def test_safe_names_and_every_shipped_manifest_still_load():
     for p in sorted((MANIFESTS / "cameras").glob("*.yaml")):
         load_camera(p)
