@@ -377,7 +377,7 @@ def _side(x) -> str | None:
 
 def _focal(x) -> str | None:
     lo, hi = FOCAL_RANGE_PX
-    return None if lo <= x <= hi else f"a focal length in [{lo:g}, {hi:g}] px"
+    return None if lo <= x <= hi else f"a positive focal length in [{lo:g}, {hi:g}] px"
 
 
 _CAMERA_PARAM_CHECKS: dict[str, Callable[[Any], str | None]] = {
