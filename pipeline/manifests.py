@@ -909,7 +909,12 @@ def load_run(path: str | Path, extra_cameras: list[str | Path] = ()) -> RunManif
             raise ManifestError(path, f"target_cameras[{i}]", f"expected an existing camera manifest, {rel!r} does not exist")
         if p in cam_files:
             continue
-        cams.append(load_camera(p))
+        cam = load_camera(p)
+        clash = next((f for c, f in zip(cams, cam_files) if c["name"] == cam["name"]), None)
+        if clash is not None:  # shards are named by camera: the second would replace the first's
+            raise ManifestError(path, f"target_cameras[{i}]", f"expected distinct camera names; {p} and {clash} "
+                                f"are both named {cam['name']!r}")
+        cams.append(cam)
         cam_files.append(p)
     depth = validate(d["depth"], DEPTH_SCHEMA, path, base, "depth.")
     params = d["params"] or {}

@@ -237,3 +237,17 @@ def test_a_damaged_chunk_read_by_a_command_is_one_line_exit_1(tmp_path):
     line = _one_line_error(r, 1)
     assert str(store) in line and "data/rgb" in line and "cannot be decoded" in line
     assert not (tmp_path / "d.zarr").exists()
+
+
+def test_two_target_cameras_with_one_name_are_refused_naming_both(tmp_path):
+    """Shards are named by camera: a second camera of the same name would silently replace the first."""
+    for f, fx in (("a.yaml", 30.0), ("b.yaml", 40.0)):
+        (tmp_path / f).write_text(yaml.safe_dump(dict(CAMERA, fx=fx, name="same")))
+    (tmp_path / "ds.yaml").write_text(yaml.safe_dump({
+        "format": "recon", "source": "raw", "rate": 4.0, "robot": str(MANIFESTS / "robots" / "jackal.yaml"),
+        "camera": str(MANIFESTS / "cameras" / "recon_elp_640.yaml"), "synth": {"seed": 3, "episodes": 1, "frames": 6}}))
+    run = tmp_path / "run.yaml"
+    run.write_text(yaml.safe_dump({"out": "out", "datasets": ["ds.yaml"], "target_cameras": ["a.yaml", "b.yaml"]}))
+    line = _one_line_error(CliRunner().invoke(main, ["run", str(run)]), 2)
+    assert "target_cameras[1]" in line and "a.yaml" in line and "b.yaml" in line and "'same'" in line, line
+    assert not (tmp_path / "out").exists()
