@@ -269,10 +269,16 @@ def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, see
         raise click.UsageError(f"--worlds: unknown kind {bad[0]!r}; expected gs, recon")
     pol_inputs = {}
     for p in policies:
+        # results are filed under the folder's name: a clash would replace another method's
+        label = Path(p).resolve().name
+        if label in BUILTIN or label in pol_inputs:
+            what = f"the built-in {label} controller" if label in BUILTIN else "another --policy folder's"
+            raise click.UsageError(f"--policy {p}: its results would be filed as {label!r}, replacing {what} "
+                                   "results; give the run folder another name")
         f = Path(p) / "model.pt"
         if not f.is_file():
             raise StageError(f"{p}: no model.pt (a finished exaug train run folder)")
-        pol_inputs[Path(p).name] = Input(f)
+        pol_inputs[label] = Input(f)
     settings = {"kinds": list(kinds), "envs_per_kind": int(envs), "trials": int(trials), "seed": int(seed)}
     if route_m is not None:
         settings["route_m"] = {"gs": float(route_m), "recon": float(route_m)}

@@ -40,3 +40,19 @@ def test_navigate_runs_a_policy_and_a_baseline_and_resumes(tmp_path):
     # a second run finds every stage done
     res2 = CliRunner().invoke(navigate_cmd, args)
     assert res2.exit_code == 0 and res2.output.count(": cached") == 3, res2.output
+
+
+def test_a_policy_folder_whose_name_clashes_is_refused_before_anything_runs(tmp_path):
+    """Results are filed under the folder's name: a folder named like a built-in controller, or two
+    folders of one name, would silently replace another method's results."""
+    base = ["--robot", str(shipped_manifest("robots", "vizbot.yaml")),
+            "--camera", str(shipped_manifest("cameras", "vizbot_cam.yaml")), "--out", str(tmp_path / "out")]
+    random_run = _tiny_run(tmp_path / "random")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    twins = [_tiny_run(tmp_path / "a" / "pol"), _tiny_run(tmp_path / "b" / "pol")]
+    for args, words in ((["--policy", str(random_run), "--controller", "random"], "built-in random"),
+                        (["--policy", str(twins[0]), "--policy", str(twins[1])], "another --policy")):
+        res = CliRunner().invoke(navigate_cmd, args + base)
+        assert res.exit_code == 2 and words in res.output and "Traceback" not in res.output, res.output
+    assert not (tmp_path / "out").exists()
