@@ -132,8 +132,15 @@ def raw_fingerprint(path: Path) -> str:
             if name in (STAGE_REPORT, FILES_MANIFEST):
                 continue
             p = Path(root) / name
-            st = p.stat()
             rel = p.relative_to(path).as_posix()
+            try:
+                st = p.stat()
+            except OSError:
+                # a dangling link or a link loop: the link stands for itself here, so that one bad
+                # entry does not abort the whole run; the reader judges it if it reads it
+                target = os.readlink(p) if p.is_symlink() else "unreadable"
+                h.update(f"{rel}\0link\0{target}\n".encode())
+                continue
             h.update(f"{rel}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return h.hexdigest()
 

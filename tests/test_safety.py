@@ -443,3 +443,26 @@ def test_a_split_entry_that_is_a_path_is_refused_and_nothing_outside_src_is_read
                                     "--split-dir", str(tmp_path / "splits"), "--name", "gnm"])
     refused(res, 1, "traj_names.txt", "line 2", "a trajectory folder name")
     assert not (tmp_path / "g.zarr").exists()
+
+
+def test_a_dangling_link_or_a_link_loop_in_a_dataset_costs_only_its_own_source(tmp_path):
+    """One broken link does not abort the whole ingest: the source that holds it is judged by its
+    reader (skipped under --on-error skip, named under fail); a loop beside the sources is ignored."""
+    from fixtures_formats import write_gnm_traj
+
+    src = tmp_path / "src"
+    write_gnm_traj(src, "t0", frames=6)
+    write_gnm_traj(src, "t1", frames=6, seed=1)
+    (src / "t1" / "dangling.jpg").symlink_to(tmp_path / "nonexistent.jpg")
+    (src / "loop").symlink_to("loop")
+    cam = tmp_path / "cam.yaml"
+    cam.write_text(yaml.safe_dump({"model": "pinhole", "width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 32.0,
+                                   "cy": 24.0}))
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump({"radius": 0.2, "v_max": 2.0, "w_max": 1.5}))
+    args = ["ingest", "--format", "gnm", "--src", str(src), "--camera", str(cam), "--robot", str(robot),
+            "--rate", "4", "--min-episode-frames", "2"]
+    res = CliRunner().invoke(main, args + ["--out", str(tmp_path / "skip.zarr"), "--on-error", "skip"])
+    assert res.exit_code == 0 and "skipped [ingest:skip]" in res.output and "t1" in res.output, res.output
+    assert "1 episodes, 6 frames" in res.output, res.output
+    refused(CliRunner().invoke(main, args + ["--out", str(tmp_path / "fail.zarr")]), 1, "t1")
