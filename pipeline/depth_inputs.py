@@ -66,6 +66,9 @@ def frame_partitions(stage, n: int, default: int) -> list[str]:
     every stage's finalize appends the parts in frame order through appenders that write whole zarr
     shards, so the store's bytes are the same for any size.  The key names its range, so parts of a
     killed run with another size are never mistaken for this run's (they are recomputed)."""
+    if n == 0:  # else an empty store would fail later on a derived value (its rate, its pair window)
+        raise StageError(f"{stage.label}: {stage.inputs['episodes'].path} holds no frames: ingest skipped or "
+                         "cleaned away every frame of its sources (its _stage.json lists why)")
     size = int(getattr(stage, "partition_frames", None) or default)
     if size <= 0:
         raise StageError(f"{stage.label}: partition size must be a positive number of frames, got {size}")

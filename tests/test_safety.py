@@ -466,3 +466,16 @@ def test_a_dangling_link_or_a_link_loop_in_a_dataset_costs_only_its_own_source(t
     assert res.exit_code == 0 and "skipped [ingest:skip]" in res.output and "t1" in res.output, res.output
     assert "1 episodes, 6 frames" in res.output, res.output
     refused(CliRunner().invoke(main, args + ["--out", str(tmp_path / "fail.zarr")]), 1, "t1")
+
+
+def test_a_store_with_no_frames_is_refused_by_the_next_stage_saying_so(recon, tmp_path):
+    """Ingest may keep nothing (every episode shorter than --min-episode-frames); the next stage
+    then says that, not something about a rate or a pair window derived from the empty store."""
+    _src, args = recon
+    res = CliRunner().invoke(main, args + ["--rate", "4", "--min-episode-frames", "1000", "--out",
+                                           str(tmp_path / "ep.zarr")])
+    assert res.exit_code == 0 and "0 episodes, 0 frames" in res.output, res.output
+    res = CliRunner().invoke(main, ["depth", "--estimator", "gt", "--episodes", str(tmp_path / "ep.zarr"),
+                                    "--out", str(tmp_path / "d.zarr")])
+    refused(res, 1, str(tmp_path / "ep.zarr"), "holds no frames", "ingest skipped or cleaned away")
+    assert not (tmp_path / "d.zarr").exists()
