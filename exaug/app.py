@@ -209,6 +209,31 @@ def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | N
     return Input(st.out, producer=st)
 
 
+#: In a run's out: which run manifest writes there (exaug run refuses another).
+RUN_CLAIM = "_run.json"
+
+
+def claim_run_out(run: RunManifest, overwrite: bool) -> None:
+    """Record ``run``'s manifest as the owner of its out, or refuse (exit 2) where another run
+    manifest owns it: the stages' outputs are named by dataset and camera, not by manifest, so a
+    second manifest with the same names would replace the first's shards and policies, each run
+    rebuilding what the other wrote.  ``--overwrite`` hands the out over to this manifest."""
+    from exaug.pipeline.errors import OutputError
+
+    claim = run.out / RUN_CLAIM
+    mine = {"manifest": str(run.file)}
+    if claim.is_file() and not overwrite:
+        try:
+            owner = json.loads(claim.read_text()).get("manifest")
+        except (OSError, ValueError, AttributeError):
+            owner = None
+        if owner is not None and owner != mine["manifest"]:
+            raise OutputError(f"{run.out} holds the outputs of run manifest {owner}; {run.file} writing there would "
+                              "replace them: give it another out, or --overwrite to hand the folder over to it")
+    run.out.mkdir(parents=True, exist_ok=True)
+    claim.write_text(json.dumps(mine) + "\n")
+
+
 @click.command("run")
 @click.argument("run_manifest", type=click.Path(dir_okay=False))
 @click.option("--camera", "cameras", multiple=True, type=click.Path(dir_okay=False),
@@ -224,6 +249,7 @@ def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
     """Run the whole DAG of RUN_MANIFEST; finished stages are cache hits."""
     run = load_run(run_manifest, extra_cameras=cameras)
     plan = build_plan(run, device=device)
+    claim_run_out(run, overwrite)
     executor = make_executor(workers)
     outcomes = []
     try:

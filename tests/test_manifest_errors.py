@@ -251,3 +251,23 @@ def test_two_target_cameras_with_one_name_are_refused_naming_both(tmp_path):
     line = _one_line_error(CliRunner().invoke(main, ["run", str(run)]), 2)
     assert "target_cameras[1]" in line and "a.yaml" in line and "b.yaml" in line and "'same'" in line, line
     assert not (tmp_path / "out").exists()
+
+
+def test_a_second_run_manifest_into_one_out_is_refused_unless_overwrite(tmp_path):
+    """Outputs are named by dataset and camera, not by manifest: two manifests sharing one out would
+    replace each other's shards, each rebuilding what the other wrote."""
+    (tmp_path / "ds.yaml").write_text(yaml.safe_dump({
+        "format": "recon", "source": "raw", "rate": 4.0, "robot": str(MANIFESTS / "robots" / "jackal.yaml"),
+        "camera": str(MANIFESTS / "cameras" / "recon_elp_640.yaml"), "synth": {"seed": 3, "episodes": 1, "frames": 6}}))
+    for name in ("a.yaml", "b.yaml"):
+        (tmp_path / name).write_text(yaml.safe_dump({"out": "out", "datasets": ["ds.yaml"]}))
+    first = CliRunner().invoke(main, ["run", str(tmp_path / "a.yaml"), "--only", "synth"])
+    assert first.exit_code == 0, first.output
+    before = sorted(p.name for p in (tmp_path / "out").iterdir())
+    line = _one_line_error(CliRunner().invoke(main, ["run", str(tmp_path / "b.yaml"), "--only", "synth"]), 2)
+    assert "a.yaml" in line and "b.yaml" in line and "--overwrite" in line, line
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == before
+    again = CliRunner().invoke(main, ["run", str(tmp_path / "a.yaml"), "--only", "synth"])
+    assert again.exit_code == 0, again.output
+    took = CliRunner().invoke(main, ["run", str(tmp_path / "b.yaml"), "--only", "synth", "--overwrite"])
+    assert took.exit_code == 0, took.output

@@ -373,8 +373,9 @@ def test_depth_train_refuses_its_input_store_and_a_folder_with_a_users_model(rec
 def test_a_frame_file_that_is_not_a_regular_file_is_refused_without_reading_it(tmp_path, kind):
     import os
 
-    from exaug.pipeline.manifests import validate_camera
     from fixtures_formats import write_gnm_traj
+
+    from exaug.pipeline.manifests import validate_camera
 
     src = tmp_path / "src"
     t = write_gnm_traj(src, "traj", frames=6)
