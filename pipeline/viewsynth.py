@@ -177,6 +177,33 @@ def _kernel_refusal(depth, rgb, source, lenses) -> str | None:
     return None
 
 
+def offpath_offsets(frames, lateral: float, yaw: float, seed: int = 0) -> np.ndarray:
+    """Off-path offsets (n, 3) [dx = 0 m, dy m, dyaw rad] of global frame indices ``frames``: the
+    pose of the robot whose camera an off-path view is rendered from, in the recorded robot frame
+    (x forward, y left; yaw counter-clockwise).  dy ~ U(-lateral, lateral), dyaw ~ U(-yaw, yaw),
+    drawn from ``(seed, frame)`` alone: the same for a frame in every partition, process and run."""
+    out = np.zeros((len(frames), 3))
+    for k, f in enumerate(frames):
+        rng = np.random.default_rng((int(seed), 0x0FF9A7, int(f)))
+        out[k, 1] = rng.uniform(-lateral, lateral)
+        out[k, 2] = rng.uniform(-yaw, yaw)
+    return out
+
+
+def offset_lenses(lenses, offset):
+    """``lenses`` (``target_lenses``) of a camera on a robot at planar ``offset`` [dx, dy, dyaw]
+    in the recorded robot frame: each lens mount becomes T(offset) @ mount (the lens masks are
+    the same: they depend on the intrinsics only).  Portable sin/cos and a fixed-order product, so
+    the mounts, and the rendered bytes, do not depend on the CPU."""
+    from exaug.pipeline.cameras import _compose, _rz
+
+    dx, dy, dyaw = (float(v) for v in offset)
+    T = np.eye(4)
+    T[:3, :3] = _rz(dyaw)
+    T[:2, 3] = (dx, dy)
+    return [(lens._replace(mount=_compose(T, lens.mount.numpy())), mask) for lens, mask in lenses]
+
+
 def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
     """RGB frames [a, b) at the depth images' size (cv2 INTER_AREA when they differ)."""
     rgb = es.read_frames("rgb", a, b)
@@ -191,14 +218,17 @@ def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
 def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, method: str = "paper",
                  max_fill_distance: int = 8, fill_min_neighbours: int = 2, visibility_radius: int = 3,
                  visibility_tol: float = 0.2, sky: bool = True, rel_jump: float = 0.05, ratio: float = 3.0,
-                 batch: int = 16, device: str = "cpu"):
+                 batch: int = 16, device: str = "cpu", offsets: np.ndarray | None = None):
     """Frames [a, b) of episode store ``es`` rendered into ``target`` from depth store ``ds``
     (metres = stored value * ``scale``): the render stage's work on a partition.
 
     Reads the depth once and the images ``batch`` frames at a time, back-projects each episode's
     frames through its own source camera (``ds.backprojection_camera``) and runs :func:`synthesize`
     (hole filling on; ``sky``: NaN depth inside the lens at ``backproject.SKY_DEPTH``) on
-    ``device``.  Returns images (b - a, h, w, 3) uint8 and valid (b - a, h, w) bool, numpy."""
+    ``device``.  Returns images (b - a, h, w, 3) uint8 and valid (b - a, h, w) bool, numpy.
+
+    ``offsets`` (b - a, 3) [dx, dy, dyaw]: render frame i from a robot at ``offsets[i]`` in its
+    recorded robot frame instead (the off-path views, :func:`offpath_offsets`; one frame a call)."""
     import torch
 
     from exaug.pipeline.backproject import SKY_DEPTH
@@ -219,11 +249,19 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
                 d = torch.from_numpy(depth).to(device)
                 # on the CPU: back-projection, projection and splat in one compiled pass per frame
                 # (the render kernel; torch's colored_cloud + render_frames elsewhere)
-                im, v = synthesize(d, rgb, cam, target, method, True, max_fill_distance, fill_min_neighbours,
-                                   lenses, visibility_radius, visibility_tol, sky_depth=SKY_DEPTH if sky else None,
-                                   rel_jump=rel_jump, ratio=ratio)
-                images[c0 - a:c1 - a] = im
-                valid[c0 - a:c1 - a] = v
+                kw = dict(sky_depth=SKY_DEPTH if sky else None, rel_jump=rel_jump, ratio=ratio)
+                if offsets is None:
+                    im, v = synthesize(d, rgb, cam, target, method, True, max_fill_distance, fill_min_neighbours,
+                                       lenses, visibility_radius, visibility_tol, **kw)
+                    images[c0 - a:c1 - a] = im
+                    valid[c0 - a:c1 - a] = v
+                    continue
+                for i in range(c1 - c0):  # a camera of its own per frame
+                    im, v = synthesize(d[i:i + 1], rgb[i:i + 1], cam, target, method, True, max_fill_distance,
+                                       fill_min_neighbours, offset_lenses(lenses, offsets[c0 + i - a]),
+                                       visibility_radius, visibility_tol, **kw)
+                    images[c0 + i - a] = im[0]
+                    valid[c0 + i - a] = v[0]
     return images, valid
 
 

@@ -51,7 +51,7 @@ from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
 from exaug.pipeline.schemas import SERIES
 from exaug.pipeline.stores import SHARD_SCHEMA, CloudStore, StoreWriter
-from exaug.pipeline.viewsynth import render_range, target_lenses
+from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
 
 #: Params of the render stage (``params.render`` of a run manifest): view synthesis, and the
 #: back-projection params it shares with the clouds stage (the plan routes those to both, and
@@ -85,6 +85,12 @@ class RenderStage(Stage):
     paper's ablations: geometry, clouds and store layout identical to every other shard).
     Sources with one camera per episode (KITTI sequences of different calibrations) use
     the first episode's camera for the whole shard.
+
+    ``config["offpath"]`` = {lateral m, yaw rad, seed} (beyond the paper; absent: off): every frame
+    is also rendered from a robot offset by (0, dy, dyaw) in its recorded robot frame, dy and dyaw
+    uniform within +-lateral and +-yaw, drawn from (seed, frame) (``viewsynth.offpath_offsets``):
+    ``data/offpath_image``, ``data/offpath_valid`` and ``data/offpath`` (N, 3) [0, dy, dyaw], the
+    offset of each frame's off-path view.  The trainer's ``offpath`` setting uses them.
     """
 
     name = "render"
@@ -133,7 +139,17 @@ class RenderStage(Stage):
                                      visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
                                      sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
                                      batch=p["batch"], device=self.device)
-        np.savez(work / "render.npz", image=images, valid=valid)
+        extra = {}
+        off = self.config.get("offpath")
+        if off:
+            offsets = offpath_offsets(range(a, b), off["lateral"], off["yaw"], off.get("seed", 0))
+            oi, ov = render_range(es, ds, a, b, scale, target, target_lenses(target), method=p["method"],
+                                  max_fill_distance=p["max_fill_distance"], fill_min_neighbours=p["fill_min_neighbours"],
+                                  visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
+                                  sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                  batch=p["batch"], device=self.device, offsets=offsets)
+            extra = {"offpath_image": oi, "offpath_valid": ov, "offpath": offsets}
+        np.savez(work / "render.npz", image=images, valid=valid, **extra)
         kernel = self.device == "cpu" and splat_kernel.available()
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
                           extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0,
@@ -150,7 +166,8 @@ class RenderStage(Stage):
             raise StoreError(f"{cs.path}: clouds store has {cs.n_frames} frames, the episode store {es.path} {N}")
         target = self._camera()
         attrs = shard_attrs(self, es, ds, cs, self._camera_dict(), self.config.get("camera_name"),
-                            {"method": self.params["method"]})
+                            {"method": self.params["method"],
+                             **({"offpath": dict(self.config["offpath"])} if self.config.get("offpath") else {})})
         # which path rendered the partitions: "kernel" (the definition of the bytes, whichever build
         # variant: they give the same bytes; the report names it) or "torch" (within tolerance)
         attrs["provenance"]["render_backend"] = sorted({r.extra.get("render_backend", "torch")
@@ -197,16 +214,29 @@ def shard_attrs(stage: Stage, es, ds, cs, camera: dict, camera_name: str | None,
 def write_shard(final: Path, attrs: dict, es, cs, hw: tuple[int, int], block_frames: int, parts) -> None:
     """Write an ``exaug.shard/1`` store at ``final``: images and masks from ``parts`` (npz files with
     ``image`` (n, h, w, 3) uint8 and ``valid`` (n, h, w) bool, in frame order, together the N frames of
-    ``es``), the per-frame series and episode index of ``es``, the J_geo clouds of ``cs``, ``attrs``."""
+    ``es``), the per-frame series and episode index of ``es``, the J_geo clouds of ``cs``, ``attrs``.
+    With ``attrs["offpath"]`` the parts also hold ``offpath_image``, ``offpath_valid`` and ``offpath``
+    (the off-path views and their offsets, see :class:`RenderStage`)."""
     N = es.n_frames
     wr = StoreWriter(final, SHARD_SCHEMA, attrs=attrs)
     h, w = hw
     img = wr.appender("data/image", (N, h, w, 3), np.uint8, per_frame=True, shard_frames=block_frames)
     val = wr.appender("data/valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
+    offpath = bool(attrs.get("offpath"))
+    if offpath:
+        oimg = wr.appender("data/offpath_image", (N, h, w, 3), np.uint8, per_frame=True, shard_frames=block_frames)
+        oval = wr.appender("data/offpath_valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
+        offs = []
     for f in parts:
         with np.load(f) as z:
             img.append(z["image"])
             val.append(z["valid"])
+            if offpath:
+                oimg.append(z["offpath_image"])
+                oval.append(z["offpath_valid"])
+                offs.append(z["offpath"])
+    if offpath:
+        wr.write("data/offpath", np.concatenate(offs) if offs else np.zeros((0, 3)))
     for key, (dt, _shape) in SERIES.items():
         if key in es.data:
             wr.write(f"data/{key}", np.asarray(es.data[key][:], dtype=dt))

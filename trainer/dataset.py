@@ -14,6 +14,13 @@ small dataset is not drowned by a large one), then a current frame uniformly in 
 store's split, then a goal offset k uniformly in [1, min(N_p, frames left in the
 episode)].
 
+Off-path samples (``offpath`` > 0; beyond the paper): with that probability a sample's I_c
+is its frame's off-path view (``data/offpath_image``, rendered by the render stage from a
+robot offset by (0, dy, dyaw) in the recorded robot frame, ``data/offpath``), and the goal
+pose and J_geo cloud are relabelled into that offset robot frame, exactly.  A sample takes
+its off-path view only when the clouds cover its collision checks from the offset origin
+(r_s' + |dy| within the cut); the draw is a pure function of ``(seed, index)`` as well.
+
 Zarr stores are opened lazily in each worker process (never pickled).  When all
 images fit the per-worker cache (``cache_mb``) they are read in whole zarr shards
 (blocks of frames) into an LRU cache; otherwise one frame chunk per read.  The ragged
@@ -184,6 +191,12 @@ class _SourceIndex:
         self.cand = np.concatenate(cand) if cand else np.zeros(0, np.int64)
         self.cand_end = np.concatenate(ends) if ends else np.zeros(0, np.int64)
         self.n_points = int(store.cloud_offsets[-1])
+        # what the clouds cover beyond the farthest waypoint (m): the largest r_s' + offset they serve
+        cut = self.attrs.get("cloud_radius")
+        self.cover = (float(cut) - jgeo_reach(self.pair_window, self.v_max, self.rate, 0.0)) if cut is not None \
+            else float("inf")
+        self.offpath = np.asarray(store.data["offpath"][:], np.float64) if "offpath" in store.root["data"] else None
+        self.has_offpath_images = "offpath_image" in store.root["data"]
 
 
 def split_ranges(store: ShardStore, split: str, holdout: float = 0.2) -> list[tuple[int, int]]:
@@ -229,12 +242,18 @@ class ShardDataset(Dataset):
     max_points: clouds larger than this are subsampled uniformly (J_geo divides by the
         masked count L, so a uniform subsample keeps its expectation).
     cache_mb: per-worker image cache.
+    offpath: probability [0, 1] that a sample's I_c is its off-path view, relabelled into the
+        offset frame (see the module docstring); every store needs off-path views when > 0.
+    radius_trav_extra: (lo, hi) m or None: r_s' = r_s + U(lo, hi), capped at what the clouds
+        cover (``radius_trav`` in the sample: the traversability head's input and t_gt's
+        cylinder); None: r_s' = r_s (no ``radius_trav`` key), as in the paper.
     """
 
     def __init__(self, sources, n_steps: int = 8, length: int | None = None, seed: int = 0, split: str = "train",
                  holdout: float = 0.2, image_size: tuple[int, int] | None = None,
                  radius_range=(0.0, 1.0), w_limit_range=(0.5, 1.5), radius: float | None = None,
-                 w_limit: float | None = None, max_points: int = 4096, cache_mb: int = 512):
+                 w_limit: float | None = None, max_points: int = 4096, cache_mb: int = 512,
+                 offpath: float = 0.0, radius_trav_extra=None):
         self.sources = [ShardSource.coerce(s) for s in sources]
         if not self.sources:
             raise StoreError("ShardDataset needs at least one shard store")
@@ -261,6 +280,17 @@ class ShardDataset(Dataset):
         largest = float(radius) if radius is not None else float(self.radius_range[1])
         for ix in self.index:
             check_cloud_reach(ix, largest)
+        self.offpath = float(offpath)
+        if not 0.0 <= self.offpath <= 1.0:
+            raise StoreError(f"offpath must be a probability in [0, 1], got {offpath!r}")
+        if self.offpath > 0:
+            for ix in self.index:
+                if ix.offpath is None or not ix.has_offpath_images or len(ix.offpath) != len(ix.pose):
+                    raise InputError(ix.path, "off-path views (data/offpath_image, data/offpath: render with "
+                                     "config offpath, or a table_a offpath row) for training with offpath > 0")
+        self.radius_trav_extra = None if radius_trav_extra is None else tuple(float(x) for x in radius_trav_extra)
+        if self.radius_trav_extra is not None and not 0 <= self.radius_trav_extra[0] <= self.radius_trav_extra[1]:
+            raise StoreError(f"radius_trav_extra must be [lo, hi] with 0 <= lo <= hi, got {radius_trav_extra!r}")
         self.max_points = int(max_points)
         self.cache_bytes = int(cache_mb) * 2 ** 20
         # Whole-block reads pay off only when every block stays cached; otherwise random
@@ -331,6 +361,29 @@ class ShardDataset(Dataset):
         wl = float(rng.uniform(*self.w_limit_range)) if self.w_limit is None else float(self.w_limit)
         return s, c, c + k, r, wl
 
+    def draw_extra(self, index: int, s: int, c: int, r: float) -> tuple[bool, float | None]:
+        """(off-path?, r_s' or None) of sample ``index`` (store ``s``, current frame ``c``, r_s ``r``):
+        its own stream of ``(seed, index)``, so the paper's samples (:meth:`draw`) are unchanged."""
+        if self.offpath <= 0 and self.radius_trav_extra is None:
+            return False, None
+        rng = np.random.default_rng((self.seed, int(index), 2))
+        u, e = rng.uniform(), rng.uniform()
+        ix = self.index[s]
+        rt = r
+        if self.radius_trav_extra is not None:
+            lo, hi = self.radius_trav_extra
+            rt = max(r, min(r + lo + e * (hi - lo), ix.cover))
+        off = bool(u < self.offpath) and abs(float(ix.offpath[c, 1])) + max(r, rt) <= ix.cover + 1e-9
+        return off, (rt if self.radius_trav_extra is not None else None)
+
+    def _offpath_image(self, s: int, frame: int) -> np.ndarray:
+        st = self._state()
+        rd = st.setdefault("offpath_readers", {})
+        if s not in rd:
+            store = st["stores"][s]
+            rd[s] = FrameReader(self.index[s].path, "data/offpath_image", store.data["offpath_image"], store.files)
+        return self._resize(rd[s][frame])
+
     def __getitem__(self, index: int) -> dict:
         """Sample ``index`` as a dict of tensors.
 
@@ -355,16 +408,25 @@ class ShardDataset(Dataset):
                                                  (its ``height_band``: the band of its clouds)
         ``source``              () int64         index of the store in ``sources``
         ``frame_c``/``frame_g`` () int64         frame indices in that store
+        ``offpath``             (3,) float32     [dx m, dy m, dyaw rad] of I_c's robot in the
+                                                 recorded frame (zeros: the recorded view); goal
+                                                 and cloud are in that robot's frame
+        ``radius_trav``         () float32       r_s' [m]: only with ``radius_trav_extra``
         ======================  ===============  ==================================================
         """
         s, c, g, r, wl = self.draw(index)
+        use_off, r_t = self.draw_extra(index, s, c, r)
         ix = self.index[s]
         st = self._state()
-        img_c, img_g = self._image(s, c), self._image(s, g)
+        img_c = self._offpath_image(s, c) if use_off else self._image(s, c)
+        img_g = self._image(s, g)
         goal = relative_pose(ix.pose[c], ix.pose[g])
         pts, wts, off = st["clouds"][s]
         p, q = int(off[c]), int(off[c + 1])
         cp, cw = pts[p:q], wts[p:q]
+        o = ix.offpath[c] if use_off else np.zeros(3)
+        if use_off:
+            goal, cp = relabel_offpath(o, goal, cp)
         if len(cp) > self.max_points:
             sel = np.random.default_rng((self.seed, int(index), 1)).choice(len(cp), self.max_points, replace=False)
             sel.sort()
@@ -390,7 +452,20 @@ class ShardDataset(Dataset):
             "source": torch.tensor(s, dtype=torch.int64),
             "frame_c": torch.tensor(c, dtype=torch.int64),
             "frame_g": torch.tensor(g, dtype=torch.int64),
+            "offpath": torch.tensor(o, dtype=torch.float32),
+            **({"radius_trav": torch.tensor(r_t, dtype=torch.float32)} if r_t is not None else {}),
         }
+
+
+def relabel_offpath(offset, goal, points):
+    """The goal pose (3,) [x, y, yaw] and cloud points (P, 3) of a recorded robot frame expressed in
+    the frame of a robot at ``offset`` [dx, dy, dyaw] in it (the off-path view's robot): planar rigid
+    motion, heights unchanged.  Returns (goal (3,) float64, points (P, 3) float32)."""
+    offset = np.asarray(offset, np.float64)
+    g = relative_pose(offset, np.asarray(goal, np.float64))
+    pts = np.asarray(points, np.float64)
+    xy = relative_pose(offset, np.concatenate([pts[:, :2], np.zeros((len(pts), 1))], axis=1))[:, :2]
+    return g, np.concatenate([xy, pts[:, 2:3]], axis=1).astype(np.float32)
 
 
 def collate(samples: list[dict]) -> dict:

@@ -70,7 +70,8 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
                           size: tuple[int, int] = (64, 64), rate: float = 3.0, speed: float = 0.5,
                           pair_window: int = 12, seed: int = 0, boxes=DEFAULT_BOXES, with_truth: bool = True,
                           cloud_radius: float = 3.0, band: tuple[float, float] | None = None,
-                          robot: dict | None = None, image_fn=None, camera_name: str = "synthetic") -> Path:
+                          robot: dict | None = None, image_fn=None, camera_name: str = "synthetic",
+                          offpath: dict | None = None) -> Path:
     """Write a finished synthetic shard store at ``path`` (a ``.zarr`` folder) and return it.
 
     ``size`` is the image (w, h) [px]; ``boxes`` see :data:`DEFAULT_BOXES`.  ``image_fn(pose)``,
@@ -78,6 +79,9 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
     follows the motion, for tests of image prediction); default random pixels.  With ``with_truth`` the boxes are
     also saved as
     ``<path.parent>/_truth_<stem>/<ep>/world.ply`` and the shard's ``truth`` attribute points there.
+    ``offpath`` {lateral, yaw, seed}: also off-path arrays as the render stage writes them, the
+    offsets of ``viewsynth.offpath_offsets`` and as images the recorded ones inverted (255 - I),
+    so a test can tell which view a sample used.
     """
     if band is None:
         # This writer stands in for the clouds and render stages: it takes their band, and
@@ -123,12 +127,21 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
              "height_band": list(band), "cloud_radius": cloud_radius, "fingerprints": {},
              "provenance": {"writer": "exaug.trainer.synthetic", "seed": seed},
              "truth": truth_rel, "episodes": ep_attrs}
+    if offpath:
+        attrs["offpath"] = dict(offpath)
     wr = StoreWriter(path, SHARD_SCHEMA, attrs=attrs)
     img = wr.appender("data/image", (n, h_px, w_px, 3), np.uint8)
-    img.append(rng.integers(0, 256, size=(n, h_px, w_px, 3), dtype=np.uint8) if image_fn is None
-               else np.asarray(image_fn(pose), np.uint8))
+    wr_images = (rng.integers(0, 256, size=(n, h_px, w_px, 3), dtype=np.uint8) if image_fn is None
+                 else np.asarray(image_fn(pose), np.uint8))
+    img.append(wr_images)
     vmask = wr.appender("data/valid", (n, h_px, w_px), bool)
     vmask.append(np.ones((n, h_px, w_px), bool))
+    if offpath:
+        from exaug.pipeline.viewsynth import offpath_offsets
+
+        wr.appender("data/offpath_image", (n, h_px, w_px, 3), np.uint8).append(255 - np.asarray(wr_images))
+        wr.appender("data/offpath_valid", (n, h_px, w_px), bool).append(np.ones((n, h_px, w_px), bool))
+        wr.write("data/offpath", offpath_offsets(range(n), offpath["lateral"], offpath["yaw"], offpath.get("seed", 0)))
     wr.write("data/time", np.concatenate([np.arange(frames) / rate for _ in range(episodes)]))
     wr.write("data/pose", pose)
     wr.write("data/vel", vel)

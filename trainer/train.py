@@ -131,6 +131,10 @@ TRAIN_SETTINGS: dict[str, Field] = {
     "w_limit_range": Field("list[float]", default=[0.5, 1.5], length=2, check=_range),  # w_l, rad/s
     "holdout": Field("float", default=0.2, check=lambda x: None if 0 <= x < 1 else f"a fraction in [0, 1), got {x}"),
     "max_points": Field("int", default=4096, check=_positive),
+    # beyond the paper: the probability that I_c is its frame's off-path view (shards rendered with
+    # off-path views), and r_s' = r_s + U(lo, hi) for the traversability head (null: r_s' = r_s)
+    "offpath": Field("float", default=0.0, check=lambda x: None if 0 <= x <= 1 else f"a probability, got {x}"),
+    "radius_trav_extra": Field("list[float]", length=2, check=_range),
     "workers": Field("int", default=2, check=_non_negative),
     # Intra-op CPU threads: fixed (not the machine's core count), since results depend on it.  One
     # is what every shipped manifest got on the 2-core machine before it was a setting (cores -
@@ -157,7 +161,11 @@ def validate_settings(settings: dict, file=None, prefix: str = "") -> dict:
 
 def resolve_config(config: dict, base: Path | None = None, file=None) -> dict:
     """Validate a train config and fill defaults; shard paths become absolute (relative to ``base``)."""
-    return resolve_paths(validate(config, TRAIN_SETTINGS, file, base or Path.cwd()), base, file)
+    cfg = validate(config, TRAIN_SETTINGS, file, base or Path.cwd())
+    if cfg["variant"] == "imitation" and cfg["offpath"] > 0:
+        # an off-path view has no expert command: the recorded one belongs to the recorded pose
+        raise ManifestError(file, "offpath", "imitation learns the recorded commands: train it with offpath 0")
+    return resolve_paths(cfg, base, file)
 
 
 def resolve_paths(cfg: dict, base: Path | None = None, file=None) -> dict:
@@ -244,6 +252,7 @@ def compat_key(key: dict | None, defaults: dict) -> dict | None:
 
 #: Settings added to the learning key after runs were recorded: their value for an older run.
 ADDED_LEARNING_DEFAULTS = {"threads": 1}
+ADDED_LEARNING_DEFAULTS.update(offpath=0.0, radius_trav_extra=None)  # off-path training (issue 22)
 
 
 @contextmanager
@@ -308,7 +317,8 @@ def loader_generator(seed: int) -> torch.Generator:
 def make_dataset(cfg: dict, length: int, split: str = "train", **over) -> ShardDataset:
     kw = dict(n_steps=cfg["n_steps"], length=length, seed=cfg["seed"], split=split, holdout=cfg["holdout"],
               image_size=cfg["image_size"], radius_range=cfg["radius_range"], w_limit_range=cfg["w_limit_range"],
-              max_points=cfg["max_points"])
+              max_points=cfg["max_points"], offpath=cfg.get("offpath", 0.0),
+              radius_trav_extra=cfg.get("radius_trav_extra"))
     kw.update(over)
     return ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], **kw)
 
