@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_render import SRC, make_stores, stages
 
 from exaug.pipeline.errors import InputError
 from exaug.pipeline.manifests import validate_camera
@@ -18,8 +19,6 @@ from exaug.trainer.dataset import ShardDataset, collate, relabel_offpath
 from exaug.trainer.geometry import relative_pose
 from exaug.trainer.objective import traversability_gt
 from exaug.trainer.synthetic import write_synthetic_shard
-
-from test_render import SRC, make_stores, stages
 
 OFF = {"lateral": 0.3, "yaw": 0.4, "seed": 0}
 
