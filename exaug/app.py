@@ -152,8 +152,8 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
         from exaug.stages.policy import experiment_stages
         from exaug.stages.truth_views import TruthViewStage
 
-        def shard(camera: dict | None, camera_name: str, dataset: str) -> Input:
-            return _render(plan, run, dataset, renders[dataset], camera, camera_name)
+        def shard(camera: dict | None, camera_name: str, dataset: str, offpath: dict | None = None) -> Input:
+            return _render(plan, run, dataset, renders[dataset], camera, camera_name, offpath=offpath)
 
         truths: dict[str, tuple[Input, Input, Input]] = {}
 
@@ -191,8 +191,11 @@ def add_pictures(plan: Plan, run: RunManifest) -> None:
     plan.stages.append(PicturesStage(run.out / "pictures", inputs=inputs, label="pictures"))
 
 
-def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | None, name: str) -> Input:
-    """A render stage for (camera, dataset), added once; ``camera=None`` is the dataset's source camera."""
+def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | None, name: str,
+            offpath: dict | None = None) -> Input:
+    """A render stage for (camera, dataset), added once; ``camera=None`` is the dataset's source camera.
+    ``offpath`` (``table_a.offpath``): the shards also hold off-path views (RenderStage)."""
+    from exaug.stages.policy import offpath_render
     from exaug.stages.render import RENDER_PARAMS, RenderStage
 
     key = (name, ds_name)
@@ -202,7 +205,9 @@ def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | N
     ep, dp, cl = inputs
     st = RenderStage(shard_path(run.out, name, ds_name),
                      inputs={"episodes": ep, "depth": dp, "clouds": cl}, params=render_params(run, RENDER_PARAMS),
-                     config={"camera": camera, "camera_name": name}, label=f"render:{name}/{ds_name}")
+                     config={"camera": camera, "camera_name": name,
+                             **({"offpath": offpath_render(offpath)} if offpath else {})},
+                     label=f"render:{name}/{ds_name}")
     plan.stages.append(st)
     plan.shards[key] = st.out
     return Input(st.out, producer=st)

@@ -728,6 +728,27 @@ def load_closed_loops(d: dict, run_file: Path, base: Path, camera_names: list[st
     return out
 
 
+#: ``experiments.table_a.offpath`` (absent: no off-path row): its keys and defaults.
+OFFPATH_DEFAULTS = {"lateral": 0.3, "yaw": 0.4, "seed": 0, "probability": 0.5, "radius_trav_extra": None}
+
+
+def _offpath_check(d: dict) -> str | None:
+    unknown = sorted(set(d) - set(OFFPATH_DEFAULTS))
+    if unknown:
+        return f"keys among {', '.join(OFFPATH_DEFAULTS)}, got {unknown[0]!r}"
+    num = (int, float)
+    for k in ("lateral", "yaw"):
+        if k in d and not (isinstance(d[k], num) and not isinstance(d[k], bool) and d[k] >= 0):
+            return f"{k} a number >= 0, got {d[k]!r}"
+    if "probability" in d and not (isinstance(d["probability"], num) and 0 <= d["probability"] <= 1):
+        return f"probability in [0, 1], got {d['probability']!r}"
+    r = d.get("radius_trav_extra")
+    if r is not None and not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, num) for x in r)
+                              and 0 <= r[0] <= r[1]):
+        return f"radius_trav_extra [lo, hi] m with 0 <= lo <= hi, got {r!r}"
+    return None
+
+
 TABLE_A_SCHEMA = {
     # name of one of the run's target cameras: the cross-camera table (a robustness test: ExAug
     # trained for this camera, scored through eval_camera's renders of held-out episodes)
@@ -739,6 +760,10 @@ TABLE_A_SCHEMA = {
     "eval_datasets": Field("list[str]"),
     "imitation_datasets": Field("list[str]", default=["gs"]),  # the paper's IL uses raw GS images
     "steps": Field("int", check=_positive),  # optimiser steps of the Table I[a] policies (default params.train)
+    # beyond the paper: a row "ExAug + off-path", full ExAug whose I_c is, with ``probability``, a view
+    # rendered from a robot offset by dy ~ U(+-lateral) m, dyaw ~ U(+-yaw) rad (goal and J_geo cloud
+    # relabelled into that frame), and r_s' = r_s + U(radius_trav_extra) for the traversability head
+    "offpath": Field("mapping", check=lambda d: _offpath_check(d)),
 }
 ALL_SUBSETS = [["gs", "recon", "kitti"], ["gs", "recon"], ["gs", "kitti"], ["recon", "kitti"],
                ["gs"], ["recon"], ["kitti"]]
@@ -838,6 +863,8 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
         for name in cl["policies"]:
             if name == "dvmpc" and e["dvmpc"] is not None:
                 continue  # the run's DVMPC baseline
+            if name == "offpath" and (e["table_a"] or {}).get("offpath"):
+                continue  # table_a's off-path row (beyond the paper)
             if name not in ("imitation", "no-aug", "no-geo", "full"):
                 raise ManifestError(run_file, "experiments.closed_loop.policies",
                                     "expected Table I[a] variants (imitation, no-aug, no-geo, full) or dvmpc "

@@ -42,7 +42,7 @@ from exaug.pipeline.runner import Input, PartResult, Stage
 
 #: Row labels of the methods.
 VARIANT_LABEL = {"imitation": "Imitation Learning", "no-aug": "ExAug wo data aug.", "no-geo": "ExAug wo geo. loss",
-                 "full": "ExAug (full)", "dvmpc": "DVMPC"}
+                 "full": "ExAug (full)", "dvmpc": "DVMPC", "offpath": "ExAug + off-path (beyond the paper)"}
 BASELINE_LABEL = {"random": "Random", "replay": "Replay (the map's commands, open loop)"}
 KIND_ENV = {"gs": "Indoor", "recon": "Outdoor", "gap": "Indoor (gap)"}
 

@@ -32,6 +32,29 @@ TABLE_A_METHODS = (
     ("ExAug wo geo. loss", "no-geo", False),
     ("ExAug (full)", "full", False),
 )
+#: ``table_a.offpath``'s row (beyond the paper): full ExAug trained with off-path views (rendered
+#: into shards ``<camera>-offpath``) relabelled into the offset frame, and r_s' drawn above r_s.
+OFFPATH_VARIANT = "offpath"
+OFFPATH_LABEL = "ExAug + off-path (beyond the paper)"
+
+
+def offpath_render(off: dict) -> dict:
+    """The render stage's ``offpath`` config of a ``table_a.offpath`` mapping."""
+    from exaug.pipeline.manifests import OFFPATH_DEFAULTS
+
+    off = {**OFFPATH_DEFAULTS, **off}
+    return {"lateral": float(off["lateral"]), "yaw": float(off["yaw"]), "seed": int(off["seed"])}
+
+
+def offpath_train(off: dict) -> dict:
+    """The trainer settings of a ``table_a.offpath`` mapping."""
+    from exaug.pipeline.manifests import OFFPATH_DEFAULTS
+
+    off = {**OFFPATH_DEFAULTS, **off}
+    return {"offpath": float(off["probability"]),
+            **({"radius_trav_extra": list(off["radius_trav_extra"])} if off.get("radius_trav_extra") else {})}
+
+
 #: The camera name of a dataset's own camera at its own mount (shards of the raw views).
 SOURCE_CAMERA = "source"
 #: r_s [m] at which a true-view shard records how often its paths pass near an obstacle (with the
@@ -68,20 +91,24 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
     base_seed = int(train.get("seed") or 0)
 
     def policy(name: str, variant: str, camera: str, sets: list[str], steps: int | None = None,
-               dataset_weights: dict | None = None, cam: dict | None = None, n: int | None = None) -> str:
-        """Add the ``n`` (default: the run's ``seeds``) training seeds of one policy, once; its name."""
+               dataset_weights: dict | None = None, cam: dict | None = None, n: int | None = None,
+               offpath: dict | None = None) -> str:
+        """Add the ``n`` (default: the run's ``seeds``) training seeds of one policy, once; its name.
+        ``offpath`` (table_a.offpath): the shards also hold off-path views, the training uses them."""
         if name not in policies:
             inputs, weights = {}, {}
             dw = ds_weights if dataset_weights is None else dataset_weights
             cam = cam or next((c for c in target_cameras if c["name"] == camera), None)
             for ds in sets:
-                inputs[f"shard:{camera}/{ds}"] = shard(cam, camera, ds)
+                inputs[f"shard:{camera}/{ds}"] = shard(cam, camera, ds, offpath=offpath) if offpath else \
+                    shard(cam, camera, ds)
                 if ds in dw:
                     weights[f"shard:{camera}/{ds}"] = float(dw[ds])
             seeds[name] = []
             for k in range(n or n_seeds):
                 cfg = {"variant": variant, "train": dict(train, **({"steps": steps} if steps else {}),
-                                                         **({"seed": base_seed + k} if k else {}))}
+                                                         **({"seed": base_seed + k} if k else {}),
+                                                         **(offpath_train(offpath) if offpath else {}))}
                 if weights:
                     cfg["weights"] = weights
                 sname = seed_name(name, k)
@@ -134,6 +161,12 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 rows.append({"label": label, "policies": seeds[policy(name, variant, camera, sets, n,
                                                                       cam=None if on_source else tdict)]})
                 vs[variant] = name
+            if a.get("offpath"):  # beyond the paper: full ExAug with off-path views of the same renderer
+                cam_dict = tdict or next(c for c in target_cameras if c["name"] == tcam)
+                name = f"{OFFPATH_VARIANT}-{tcam}"
+                rows.append({"label": OFFPATH_LABEL, "policies": seeds[policy(
+                    name, "full", f"{tcam}-{OFFPATH_VARIANT}", datasets, n, cam=cam_dict, offpath=a["offpath"])]})
+                vs[OFFPATH_VARIANT] = name
             tables[setting] = (rows, vs)
         methods, variants = tables.get("cross", ([], {}))
         if "paper" in tables:

@@ -22,7 +22,10 @@ params:
 # robot (the Vizbot role): Table I[a] (spherical), Table I[c] (narrow FoV), Fig. 6.
 experiments:
   robot: ../robots/vizbot.yaml
-  table_a: {train_camera: theta_s_spherical, eval_camera: ../cameras/vizbot_spherical.yaml, steps: 400}
+  # offpath: a row beyond the paper, full ExAug that also learns from views rendered off the
+  # recorded path (lateral and yaw offsets; goal and J_geo cloud relabelled) with r_s' > r_s
+  table_a: {train_camera: theta_s_spherical, eval_camera: ../cameras/vizbot_spherical.yaml, steps: 400,
+            offpath: {lateral: 0.3, yaw: 0.4, probability: 0.5, radius_trav_extra: [0.0, 0.5]}}
   table_c: {train_camera: realsense_d435i, eval_camera: ../cameras/vizbot_realsense.yaml}
   # Fig. 6 probes a full-ExAug policy trained longer on a GS-heavy mixture: GS's corridors are
   # where cloud points fall inside large cylinders, the only signal that teaches r_s.
@@ -40,6 +43,6 @@ experiments:
   closed_loop:
     robot: ../robots/vizbot.yaml
     camera: ../cameras/vizbot_spherical.yaml
-    policies: [imitation, dvmpc, full]
+    policies: [imitation, dvmpc, full, offpath]
     baselines: [replay, random]
     settings: {kinds: [gs], envs_per_kind: 2, trials: 1, route_m: {gs: 6.0}}

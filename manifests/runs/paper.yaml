@@ -40,6 +40,8 @@ experiments:
     eval_camera: ../cameras/vizbot_spherical.yaml
     eval_datasets: [../datasets/gs_eval.yaml, ../datasets/recon_eval.yaml]
     steps: 500
+    # beyond the paper: full ExAug that also learns from off-path views (see demo.yaml)
+    offpath: {lateral: 0.3, yaw: 0.4, probability: 0.5, radius_trav_extra: [0.0, 0.5]}
   # Table I[c] in the paper's setting too: full ExAug per training-dataset subset, on the true views
   table_c: {train_camera: vizbot_spherical, eval_camera: ../cameras/vizbot_spherical.yaml, true_views: true}
   # Fig. 6: Table I[a]'s full ExAug (every seed) swept over r_s and w_l on the true views
