@@ -16,7 +16,9 @@ Given the robot's current image I_c and a topological map of subgoal images I_g0
 3. **Safety**.  If the traversability of that first step t_1 is not above ``trav_threshold``
    (0.5), v = 0 and the robot pivots: ω = ω_1, at least ``pivot_min`` · ω_l in magnitude
    (a policy that says "blocked" and "straight on" at once would otherwise stand still).
-   A policy without a traversability head (imitation) has no safety module.
+   A policy without a traversability head (imitation) has no safety module.  Beyond the paper,
+   ``backoff`` > 0 adds a short reverse while t_1 <= ``backoff_trav`` (a robot pressed against
+   an obstacle); off by default.
 
 Parameters (paper, appendix: "we set N_t, d_l, and θ_l to 5, 0.4, 0.2, and 0.5"): four
 numbers for three names.  Read as N_t = 5, d_l = 0.4 m, θ_l = 0.2 rad, and 0.5 the safety
@@ -46,6 +48,10 @@ class NavSettings:
     theta_l: float = 0.2  # rad
     trav_threshold: float = 0.5
     pivot_min: float = 0.25  # fraction of ω_l
+    # beyond the paper: reverse at this speed (m/s; 0 = off, the paper's pivot only) while t_1 is at
+    # or below backoff_trav, the policy's "in contact" (see safety)
+    backoff: float = 0.0
+    backoff_trav: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -87,13 +93,17 @@ def localise(n_c: int, endpoints: dict, n_t: int, d_l: float, theta_l: float) ->
 
 
 def safety(v1: float, w1: float, t1: float | None, threshold: float, w_limit: float,
-           pivot_min: float) -> tuple[float, float, bool]:
-    """(v, ω, pivoted): (v_1, ω_1) if t_1 > threshold (or no t_1), else a pivot turn."""
+           pivot_min: float, backoff: float = 0.0, backoff_trav: float = 0.1) -> tuple[float, float, bool]:
+    """(v, ω, pivoted): (v_1, ω_1) if t_1 > threshold (or no t_1), else a pivot turn at ω_1 (at
+    least pivot_min · ω_l).  Beyond the paper, with ``backoff`` > 0: while t_1 <= ``backoff_trav``
+    (the policy judges the robot in contact) the pivot also reverses at ``backoff`` m/s, one
+    step at a time, so that a robot pressed against an obstacle gets room to turn."""
     if t1 is None or t1 > threshold:
         return float(v1), float(w1), False
     w_min = pivot_min * w_limit
     w = float(w1) if abs(w1) >= w_min else math.copysign(w_min, w1 if w1 != 0 else 1.0)
-    return 0.0, w, True
+    v = -float(backoff) if backoff > 0 and t1 <= backoff_trav else 0.0
+    return v, w, True
 
 
 def nav_step(n_c: int, n_last: int, outputs: dict, nodes: list[int], settings: NavSettings,
@@ -111,7 +121,8 @@ def nav_step(n_c: int, n_last: int, outputs: dict, nodes: list[int], settings: N
     v1, w1 = (float(x) for x in outputs["vel"][k][0])
     trav = outputs.get("trav")
     t1 = None if trav is None else float(trav[k][0])
-    v, w, piv = safety(v1, w1, t1, settings.trav_threshold, w_limit, settings.pivot_min)
+    v, w, piv = safety(v1, w1, t1, settings.trav_threshold, w_limit, settings.pivot_min,
+                       settings.backoff, settings.backoff_trav)
     info.update(t1=t1, pivot=piv, v1=v1, w1=w1)
     return v, w, info
 
