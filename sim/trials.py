@@ -313,14 +313,15 @@ class RandomController:
 
 def run_trial(sim: Simulator, controller, topomap: TopoMap, spec: dict, settings: Settings,
               subgoal_image=None) -> dict:
-    """Run one trial.  Returns {"metrics", "log": {time, pose, cmd, n_c, blocked, event},
+    """Run one trial.  Returns {"metrics", "log": {time, pose, cmd, n_c, blocked, event, pivot, t1, clearance},
     "frames": [(camera view, subgoal index)] every ``video_every`` steps}."""
     sim.reset(spec["start"])
     controller.reset()
     duration = float(topomap.node_time[-1] - topomap.node_time[0])
     t_limit = settings.time_factor * duration + 10.0
     goal = topomap.node_pose[-1, :2]
-    log = {"time": [0.0], "pose": [sim.pose], "cmd": [], "n_c": [], "blocked": [], "event": [], "pivot": []}
+    log = {"time": [0.0], "pose": [sim.pose], "cmd": [], "n_c": [], "blocked": [], "event": [], "pivot": [],
+           "t1": [], "clearance": []}
     frames = []
     end = "time_limit"
     win = max(1, int(round(settings.stuck_s / sim.dt)))
@@ -346,6 +347,10 @@ def run_trial(sim: Simulator, controller, topomap: TopoMap, spec: dict, settings
         log["blocked"].append(res.blocked)
         log["event"].append(res.event)
         log["pivot"].append(bool(info.get("pivot", False)))
+        # t_1 the safety module judged this step by (None: no traversability head), and the body's
+        # clearance after it (m; None beyond the query's reach): how well t_1 tracks contact
+        log["t1"].append(None if info.get("t1") is None else float(info["t1"]))
+        log["clearance"].append(float(res.clearance) if math.isfinite(res.clearance) else None)
         k += 1
         if math.hypot(sim.x - goal[0], sim.y - goal[1]) < settings.goal_radius:
             end = "goal"
