@@ -2,16 +2,20 @@
 
 Usage: python docs/offpath_tgt.py RUN_OUT [STEPS]; RUN_OUT holds the finished run of a manifest with
 datasets [gs_synth.yaml], target_cameras [theta_s_spherical.yaml], depth {estimator: gt}."""
-import json, sys, time
+import json
+import sys
+import time
 from pathlib import Path
-import numpy as np, torch
-from exaug.pipeline.runner import Input, run_stage
+
+import torch
+
 from exaug.pipeline.manifests import load_camera, shipped_manifest
+from exaug.pipeline.runner import Input, run_stage
 from exaug.stages.render import RenderStage
 from exaug.trainer.dataset import ShardDataset, collate
 from exaug.trainer.objective import traversability_gt
-from exaug.trainer.train import train, load_policy
 from exaug.trainer.policy import policy_inputs
+from exaug.trainer.train import load_policy, train
 
 torch.set_num_threads(1)
 M = Path(sys.argv[1])  # the folder of `exaug run` on a gs + theta_s_spherical manifest (gt depth)
@@ -23,7 +27,9 @@ if not (off / "_stage.json").exists():
                                   "clouds": Input(M / "clouds/gs/gt.zarr")}, params={},
                      config={"camera": cam, "camera_name": "theta_s_spherical-offpath",
                              "offpath": {"lateral": 0.3, "yaw": 0.4, "seed": 0}})
-    t0 = time.time(); run_stage(rs, progress=False); print("offpath render", time.time() - t0, "s")
+    t0 = time.time()
+    run_stage(rs, progress=False)
+    print("offpath render", time.time() - t0, "s")
 steps = int(sys.argv[2]) if len(sys.argv) > 2 else 150
 common = {"steps": steps, "batch_size": 16, "image_size": 48, "model": {"width": 0.5, "hidden": 128}, "workers": 0,
           "checkpoint_every": 1000, "log_every": 50}
