@@ -19,7 +19,7 @@ import click
 import numpy as np
 
 from exaug.pipeline.cliutil import handle_errors
-from exaug.pipeline.errors import StageError
+from exaug.pipeline.errors import OutputError, StageError
 
 TILE_H = 192
 
@@ -180,6 +180,15 @@ def export_ply(shard_path, frame: int, path) -> str:
     return kind
 
 
+def _store_around(path: Path) -> Path | None:
+    """The outermost exaug or zarr store that ``path`` would lie in (a folder above it holding
+    ``_stage.json`` or ``zarr.json``), or None."""
+    for parent in reversed(Path(path).resolve().parents):
+        if (parent / "_stage.json").is_file() or (parent / "zarr.json").is_file():
+            return parent
+    return None
+
+
 @click.command("inspect")
 @click.argument("shard", type=click.Path(file_okay=False))
 @click.option("--frame", "frame", type=int, default=0, show_default=True, help="Frame index in the shard.")
@@ -190,8 +199,14 @@ def inspect_cmd(shard, frame, out, ply):
     """Contact sheet of one shard frame (source, depth, synthetic and true views, J_geo cloud)."""
     import cv2
 
-    sheet, info = contact_sheet(shard, frame)
     out = Path(out) if out else Path(str(Path(shard)).rstrip("/").removesuffix(".zarr") + f"-frame{frame}.png")
+    if out.suffix.lower() != ".png":
+        raise OutputError(f"--out {out}: expected a .png file name")
+    for option, path in (("--out", out), ("--ply", Path(ply) if ply else None)):
+        store = _store_around(path) if path is not None else None
+        if store is not None:  # a file added inside a store fails its verify and travels with its copies
+            raise OutputError(f"{option} {path}: inside the store {store}; write the picture outside it")
+    sheet, info = contact_sheet(shard, frame)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), sheet[..., ::-1]):
         raise StageError(f"{out}: could not write the PNG")

@@ -480,3 +480,12 @@ def test_a_store_with_no_frames_is_refused_by_the_next_stage_saying_so(recon, tm
                                     "--out", str(tmp_path / "d.zarr")])
     refused(res, 1, str(tmp_path / "ep.zarr"), "holds no frames", "ingest skipped or cleaned away")
     assert not (tmp_path / "d.zarr").exists()
+
+
+def test_inspect_writes_no_picture_inside_a_store_and_only_png(shard, tmp_path):
+    before = tree(shard)
+    for args, words in ((["--out", str(shard / "data" / "x.png")], "inside the store"),
+                        (["--ply", str(shard / "cloud.ply"), "--out", str(tmp_path / "x.png")], "inside the store"),
+                        (["--out", str(tmp_path / "x.jpeg")], "expected a .png")):
+        refused(CliRunner().invoke(main, ["inspect", str(shard), *args]), 2, words)
+    assert tree(shard) == before and not (tmp_path / "x.png").exists()
