@@ -52,12 +52,30 @@ def list_sources(src: Path, options: dict, dataset: str = "") -> tuple[list[Sour
     return unique_keys(refs), []
 
 
+#: A dataset may declare at most this many bytes per byte of its file (plus a floor): HDF5 keeps
+#: unwritten chunks as fill values, so a 16 KB file can declare 2^27 frames, and reading it would
+#: allocate gigabytes before anything could be checked.  JPEG bytes and float series compress far
+#: less than this in real files.
+MAX_EXPANSION = 256
+MIN_ALLOWANCE = 16 << 20
+
+
+def _check_declared_size(ds, key: str, path: Path, T: int) -> None:
+    """InputError before reading ``ds`` when it declares more bytes than its file could hold."""
+    declared = int(ds.size) * int(ds.dtype.itemsize)
+    limit = MAX_EXPANSION * path.stat().st_size + MIN_ALLOWANCE
+    if declared > limit:
+        raise InputError(path, f"'{key}' that its file could hold: it declares {ds.shape} of {ds.dtype} "
+                         f"({declared} bytes) in a file of {path.stat().st_size} bytes", frames=0)
+
+
 def _vector(f, key: str, T: int, path: Path, required: bool) -> np.ndarray | None:
     """A (T,) float64 series from a (T,) or (T, 1) dataset."""
     if key not in f:
         if required:
             raise InputError(path, f"the key '{key}' ((T,) float); the file lacks it", frames=T)
         return None
+    _check_declared_size(f[key], key, path, T)
     try:
         a = np.asarray(f[key][()], dtype=np.float64)
     except (OSError, ValueError, TypeError) as e:
@@ -106,9 +124,11 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
         if ds.ndim < 1 or ds.shape[0] == 0:
             raise InputError(path, f"a non-empty trajectory ('{IMAGES}' has no frames)", frames=0)
         T = int(ds.shape[0])
+        _check_declared_size(ds, IMAGES, path, T)
         for key in REQUIRED:
             if key not in f:
                 raise InputError(path, f"the key '{key}'; the file lacks it", frames=T)
+        _check_declared_size(f[POSITION], POSITION, path, T)
         try:
             position = np.asarray(f[POSITION][()], dtype=np.float64)
         except (OSError, ValueError) as e:

@@ -489,3 +489,19 @@ def test_inspect_writes_no_picture_inside_a_store_and_only_png(shard, tmp_path):
                         (["--out", str(tmp_path / "x.jpeg")], "expected a .png")):
         refused(CliRunner().invoke(main, ["inspect", str(shard), *args]), 2, words)
     assert tree(shard) == before and not (tmp_path / "x.png").exists()
+
+
+def test_a_recon_file_declaring_more_frames_than_it_holds_is_refused_before_reading(recon, tmp_path):
+    """HDF5 keeps unwritten chunks as fill values: a 16 KB file can declare 2^27 frames, and reading
+    it whole would allocate gigabytes (an _ArrayMemoryError traceback) before any check."""
+    import h5py
+
+    src, args = recon
+    f = next((src / "recon_release").glob("*.hdf5"))
+    with h5py.File(f, "a") as h:
+        del h["jackal/yaw"]
+        h.create_dataset("jackal/yaw", shape=(1 << 27,), dtype="f8", chunks=(1 << 16,))  # no chunk written
+    assert f.stat().st_size < 1 << 20
+    res = CliRunner().invoke(main, args + ["--rate", "4", "--out", str(tmp_path / "ep.zarr")])
+    refused(res, 1, str(f), "'jackal/yaw' that its file could hold", "1073741824 bytes")
+    assert not (tmp_path / "ep.zarr").exists()
