@@ -505,3 +505,16 @@ def test_a_recon_file_declaring_more_frames_than_it_holds_is_refused_before_read
     res = CliRunner().invoke(main, args + ["--rate", "4", "--out", str(tmp_path / "ep.zarr")])
     refused(res, 1, str(f), "'jackal/yaw' that its file could hold", "1073741824 bytes")
     assert not (tmp_path / "ep.zarr").exists()
+
+
+def test_an_out_named_like_a_pattern_deletes_no_other_outputs_partial_work(recon, tmp_path):
+    """Obsolete partial folders of an output are found by name; an --out named 'gs*' is a name,
+    not a pattern matching another output's partial work."""
+    _src, args = recon
+    assert CliRunner().invoke(main, args + ["--rate", "4", "--out", str(tmp_path / "ep.zarr")]).exit_code == 0
+    other = tmp_path / ".gsX.zarr.partial-0123456789ab"
+    (other / "parts").mkdir(parents=True)
+    (other / "parts" / "work.npy").write_bytes(b"another output's partial work")
+    res = CliRunner().invoke(main, ["depth", "--estimator", "gt", "--episodes", str(tmp_path / "ep.zarr"),
+                                    "--out", str(tmp_path / "gs*.zarr")])
+    assert (other / "parts" / "work.npy").read_bytes() == b"another output's partial work", res.output
