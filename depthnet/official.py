@@ -31,7 +31,7 @@ import torch
 
 from exaug.depthnet.decoder import DepthDecoderLearnedCamera
 from exaug.depthnet.resnet import ResnetEncoder
-from exaug.pipeline.checkpoints import load_torch
+from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.errors import StageError
 
 ENCODER_FILE = "encoder.pth"
@@ -131,5 +131,5 @@ def save_official_layout(encoder: ResnetEncoder, decoder: DepthDecoderLearnedCam
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     enc_state = dict(encoder.state_dict(), height=height, width=width, use_stereo=False)
-    torch.save(enc_state, folder / ENCODER_FILE)
-    torch.save(decoder.state_dict(), folder / DEPTH_FILE)
+    save_torch(enc_state, folder / ENCODER_FILE)
+    save_torch(decoder.state_dict(), folder / DEPTH_FILE)

@@ -52,7 +52,7 @@ from exaug.depthnet.losses import identity_error, min_reprojection_loss, pose_lo
 from exaug.depthnet.metrics import DepthEvaluator, episode_splits
 from exaug.depthnet.posenet import PoseNet
 from exaug.depthnet.resnet import ARCHS, ResnetEncoder, arch_width
-from exaug.pipeline.checkpoints import load_torch
+from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.errors import StageError
 
 CHECKPOINT = "checkpoint.pt"
@@ -559,7 +559,7 @@ class Trainer:
         }
         path = self.out / CHECKPOINT
         tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
+        save_torch(state, tmp)
         tmp.replace(path)  # a kill mid-save never leaves a half checkpoint
         return path
 
@@ -574,7 +574,7 @@ class Trainer:
                  "encoder": half(self.model.encoder.state_dict()), "decoder": half(self.model.decoder.state_dict()),
                  "inference_only": True}
         tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
+        save_torch(state, tmp)
         tmp.replace(path)
         return path
 

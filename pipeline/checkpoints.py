@@ -1,4 +1,5 @@
-"""Reading PyTorch files (depth and policy checkpoints, official weights) without running code.
+"""Reading PyTorch files (depth and policy checkpoints, official weights) without running code,
+and writing them so that a full disk is an OSError naming the file.
 
 ``torch.load`` unpickles; with ``weights_only=False`` a checkpoint can run any code while it is
 read.  Every load in exaug goes through :func:`load_torch`, which uses ``weights_only=True``:
@@ -8,6 +9,7 @@ needs anything more is refused with one line naming the file and the global it a
 
 from __future__ import annotations
 
+import io
 import pickle
 import re
 from pathlib import Path
@@ -44,3 +46,21 @@ def load_torch(path: str | Path, map_location="cpu", what: str = "checkpoint", e
                     "tensors, plain containers and numbers, and could run code when unpickled") from None
     except Exception as e:  # noqa: BLE001 - torch raises many kinds for a damaged file
         raise error(f"{path}: cannot read the {what} (a PyTorch file): {_first_line(e)}") from None
+
+
+def save_torch(obj, path: str | Path) -> None:
+    """``torch.save(obj, path)``, serialised in memory first and then written as plain bytes.
+
+    torch's own file writer reports a full disk as ``RuntimeError: [enforce fail at
+    inline_container.cc] unexpected pos``; written this way it is the OSError (ENOSPC) that every
+    command reports in one line naming ``path``.  Checkpoints are tens of MB: memory is not the
+    limit."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    try:
+        with open(path, "wb") as fh:
+            fh.write(buf.getbuffer())
+    except OSError as e:
+        raise OSError(e.errno, e.strerror, str(path)) from None

@@ -155,8 +155,7 @@ class ExportStage(Stage):
         series = {k: np.asarray(d[k][a:b]) for k in WDS_SERIES}
         source_frame = np.asarray(d["source_frame"][a:b])
         name = f"{dataset}-{camera}-{block:06d}.tar"
-        with open(work / name, "wb") as fh:
-            sink = fmt.TarSink(fh)
+        with open(work / name, "wb") as fh, fmt.TarSink(fh) as sink:
             for i in range(a, b):
                 e = int(episodes[i - a])
                 start, _ = store.episode_bounds(e)
@@ -167,7 +166,6 @@ class ExportStage(Stage):
                 sink.write(fmt.wds_sample(fmt.wds_key(dataset, camera, e, i - start), store.image(i),
                                           store.valid(i), {k: v[i - a] for k, v in series.items()},
                                           cloud, n_pts, ident))
-            sink.close()
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
                           extra={"tar": name, "frames": [a, b]})
 

@@ -186,6 +186,21 @@ class TarSink:
     def close(self) -> None:
         self.tar.close()
 
+    def abandon(self) -> None:
+        """Drop the stream without writing its end: after a failed write (a full disk) closing would
+        write again, and the stream's finaliser would print a traceback at exit."""
+        self.tar.closed = True
+        self.tar.fileobj.closed = True
+
+    def __enter__(self) -> "TarSink":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abandon()
+
 
 def decode_png(key: str, data: bytes):
     """A webdataset decoder handler for the exported ``.png``: (h, w, 3) uint8 RGB, through OpenCV.

@@ -271,3 +271,38 @@ def test_a_second_run_manifest_into_one_out_is_refused_unless_overwrite(tmp_path
     assert again.exit_code == 0, again.output
     took = CliRunner().invoke(main, ["run", str(tmp_path / "b.yaml"), "--only", "synth", "--overwrite"])
     assert took.exit_code == 0, took.output
+
+
+def test_a_checkpoint_written_to_a_full_disk_is_an_oserror_naming_it():
+    """torch's own writer says 'RuntimeError: [enforce fail at inline_container.cc] unexpected pos'
+    on a full disk; exaug's checkpoints say ENOSPC and the file (/dev/full: every write ENOSPC)."""
+    import torch
+
+    from exaug.pipeline.checkpoints import save_torch
+
+    with pytest.raises(OSError) as ei:
+        save_torch({"w": torch.zeros(1000)}, "/dev/full")
+    assert ei.value.errno == errno.ENOSPC and ei.value.filename == "/dev/full"
+
+
+def test_a_webdataset_tar_on_a_full_disk_fails_once_without_a_finaliser_traceback(monkeypatch):
+    import gc
+    import io
+
+    from exaug.stages.export_formats import TarSink
+
+    class Full(io.RawIOBase):
+        def writable(self):
+            return True
+
+        def write(self, b):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    unraisable = []
+    monkeypatch.setattr("sys.unraisablehook", unraisable.append)
+    with pytest.raises(OSError, match="No space"):
+        with TarSink(Full()) as sink:
+            sink.write({"__key__": "k", "png": b"x" * 20000})
+    del sink
+    gc.collect()
+    assert unraisable == []

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler, default_collate
 
-from exaug.pipeline.checkpoints import load_torch
+from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field, ManifestError, validate
@@ -262,7 +262,7 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
             metrics.flush()
         if step % cfg["checkpoint_every"] == 0 or step == steps:
             tmp = ck_file.with_suffix(".pt.tmp")
-            torch.save({"key": learning_key(cfg), "step": step, "model": net.state_dict(),
+            save_torch({"key": learning_key(cfg), "step": step, "model": net.state_dict(),
                         "optimizer": opt.state_dict()}, tmp)
             tmp.replace(ck_file)  # atomic: a kill never leaves half a checkpoint
         if _after_step is not None:
@@ -309,7 +309,7 @@ def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress
     model.eval()
     seconds = time.perf_counter() - t0
     total = sum(cfg["steps"].values())
-    torch.save({"kind": "dvmpc", "config": cfg, "policy_config": model.config, "model": model.state_dict(),
+    save_torch({"kind": "dvmpc", "config": cfg, "policy_config": model.config, "model": model.state_dict(),
                 "step": total, "input_size": input_size}, out / "model.pt")
     fid = fidelity(model, cfg, out, device)
     (out / "fidelity.json").write_text(json.dumps(fid, indent=2))
