@@ -10,9 +10,12 @@ from exaug.navigation.navigator import (
     Navigator,
     NavSettings,
     candidate_nodes,
+    conditioning_warnings,
     integrate,
     localise,
+    localise_confirmed,
     safety,
+    training_conditioning,
 )
 from exaug.navigation.topomap import TopoMap, node_indices
 
@@ -68,7 +71,7 @@ def test_localisation_skips_to_the_farthest_node_within_the_thresholds():
 def test_navigator_advances_along_the_map_and_steers_to_the_next_subgoal():
     ends = {1: (0.2, 0.0, 0.0), 2: (1.0, 0.0, 0.0), 3: (0.3, 0.0, 0.1)}
     pol = StubPolicy(ends, cmd={4: (0.42, -0.3), 2: (0.2, 0.0)})
-    nav = Navigator(pol, _map(8), COND, NavSettings())
+    nav = Navigator(pol, _map(8), COND, NavSettings(localisation="paper"))
     v, w, info = nav.step(np.zeros((4, 4, 3), np.uint8))
     # localised to 3 (1 and 3 within thresholds), so it drives towards 4 with (v_1, ω_1) of node 4
     assert info["n_c"] == 3 and info["subgoal"] == 4 and info["localised"]
@@ -82,6 +85,61 @@ def test_navigator_advances_along_the_map_and_steers_to_the_next_subgoal():
     pol.ends = {7: (0.1, 0.0, 0.0)}
     v, w, info = nav.step(np.zeros((4, 4, 3), np.uint8))
     assert info["done"] and nav.done and (v, w) == (0.0, 0.0)
+
+
+def test_confirmed_localisation_advances_one_node_unless_a_farther_one_passes_twice_running():
+    near, far = (0.1, 0.0, 0.0), (5.0, 0.0, 0.0)
+    # node 1 passes: one node at once; node 3 passing alone is not enough on its first step
+    n, st = localise_confirmed(0, {1: near, 2: far, 3: near, 4: far}, 5, 0.4, 0.2, {})
+    assert n == 1 and st == {3: 1}
+    # node 3 passes again on the next step: confirmed, the robot localises to it
+    n, st = localise_confirmed(1, {2: far, 3: near, 4: far}, 5, 0.4, 0.2, st)
+    assert n == 3 and st == {}
+    # a far node that fires on one step and not the next is forgotten
+    n, st = localise_confirmed(3, {4: far, 5: far, 6: near}, 5, 0.4, 0.2, {})
+    n, st = localise_confirmed(n, {4: far, 5: far, 6: far}, 5, 0.4, 0.2, st)
+    n, st = localise_confirmed(n, {4: far, 5: far, 6: near}, 5, 0.4, 0.2, st)
+    assert n == 3 and st == {6: 1}
+    # confirm_steps = 1 is the paper's rule
+    ends = {1: near, 2: far, 3: near, 4: far, 5: far}
+    assert localise_confirmed(0, ends, 5, 0.4, 0.2, {}, confirm_steps=1)[0] == localise(0, ends, 5, 0.4, 0.2) == 3
+
+
+def test_the_navigator_keeps_the_confirmation_state_between_steps():
+    near = (0.1, 0.0, 0.0)
+    pol = StubPolicy({3: near})
+    nav = Navigator(pol, _map(8), COND)  # the default: confirmed
+    assert NavSettings().localisation == "confirmed"
+    _v, _w, info = nav.step(np.zeros((4, 4, 3), np.uint8))
+    assert info["n_c"] == 0 and info["subgoal"] == 1  # the paper's rule would be at 3 already
+    _v, _w, info = nav.step(np.zeros((4, 4, 3), np.uint8))
+    assert info["n_c"] == 3 and info["subgoal"] == 4 and "streak" not in info
+    paper = Navigator(StubPolicy({3: near}), _map(8), COND, NavSettings(localisation="paper"))
+    assert paper.step(np.zeros((4, 4, 3), np.uint8))[2]["n_c"] == 3
+    with pytest.raises(ValueError, match="localisation"):
+        NavSettings(localisation="farthest")
+
+
+TRAINED = {"n_steps": 8, "radius": [0.0, 1.0], "w_limit": [0.5, 1.5],
+           "stores": [{"dataset": "gs", "v_max": 0.5, "dt": 0.5, "reach": 2.0, "weight": 0.5},
+                      {"dataset": "recon", "v_max": 1.0, "dt": 0.375, "reach": 3.0, "weight": 0.5}]}
+
+
+def test_the_conditioning_comes_from_the_training_distribution_and_warns_outside_it():
+    robot = {"radius": 0.35, "v_max": 0.4, "w_max": 0.8}
+    c = training_conditioning(TRAINED, robot)
+    # the robot keeps its v_max; dt puts the reach on the nearest store's (GS: 2.0 m)
+    assert c.v_max == 0.4 and c.v_max * c.dt * 8 == pytest.approx(2.0) and c.w_limit == 0.8
+    assert conditioning_warnings(c, TRAINED) == []
+    raw = training_conditioning(TRAINED, robot, cond_mode="raw")
+    assert (raw.v_max, raw.dt) == (0.5, 0.5) and conditioning_warnings(raw, TRAINED, "raw") == []
+    # what the closed loop fed before: dt 0.5 s at 0.4 m/s is a reach of 1.6 m
+    old = Conditioning.of_robot(robot, 0.5)
+    msgs = conditioning_warnings(old, TRAINED)
+    assert len(msgs) == 1 and "reach" in msgs[0] and "1.6 m" in msgs[0] and "[2, 3] m" in msgs[0]
+    slow = Conditioning.of_robot(robot, c.dt, w_limit=0.3)
+    assert any(m.startswith("ω_l (w_limit) = 0.3 rad/s") for m in conditioning_warnings(slow, TRAINED))
+    assert conditioning_warnings(old, None) == []  # an old run folder records nothing to check
 
 
 def test_safety_module_pivots_when_the_first_step_is_untraversable():
