@@ -238,7 +238,7 @@ def closed_loop(cl: dict, out: Path, variants: dict[str, str], policies: dict[st
     try:
         return closed_loop_stages(out / "closed_loop", inputs, str(cl["robot"]), str(cl["camera"]),
                                   settings=cl["settings"], baselines=tuple(cl["baselines"]))
-    except TypeError as e:  # an unknown Settings field
+    except (TypeError, ValueError) as e:  # an unknown Settings field, a bad NavSettings value
         raise ManifestError(cl["file"], "experiments.closed_loop.settings", str(e)) from None
 
 
@@ -247,7 +247,7 @@ class TrainStage(Stage):
     ``config``: {"variant", "train": trainer settings (no paths), "weights": {input: weight}}."""
 
     name = "train"
-    version = "1"
+    version = "2"  # threads default to the process's cores; the run folder records mask.png, conditioning
     device = "cpu"  # not fingerprinted: where training runs does not change what it learns
 
     def partitions(self):

@@ -62,7 +62,7 @@ def test_the_same_config_trains_to_bit_identical_weights_and_losses(shards, tmp_
     assert not _equal(_weights(a), _weights(c))
     # train.json says what the reproducibility covers
     det = json.loads((a / "train.json").read_text())["determinism"]
-    assert det["torch"] == torch.__version__ and det["threads"] == 1
+    assert det["torch"] == torch.__version__ and det["threads"] == tr.default_threads()
     assert det["deterministic_algorithms"] is True and det["warn_only"] is False
 
 
@@ -121,16 +121,27 @@ def test_training_leaves_the_callers_torch_state_as_it_was(shards, tmp_path):
 def test_the_thread_count_is_part_of_what_a_run_learned(shards, tmp_path):
     """Results depend on the intra-op thread count: a run does not resume under another one.  A
     checkpoint written before ``threads`` was recorded resumes as the default (one thread)."""
-    run = tr.train(_cfg(shards, tmp_path / "run", steps=3), progress=False)
+    run = tr.train(_cfg(shards, tmp_path / "run", steps=3, threads=1), progress=False)
     with pytest.raises(StageError, match="different config"):
         tr.train(_cfg(shards, run, steps=6, threads=2), progress=False)
     latest = run / "checkpoints" / "latest.pt"
     ck = torch.load(latest, weights_only=False)
     del ck["config"]["threads"]
     torch.save(ck, latest)
-    resumed = tr.train(_cfg(shards, run, steps=6), progress=False)
-    full = tr.train(_cfg(shards, tmp_path / "full"), progress=False)
+    resumed = tr.train(_cfg(shards, run, steps=6, threads=1), progress=False)
+    full = tr.train(_cfg(shards, tmp_path / "full", threads=1), progress=False)
     assert _equal(_weights(full), _weights(resumed))
+
+
+def test_threads_default_to_every_core_and_auto_is_the_count_itself(shards, tmp_path):
+    """``auto`` (the default) is the process's core count, resolved before the learning key: a run
+    with the explicit count is the same run (it returns at once), another count is not."""
+    n = tr.default_threads()
+    a = tr.train(_cfg(shards, tmp_path / "auto", steps=2), progress=False)
+    done = json.loads((a / "train.json").read_text())
+    assert done["determinism"]["threads"] == n and done["learning_key"]["threads"] == n
+    b = tr.train(_cfg(shards, tmp_path / "auto", steps=2, threads=n), progress=False)
+    assert (b / "train.json").read_text() == (a / "train.json").read_text()
 
 
 def test_dvmpc_trains_bit_identically_for_any_worker_count(tmp_path):
@@ -144,7 +155,8 @@ def test_dvmpc_trains_bit_identically_for_any_worker_count(tmp_path):
     assert _equal(_weights(w0), _weights(w1)) and not _equal(_weights(w0), _weights(s1))
     assert _losses_dvmpc(w0) == _losses_dvmpc(w1)
     det = json.loads((w0 / "train.json").read_text())["determinism"]
-    assert det["threads"] == 1 and det["deterministic_algorithms"] is True and det["torch"] == torch.__version__
+    assert det["threads"] == tr.default_threads() and det["deterministic_algorithms"] is True
+    assert det["torch"] == torch.__version__
 
 
 def _losses_dvmpc(run) -> list:

@@ -417,3 +417,52 @@ def collate(samples: list[dict]) -> dict:
         valid[i, :n[i]] = True
     out.update(cloud_points=pts, cloud_weights=wts, cloud_valid=valid)
     return out
+
+
+#: Frames per store averaged into :func:`coverage_mask` (evenly spaced over its training split).
+COVERAGE_FRAMES = 64
+#: A pixel belongs to the coverage mask when it received colour in at least this share of frames.
+COVERAGE_THRESHOLD = 0.5
+
+
+def coverage_mask(ds: ShardDataset, frames: int = COVERAGE_FRAMES,
+                  threshold: float = COVERAGE_THRESHOLD) -> np.ndarray | None:
+    """The training coverage mask of ``ds``'s camera: (h, w) bool at ``ds.image_size``.
+
+    Per store (of positive weight) the mean of ``data/valid`` over ``frames`` frames evenly
+    spaced in its split, resized (INTER_AREA) to the policy's input size and thresholded; the
+    mask is the union over stores.  Renders leave the pixels without depth black (GS about
+    50 % covered, RECON 16 %, KITTI 3 %), so a policy learns only from pixels some store
+    covers; inference multiplies its inputs by this mask, as the authors' node multiplies by
+    its lens mask.  A union and not the mixture's mean: on the demo's spherical shards the
+    mean of three equally weighted stores passes 0.5 only where RECON is covered (16 % of the
+    image), which would hide most of what the GS views taught.  None when a store has no
+    ``data/valid``."""
+    w, h = ds.image_size
+    out = np.zeros((h, w), bool)
+    for ix, p in zip(ds.index, ds.probs):
+        if p <= 0:
+            continue
+        store = ShardStore(ix.path)
+        if "valid" not in store.data:
+            return None
+        idx = np.concatenate([np.arange(a, b) for a, b in ix.ranges]) if ix.ranges else np.zeros(0, np.int64)
+        if not len(idx):
+            continue
+        pick = idx[np.unique(np.linspace(0, len(idx) - 1, min(frames, len(idx))).round().astype(np.int64))]
+        mean = np.mean([np.asarray(store.data["valid"][int(i)], np.float32) for i in pick], axis=0)
+        if mean.shape != (h, w):
+            mean = cv2.resize(mean, (w, h), interpolation=cv2.INTER_AREA)
+        out |= mean >= threshold
+    return out
+
+
+def conditioning_range(ds: ShardDataset, radius_range, w_limit_range) -> dict:
+    """What the policy was conditioned on in training: per store its v_max [m/s], dt [s], the
+    reach input v_max·dt·N_s [m] and its sampling probability; and the uniform ranges of r_s
+    [m] and ω_l [rad/s].  The closed loop feeds values from here (navigation/policy.py)."""
+    stores = [{"dataset": ix.dataset, "path": str(ix.path), "v_max": float(ix.v_max), "dt": float(ix.dt),
+               "reach": float(ix.v_max * ix.dt * ds.n_steps), "weight": float(p)}
+              for ix, p in zip(ds.index, ds.probs)]
+    return {"n_steps": int(ds.n_steps), "stores": stores, "radius": [float(x) for x in radius_range],
+            "w_limit": [float(x) for x in w_limit_range]}

@@ -21,8 +21,10 @@ Train config (YAML file, or a dict for :func:`train`); paths relative to the fil
     holdout: 0.2                    # held-out episodes, see dataset.split_ranges
     max_points: 4096
     workers: 2                      # DataLoader workers (the weights do not depend on it)
-    threads: 1                      # intra-op CPU threads of the training process: fixed, since
-                                    # torch's results depend on it (recorded in train.json)
+    threads: auto                   # intra-op CPU threads of the training process: auto = every
+                                    # core this process may run on (its affinity); the count is
+                                    # part of the learning key and train.json, since torch's
+                                    # results depend on it
     device: auto                    # auto | cpu | cuda
     checkpoint_every: 500
     log_every: 25
@@ -41,6 +43,11 @@ Run folder::
     model.pt           the final policy: {"config", "policy_config", "model", "step"}
     train.json         summary, written last: the run is finished when it exists; its
                        ``determinism`` says what the run's reproducibility covers
+    mask.png           the training coverage mask at the policy's input size (255 = pixels
+                       the training renders covered, dataset.coverage_mask); also in model.pt
+                       as ``input_mask`` (h, w) bool.  Inference multiplies its inputs by it.
+    model.pt's ``conditioning``: the (v_max, dt, reach) of each training store and the r_s,
+                       ω_l ranges (dataset.conditioning_range); the closed loop feeds these.
 
 Resume: a run folder with ``checkpoints/latest.pt`` of the same config continues from it;
 the sample stream is a function of the sample index, so a resumed run sees the same batches
@@ -51,7 +58,8 @@ type give bit-identical weights and losses, whatever the loader's worker count a
 the run was killed and resumed (tests/test_determinism.py).  Training runs with
 ``torch.use_deterministic_algorithms(True)``, ``threads`` intra-op threads (torch's CPU kernels
 split their sums by thread: 2 threads instead of 1 move the tiny test config's weights by
-3e-7), and torch, numpy and ``random`` seeded from ``seed``.  On CUDA some of the policy's
+3e-7, so a run is bit-identical for the same thread count; ``auto`` resolves to this process's
+core count before the learning key is formed), and torch, numpy and ``random`` seeded from ``seed``.  On CUDA some of the policy's
 backward kernels (AdaptiveAvgPool2d, cumsum; DVMPC's bilinear interpolate and grid_sample) have
 no deterministic implementation (torch's documentation): there the mode only warns, and
 train.json says so.
@@ -78,7 +86,7 @@ from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.pipeline.stores import shard_path
-from exaug.trainer.dataset import ShardDataset, ShardSource, collate
+from exaug.trainer.dataset import ShardDataset, ShardSource, collate, conditioning_range, coverage_mask
 from exaug.trainer.objective import DEFAULT_WEIGHTS, j_imitation, objective
 from exaug.trainer.policy import Policy, policy_inputs
 
@@ -95,6 +103,21 @@ def _non_negative(x):
 
 def _range(r):
     return None if 0 <= r[0] <= r[1] else f"[lo, hi] with 0 <= lo <= hi, got {r!r}"
+
+
+def _threads(x):
+    if x == "auto" or (isinstance(x, int) and not isinstance(x, bool) and x > 0):
+        return None
+    return f"'auto' or a positive integer, got {x!r}"
+
+
+def default_threads() -> int:
+    """Every core this process may run on: its CPU affinity (Linux; a container's or taskset's
+    limit), else os.cpu_count()."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def _image_size(s):
@@ -132,10 +155,10 @@ TRAIN_SETTINGS: dict[str, Field] = {
     "holdout": Field("float", default=0.2, check=lambda x: None if 0 <= x < 1 else f"a fraction in [0, 1), got {x}"),
     "max_points": Field("int", default=4096, check=_positive),
     "workers": Field("int", default=2, check=_non_negative),
-    # Intra-op CPU threads: fixed (not the machine's core count), since results depend on it.  One
-    # is what every shipped manifest got on the 2-core machine before it was a setting (cores -
-    # workers), and more run slower there while loader workers share the cores.
-    "threads": Field("int", default=1, check=_positive),
+    # Intra-op CPU threads: "auto" = default_threads(), resolved before the learning key is formed,
+    # so a run records (and is deterministic for) the count it used.  2 threads train 1.9x faster
+    # than 1 on the 2-core machine (issue 22: 2.1 vs 1.1 steps/s at batch 32, 128x128).
+    "threads": Field("any", default="auto", check=_threads),
     "device": Field("str", default="auto"),
     "checkpoint_every": Field("int", default=500, check=_positive),
     "log_every": Field("int", default=25, check=_positive),
@@ -342,6 +365,8 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     relative to ``base``, default the current folder).  ``run_dir`` overrides ``config['out']``.
     """
     cfg = resolve_config(config, base)
+    if cfg["threads"] == "auto":
+        cfg["threads"] = default_threads()
     if run_dir is not None:
         cfg["out"] = str(Path(run_dir).resolve())
     if not cfg["out"]:
@@ -400,6 +425,9 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
         (out / "config.json").write_text(json.dumps(cfg, indent=2))
     ds = make_dataset(cfg, length=cfg["steps"] * B)
     input_size = list(ds.image_size)  # (w, h) the policy sees: evaluation resizes to it
+    extras = training_inputs(ds, cfg)
+    if dd.main and extras["input_mask"] is not None:
+        write_mask_png(out / MASK_FILE, extras["input_mask"])
     sampler = _StreamSampler(step * B, cfg["steps"] * B, dd.rank, dd.world, B)
     loader = DataLoader(ds, batch_size=B // dd.world, sampler=sampler, collate_fn=collate,
                         num_workers=cfg["workers"], persistent_workers=False, drop_last=False,
@@ -437,7 +465,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
                 metrics.flush()
             t_log, n_log = now, 0
         if dd.main and (step % cfg["checkpoint_every"] == 0 or step == cfg["steps"]):
-            _save_checkpoint(ck_dir, model, opt, cfg, step, input_size)
+            _save_checkpoint(ck_dir, model, opt, cfg, step, input_size, extras)
     bar.close()
     if not dd.main:
         distributed.teardown(dd)
@@ -445,19 +473,41 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     metrics.close()
     seconds = time.perf_counter() - t0
     torch.save({"config": cfg, "policy_config": model.config, "model": model.state_dict(), "step": step,
-                "input_size": input_size}, out / "model.pt")
+                "input_size": input_size, **extras}, out / "model.pt")
     summary.write_text(json.dumps({
         "name": cfg["name"], "variant": cfg["variant"], "steps": step, "learning_key": learning_key(cfg),
         "seconds": seconds, "steps_per_s": (step - start_step) / max(seconds, 1e-9), "final": last,
-        "device": str(device), "processes": dd.world, "determinism": determinism}, indent=2))
+        "device": str(device), "processes": dd.world, "determinism": determinism,
+        "conditioning": extras["conditioning"],
+        "input_mask_coverage": None if extras["input_mask"] is None else float(extras["input_mask"].mean())},
+        indent=2))
     distributed.teardown(dd)
     return out
 
 
-def _save_checkpoint(ck_dir: Path, model, opt, cfg, step, input_size=None) -> None:
+MASK_FILE = "mask.png"
+
+
+def training_inputs(ds: ShardDataset, cfg: dict) -> dict:
+    """What inference needs to know of the training inputs, saved with every checkpoint:
+    ``input_mask`` ((h, w) bool at the input size, or None) and ``conditioning``
+    (dataset.conditioning_range)."""
+    return {"input_mask": coverage_mask(ds),
+            "conditioning": conditioning_range(ds, cfg["radius_range"], cfg["w_limit_range"])}
+
+
+def write_mask_png(path: Path, mask: np.ndarray) -> None:
+    """``mask`` (h, w) bool as an 8-bit grey PNG (255 inside)."""
+    import cv2
+
+    if not cv2.imwrite(str(path), np.where(mask, 255, 0).astype(np.uint8)):
+        raise StageError(f"{path}: could not write the coverage mask PNG")
+
+
+def _save_checkpoint(ck_dir: Path, model, opt, cfg, step, input_size=None, extras=None) -> None:
     ck_dir.mkdir(exist_ok=True)
     state = {"config": cfg, "policy_config": model.config, "model": model.state_dict(),
-             "optimizer": opt.state_dict(), "step": step, "input_size": input_size}
+             "optimizer": opt.state_dict(), "step": step, "input_size": input_size, **(extras or {})}
     tmp = ck_dir / "latest.pt.tmp"
     torch.save(state, tmp)
     torch.save(state, ck_dir / f"step_{step:07d}.pt")
@@ -483,6 +533,9 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
     cfg = dict(ck["config"])
     if ck.get("input_size"):
         cfg["image_size"] = list(ck["input_size"])  # the resolved (w, h), also for a height-only setting
+    # a run folder older than the coverage mask and the conditioning record loads without them
+    cfg["input_mask"] = None if ck.get("input_mask") is None else np.asarray(ck["input_mask"], bool)
+    cfg["trained_conditioning"] = ck.get("conditioning")
     return model, cfg
 
 
@@ -491,7 +544,8 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None, help="Run folder (overrides 'out').")
 @click.option("--steps", type=int, default=None, help="Optimiser steps (overrides 'steps').")
 @click.option("--workers", type=int, default=None, help="DataLoader workers (overrides 'workers').")
-@click.option("--threads", type=int, default=None, help="Intra-op CPU threads (overrides 'threads').")
+@click.option("--threads", type=int, default=None,
+              help="Intra-op CPU threads (overrides 'threads'; default every core of the process's affinity).")
 @click.option("--device", default=None, help="auto | cpu | cuda (overrides 'device').")
 @handle_errors
 def train_cmd(config, out, steps, workers, threads, device):

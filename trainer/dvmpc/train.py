@@ -16,7 +16,8 @@ Config (YAML file, or a dict for :func:`train_dvmpc`; paths relative to the file
     trav_ahead: 1.5                  # m: how far ahead it reaches (demo GS: 69 % of frames free)
     holdout: 0.2                     # held-out episodes (fidelity is measured on them)
     workers: 1                       # the weights do not depend on it
-    threads: 1                       # intra-op CPU threads: fixed, results depend on it
+    threads: auto                    # intra-op CPU threads: auto = the process's cores; the count is
+                                     # part of the learning key, since results depend on it
     device: auto
     checkpoint_every: 100
     log_every: 25
@@ -74,7 +75,9 @@ from exaug.trainer.train import (
     _image_size,
     _non_negative,
     _positive,
+    _threads,
     compat_key,
+    default_threads,
     deterministic_run,
     loader_generator,
     resolve_paths,
@@ -111,7 +114,7 @@ DVMPC_SETTINGS: dict[str, Field] = {
     "holdout": Field("float", default=0.2, check=lambda x: None if 0 <= x < 1 else f"a fraction in [0, 1), got {x}"),
     "max_points": Field("int", default=4096, check=_positive),
     "workers": Field("int", default=1, check=_non_negative),
-    "threads": Field("int", default=1, check=_positive),  # as the ExAug trainer's: results depend on it
+    "threads": Field("any", default="auto", check=_threads),  # as the ExAug trainer's: results depend on it
     "device": Field("str", default="auto"),
     "checkpoint_every": Field("int", default=100, check=_positive),
     "log_every": Field("int", default=25, check=_positive),
@@ -275,6 +278,8 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
                 progress: bool = True) -> Path:
     """Train DVMPC's three networks; returns the run folder (see the module docstring)."""
     cfg = resolve_config(config, base)
+    if cfg["threads"] == "auto":
+        cfg["threads"] = default_threads()
     if run_dir is not None:
         cfg["out"] = str(Path(run_dir).resolve())
     if not cfg["out"]:
