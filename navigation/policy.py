@@ -3,7 +3,9 @@
 The interface (duck-typed, what :class:`exaug.navigation.navigator.Navigator` calls)::
 
     prepare(image (H, W, 3) uint8 RGB) -> whatever predict takes (here: the image resized
-        to the policy's input size, cv2 INTER_AREA as the trainer's dataset does)
+        to the policy's input size, cv2 INTER_AREA as the trainer's dataset does, then
+        multiplied by the run's training coverage mask: the pixels its training renders
+        covered; the rest were always black in training)
     predict(image_c, goals: list of prepared images, cond: Conditioning)
         -> {"vel": (K, N_s, 2) [v m/s, ω rad/s], "waypoints": (K, N_s, 3) [x, y, yaw] robot
             frame, "trav": (K, N_s) in (0, 1) or None}     numpy, one row per goal
@@ -22,9 +24,13 @@ import numpy as np
 
 
 class TrainedPolicy:
-    """``run_dir``: a trained run folder (model.pt, else checkpoints/latest.pt)."""
+    """``run_dir``: a trained run folder (model.pt, else checkpoints/latest.pt).  ``mask``:
+    apply its training coverage mask (run folders older than the mask have none: no masking).
 
-    def __init__(self, run_dir: str | Path, device: str = "cpu"):
+    ``trained``: the run's training conditioning (trainer.dataset.conditioning_range) or None;
+    ``cond_mode``: how its network takes v_max and dt ("scales" or "raw")."""
+
+    def __init__(self, run_dir: str | Path, device: str = "cpu", mask: bool = True):
         import torch
 
         from exaug.trainer.train import load_policy
@@ -40,6 +46,13 @@ class TrainedPolicy:
         self.has_trav = self.model.fct is not None or getattr(self.model, "kind", None) == "dvmpc"
         self.n_steps = self.model.n_steps
         self.variant = self.cfg.get("variant")
+        m = self.cfg.get("input_mask")
+        if m is not None and self.input_size is not None and m.shape != (self.input_size[1], self.input_size[0]):
+            raise ValueError(f"{self.run_dir}: its input mask is {m.shape[1]}x{m.shape[0]} px, expected the "
+                             f"policy's input size {self.input_size[0]}x{self.input_size[1]}")
+        self.mask = m if mask else None  # (h, w) bool
+        self.trained = self.cfg.get("trained_conditioning")
+        self.cond_mode = str((getattr(self.model, "config", None) or {}).get("cond", "scales"))
 
     def prepare(self, image: np.ndarray) -> np.ndarray:
         import cv2
@@ -47,6 +60,8 @@ class TrainedPolicy:
         img = np.asarray(image, np.uint8)
         if self.input_size is not None and (img.shape[1], img.shape[0]) != self.input_size:
             img = cv2.resize(img, self.input_size, interpolation=cv2.INTER_AREA)
+        if self.mask is not None:
+            img = img * self.mask[..., None].astype(np.uint8)
         return np.ascontiguousarray(img)
 
     def predict(self, image_c: np.ndarray, goals: list, cond) -> dict:
@@ -68,4 +83,5 @@ class TrainedPolicy:
 
     def describe(self) -> dict:
         return {"run": str(self.run_dir), "variant": self.variant, "input_size": self.input_size,
-                "n_steps": self.n_steps, "traversability": self.has_trav}
+                "n_steps": self.n_steps, "traversability": self.has_trav,
+                "input_mask": None if self.mask is None else round(float(self.mask.mean()), 4)}

@@ -110,6 +110,9 @@ EVAL_SETTINGS: dict[str, Field] = {
     # intra-op CPU threads of the evaluation: fixed, since a policy's outputs (and so a threshold
     # like PGA's) can move in the last bits with the thread count
     "threads": Field("int", default=1, check=_positive),
+    # multiply I_c and I_g by each policy's training coverage mask (its run folder's mask.png /
+    # model.pt input_mask), as the closed loop and the authors' inference node do
+    "input_mask": Field("bool", default=True),
     "weights": Field("mapping", schema={k: Field("float", default=v, check=_non_negative)
                                         for k, v in DEFAULT_WEIGHTS.items()}),
 }

@@ -94,10 +94,13 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
 
     ``cache``: a dict shared by the methods of one evaluation (see :func:`eval_batches`)."""
     device = torch.device(cfg["device"])
+    mask = None
     if method.get("kind") == "random":
         model, tcfg = None, {"n_steps": RANDOM_N_STEPS, "image_size": None}
     else:
         model, tcfg = load_policy(method["run"], device)
+        if cfg.get("input_mask", True) and tcfg.get("input_mask") is not None:
+            mask = torch.from_numpy(np.asarray(tcfg["input_mask"], np.uint8)).to(device)  # (h, w)
         tcfg = {"n_steps": model.n_steps, "image_size": tcfg.get("image_size")}
     n_samples, batches = eval_batches(cfg, tcfg["image_size"], tcfg["n_steps"], truth, cache)
     w = cfg["weights"]
@@ -110,6 +113,8 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
                 out = random_policy(batch, tcfg["n_steps"], seed=cfg["seed"] + k_batch)
             else:
                 b = {k: v.to(device) for k, v in batch.items()}
+                if mask is not None:  # (B, 3, h, w) uint8 times the (h, w) training coverage
+                    b["image_c"], b["image_g"] = b["image_c"] * mask, b["image_g"] * mask
                 out = model(b["image_c"], b["image_g"], b["radius"], b["w_limit"], b["v_max"], b["dt"])
                 out = {k: (v.cpu() if v is not None else None) for k, v in out.items()}
             k_batch += 1
