@@ -90,7 +90,7 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
     from exaug.sim import gapworld
     from exaug.sim.robot import SimRobot
     from exaug.sim.trials import Settings
-    from exaug.stages.navigate import MapStage, NavigateStage, closed_loop_stages
+    from exaug.stages.navigate import MapStage, NavigateStage, closed_loop_stages, resolved_nav, split_nav_settings
     from exaug.stages.policy import seed_name
 
     cams = {c["name"]: c for c in target_cameras}
@@ -105,11 +105,14 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
                 raise ManifestError(run_file, f"experiments.closed_loops.{exp}.settings.kinds",
                                     f"expected [{gapworld.KIND}] (the conditioning table reads paths through the "
                                     f"gap world), got {settings['kinds']!r}")
+        sim_settings, nav = split_nav_settings(settings)
         try:
-            Settings.from_json(settings)
-        except TypeError as err:  # an unknown Settings field
+            Settings.from_json(sim_settings)
+            nav = resolved_nav(nav)
+        except (TypeError, ValueError) as err:  # an unknown Settings field, a bad NavSettings value
             raise ManifestError(run_file, f"experiments.closed_loops.{exp}.settings", str(err)) from None
-        exp_cfg = {"table": e["table"], "settings": Settings.from_json(settings).to_json(), "pairs": []}
+        exp_cfg = {"table": e["table"], "settings": Settings.from_json(sim_settings).to_json(), "nav": nav,
+                   "pairs": []}
         for i, p in enumerate(e["pairs"]):
             inputs, methods, conditions = {}, [], {}
             taken = set(p["policies"]) | set(e["baselines"])
@@ -311,6 +314,12 @@ class ClosedLoopTablesStage(Stage):
             md, js = fn(exp, e, work)
             if isinstance(js, tuple):  # (rows, significance)
                 js, sig[exp] = js
+            nav = e.get("nav")
+            if nav:  # one navigator drives every policy row of an experiment
+                md += (f"\n\nNavigator of every policy row: localisation `{nav['localisation']}`"
+                       + (f" (confirm_steps {nav['confirm_steps']})" if nav["localisation"] == "confirmed" else "")
+                       + f", input mask {'on' if nav['input_mask'] else 'off'}, N_t {nav['n_t']}, d_l {nav['d_l']} m, "
+                       f"θ_l {nav['theta_l']} rad.")
             sections.append(md)
             doc[exp] = js
         doc["significance"] = sig

@@ -112,11 +112,10 @@ class NavigateStage(Stage):
         from exaug.navigation.policy import TrainedPolicy
 
         src = Path(self.inputs["policy"].path)  # a run folder (a TrainStage's output) or its model.pt
-        pol = TrainedPolicy(src if src.is_dir() else src.parent)
-        c = dict(self.config.get("conditioning") or {})
-        cond = Conditioning.of_robot(robot.to_json(), float(c.get("dt") or 0.5), c.get("radius"),
-                                     c.get("radius_trav"), c.get("w_limit"))
-        nav = Navigator(pol, topomap, cond, NavSettings(**(self.config.get("nav") or {})))
+        nav_settings = NavSettings(**(self.config.get("nav") or {}))
+        pol = TrainedPolicy(src if src.is_dir() else src.parent, mask=nav_settings.input_mask)
+        cond, self.cond_warnings = policy_conditioning(pol, robot.to_json(), self.config.get("conditioning"))
+        nav = Navigator(pol, topomap, cond, nav_settings)
         return NavigatorController(nav), pol
 
     def process(self, key, work):
@@ -145,7 +144,8 @@ class NavigateStage(Stage):
         doc = {"key": key, "controller": self.config["controller"], "spec": spec, "metrics": res["metrics"],
                "wall_s": round(wall, 3), "steps": len(log["cmd"]), "log": log,
                "policy": pol.describe() if pol is not None else None,
-               "navigator": ctl.nav.describe() if hasattr(ctl, "nav") else None}
+               "navigator": ctl.nav.describe() if hasattr(ctl, "nav") else None,
+               "conditioning_warnings": list(getattr(self, "cond_warnings", []))}
         (d / "trial.json").write_text(json.dumps(doc, indent=1))
         write_png(d / "birdseye.png", birdseye(world, topomap, res["log"], spec, robot, settings.goal_radius))
         n_frames = write_video(d / "video.mp4", res["frames"], topomap, fps=1.0 / (settings.dt * max(1, settings.video_every)))
@@ -153,7 +153,9 @@ class NavigateStage(Stage):
         return PartResult(counts={"items_in": 1, "items_out": 1, "steps": len(log["cmd"]), "video_frames": n_frames},
                           extra={**{k: m[k] for k in ("GA", "CF", "TC", "SPL", "collisions", "time_s",
                                                       "path_length_m", "end")}, "wall_s": round(wall, 3),
-                                 "kind": env.kind, "novel": env.novel})
+                                 "kind": env.kind, "novel": env.novel,
+                                 "localisation": ctl.nav.settings.localisation if hasattr(ctl, "nav") else None,
+                                 "input_mask": None if pol is None else pol.mask is not None})
 
     def finalize(self, results, parts, final):
         (final / "trials").mkdir()
@@ -164,6 +166,36 @@ class NavigateStage(Stage):
         (final / "summary.json").write_text(json.dumps({"trials": rows, "summary": summary}, indent=1))
         (final / "summary.md").write_text(summary_table({self.label: summary}) + "\n")
         return {"summary": summary}
+
+
+def policy_conditioning(pol, robot: dict, over: dict | None) -> tuple:
+    """(Conditioning, warnings) for a trained policy on ``robot`` (SimRobot.to_json()).
+
+    ``over``: the manifest's {radius, radius_trav, w_limit, dt} overrides.  Without a dt, v_max
+    and dt come from the run's training record (navigator.training_conditioning) so the reach
+    input is one the policy saw; a run without one gets dt = 0.5 s and the robot's v_max.
+    Every input outside the recorded training range gets a warning naming it (logged, and kept
+    in trial.json's ``conditioning_warnings``)."""
+    import warnings
+
+    from exaug.navigation.navigator import Conditioning, conditioning_warnings, training_conditioning
+
+    c = dict(over or {})
+    trained = getattr(pol, "trained", None)
+    mode = getattr(pol, "cond_mode", "scales")
+    if c.get("dt") is None and trained:
+        cond = training_conditioning(trained, robot, c.get("radius"), c.get("radius_trav"), c.get("w_limit"), mode)
+    else:
+        cond = Conditioning.of_robot(robot, float(c.get("dt") or LEGACY_DT), c.get("radius"), c.get("radius_trav"),
+                                     c.get("w_limit"))
+    msgs = [f"{getattr(pol, 'run_dir', 'the policy')}: {m}" for m in conditioning_warnings(cond, trained, mode)]
+    for m in msgs:
+        warnings.warn(m, stacklevel=2)
+    return cond, msgs
+
+
+#: The policy's step time [s] for a run folder that records no training conditioning.
+LEGACY_DT = 0.5
 
 
 def hash_seed(seed: int, env_key: str, trial: int) -> int:
@@ -179,23 +211,55 @@ def summarise_rows(rows: dict) -> dict:
         out[kind] = summarise([r for r in rows.values() if r["kind"] == kind])
     out["novel_obstacles"] = summarise([r for r in rows.values() if r["novel"]])
     out["no_obstacles"] = summarise([r for r in rows.values() if not r["novel"]])
+    # which navigator drove the rows (one trial set has one): the tables say it
+    for key in ("localisation", "input_mask"):
+        vals = {r.get(key) for r in rows.values()}
+        if len(vals) == 1 and None not in vals:
+            for m in out.values():
+                m[key] = next(iter(vals))
     return out
 
 
 def summary_table(summaries: dict[str, dict]) -> str:
     """Markdown: one row per (method, group) with GA / CF / TC / SPL, time, path, trials."""
-    lines = ["| method | worlds | trials | GA | CF | TC | SPL | time (s) | path (m) | collisions |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| method | localisation | mask | worlds | trials | GA | CF | TC | SPL | time (s) | path (m) | collisions |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, s in summaries.items():
         for group, m in s.items():
             if not m.get("trials"):
                 continue
-            lines.append(f"| {name} | {group} | {m['trials']} | {m['GA']:.2f} | {m['CF']:.2f} | {m['TC']:.2f} | "
+            loc = m.get("localisation") or "–"
+            mask = {True: "on", False: "off"}.get(m.get("input_mask"), "–")
+            lines.append(f"| {name} | {loc} | {mask} | {group} | {m['trials']} | {m['GA']:.2f} | {m['CF']:.2f} | "
+                         f"{m['TC']:.2f} | "
                          f"{m['SPL']:.2f} | {m['time_s']:.1f} | {m['path_length_m']:.1f} | {m['collisions']} |")
     return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- building the stages
+
+
+def split_nav_settings(settings: dict | None) -> tuple[dict, dict]:
+    """A closed-loop manifest's ``settings`` split into (sim.trials.Settings fields, NavSettings
+    fields): ``localisation``, ``confirm_steps``, ``input_mask``, ``n_t``, ... sit beside the
+    world and trial settings in the manifest."""
+    from dataclasses import fields
+
+    from exaug.navigation.navigator import NavSettings
+
+    keys = {f.name for f in fields(NavSettings)}
+    d = dict(settings or {})
+    return {k: v for k, v in d.items() if k not in keys}, {k: v for k, v in d.items() if k in keys}
+
+
+def resolved_nav(nav: dict) -> dict:
+    """Every NavSettings field with its value (defaults filled in): a trial set's config, and
+    so its fingerprint, names the navigator that drove it; a bad value is a ValueError."""
+    from dataclasses import asdict
+
+    from exaug.navigation.navigator import NavSettings
+
+    return asdict(NavSettings(**nav))
 
 
 def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | None = None,
@@ -216,7 +280,9 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
 
     out_dir = Path(out_dir)
     r = SimRobot.from_manifests(robot, camera)
-    st = Settings.from_json(settings or {})
+    settings, nav_in = split_nav_settings(settings)
+    nav = resolved_nav({**nav_in, **(nav or {})})
+    st = Settings.from_json(settings)
     cfg = {"robot": r.to_json(), "settings": st.to_json()}
     tag = tag or out_dir.name
     maps = MapStage(out_dir / "maps", config=cfg, label=f"navigate-maps:{tag}")
@@ -227,7 +293,7 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
     for name, inp in policies.items():
         cond = dict(conditioning or {}, **((conditions or {}).get(name) or {}))
         stages.append(NavigateStage(out_dir / name, inputs={"maps": Input(maps.out, producer=maps), "policy": inp},
-                                    config=dict(cfg, controller="policy", conditioning=cond, nav=dict(nav or {})),
+                                    config=dict(cfg, controller="policy", conditioning=cond, nav=nav),
                                     label=f"navigate:{tag}/{name}"))
     return stages
 
@@ -249,14 +315,21 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
 @click.option("--radius", type=float, default=None, help="r_s the policy is conditioned on (default: the robot's).")
 @click.option("--radius-trav", type=float, default=None, help="r_s' of the traversability head (default r_s).")
 @click.option("--w-limit", type=float, default=None, help="ω_l (default: the robot's w_max).")
-@click.option("--dt", type=float, default=0.5, show_default=True, help="The policy's step time (s).")
+@click.option("--dt", type=float, default=None,
+              help="The policy's step time (s); default: from the run's training record, so the reach input "
+                   "v_max·dt·N_s is one it trained on (0.5 s for a run folder without one).")
+@click.option("--localisation", type=click.Choice(("paper", "confirmed")), default="confirmed", show_default=True,
+              help="paper: Algorithm 1's farthest passing node; confirmed: one node per step, farther only "
+                   "after two consecutive passes.")
+@click.option("--mask/--no-mask", "input_mask", default=True, show_default=True,
+              help="Multiply the images by the run's training coverage mask (mask.png).")
 @click.option("--route-m", type=float, default=None,
               help="Route length (m) of every world (default: 10 indoor, 20 outdoor).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=1, show_default=True, help="Parallel trials.")
 @handle_errors
 def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, seed, radius, radius_trav, w_limit,
-                 dt, route_m, out, workers):
+                 dt, localisation, input_mask, route_m, out, workers):
     """Closed-loop trials: per-trial JSON, bird's-eye PNG and video, and a summary table."""
     from exaug.pipeline.executors import make_executor
     from exaug.pipeline.runner import run_stage
@@ -277,7 +350,8 @@ def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, see
     if route_m is not None:
         settings["route_m"] = {"gs": float(route_m), "recon": float(route_m)}
     cond = {"radius": radius, "radius_trav": radius_trav, "w_limit": w_limit, "dt": dt}
-    stages = closed_loop_stages(out, pol_inputs, robot, camera, settings, cond, baselines=tuple(controllers))
+    nav = {"localisation": localisation, "input_mask": bool(input_mask)}
+    stages = closed_loop_stages(out, pol_inputs, robot, camera, settings, cond, nav=nav, baselines=tuple(controllers))
     ex = make_executor(int(workers))
     summaries = {}
     for st in stages:

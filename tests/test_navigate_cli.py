@@ -28,9 +28,13 @@ def test_navigate_runs_a_policy_and_a_baseline_and_resumes(tmp_path):
             "--trials", "1", "--route-m", "4", "--out", str(tmp_path / "out")]
     res = CliRunner().invoke(navigate_cmd, args)
     assert res.exit_code == 0, res.output
-    assert "| tiny | all | 1 |" in res.output and "| replay | all | 1 |" in res.output
+    # the table says which navigator drove each row (a run folder without mask.png: no mask)
+    assert "| tiny | confirmed | off | all | 1 |" in res.output and "| replay | – | – | all | 1 |" in res.output
     t = json.loads((tmp_path / "out" / "tiny" / "trials" / "gs-00-t0" / "trial.json").read_text())
     assert t["policy"]["input_size"] == [32, 32] and t["navigator"]["settings"]["n_t"] == 5
+    assert t["navigator"]["settings"]["localisation"] == "confirmed"
+    # an old run folder records no training conditioning: dt 0.5 s, nothing to warn about
+    assert t["navigator"]["conditioning"]["dt"] == 0.5 and t["conditioning_warnings"] == []
     assert t["steps"] > 0 and set(t["metrics"]) >= {"GA", "CF", "TC", "SPL", "time_s", "path_length_m"}
     for f in ("birdseye.png", "video.mp4"):
         assert (tmp_path / "out" / "tiny" / "trials" / "gs-00-t0" / f).stat().st_size > 0
