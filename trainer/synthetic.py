@@ -69,12 +69,13 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
                           size: tuple[int, int] = (64, 64), rate: float = 3.0, speed: float = 0.5,
                           pair_window: int = 12, seed: int = 0, boxes=DEFAULT_BOXES, with_truth: bool = True,
                           cloud_radius: float = 3.0, band: tuple[float, float] | None = None,
-                          robot: dict | None = None, image_fn=None) -> Path:
+                          robot: dict | None = None, image_fn=None, valid=None) -> Path:
     """Write a finished synthetic shard store at ``path`` (a ``.zarr`` folder) and return it.
 
     ``size`` is the image (w, h) [px]; ``boxes`` see :data:`DEFAULT_BOXES`.  ``image_fn(pose)``,
     given the poses (N, 3) of every frame, returns their images (N, h, w, 3) uint8 (a view that
-    follows the motion, for tests of image prediction); default random pixels.  With ``with_truth`` the boxes are
+    follows the motion, for tests of image prediction); default random pixels.  ``valid``: the
+    frames' ``data/valid`` (N, h, w) bool (a lens that covers part of the image); default all.  With ``with_truth`` the boxes are
     also saved as
     ``<path.parent>/_truth_<stem>/<ep>/world.ply`` and the shard's ``truth`` attribute points there.
     """
@@ -127,7 +128,7 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
     img.append(rng.integers(0, 256, size=(n, h_px, w_px, 3), dtype=np.uint8) if image_fn is None
                else np.asarray(image_fn(pose), np.uint8))
     vmask = wr.appender("data/valid", (n, h_px, w_px), bool)
-    vmask.append(np.ones((n, h_px, w_px), bool))
+    vmask.append(np.ones((n, h_px, w_px), bool) if valid is None else np.broadcast_to(valid, (n, h_px, w_px)))
     wr.write("data/time", np.concatenate([np.arange(frames) / rate for _ in range(episodes)]))
     wr.write("data/pose", pose)
     wr.write("data/vel", vel)

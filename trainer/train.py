@@ -427,7 +427,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     input_size = list(ds.image_size)  # (w, h) the policy sees: evaluation resizes to it
     extras = training_inputs(ds, cfg)
     if dd.main and extras["input_mask"] is not None:
-        write_mask_png(out / MASK_FILE, extras["input_mask"])
+        write_mask_png(out / MASK_FILE, extras["input_mask"].numpy())
     sampler = _StreamSampler(step * B, cfg["steps"] * B, dd.rank, dd.world, B)
     loader = DataLoader(ds, batch_size=B // dd.world, sampler=sampler, collate_fn=collate,
                         num_workers=cfg["workers"], persistent_workers=False, drop_last=False,
@@ -479,7 +479,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
         "seconds": seconds, "steps_per_s": (step - start_step) / max(seconds, 1e-9), "final": last,
         "device": str(device), "processes": dd.world, "determinism": determinism,
         "conditioning": extras["conditioning"],
-        "input_mask_coverage": None if extras["input_mask"] is None else float(extras["input_mask"].mean())},
+        "input_mask_coverage": None if extras["input_mask"] is None else float(extras["input_mask"].float().mean())},
         indent=2))
     distributed.teardown(dd)
     return out
@@ -490,9 +490,10 @@ MASK_FILE = "mask.png"
 
 def training_inputs(ds: ShardDataset, cfg: dict) -> dict:
     """What inference needs to know of the training inputs, saved with every checkpoint:
-    ``input_mask`` ((h, w) bool at the input size, or None) and ``conditioning``
-    (dataset.conditioning_range)."""
-    return {"input_mask": coverage_mask(ds),
+    ``input_mask`` ((h, w) bool tensor at the input size, or None: a tensor, since checkpoints
+    load with weights_only) and ``conditioning`` (dataset.conditioning_range)."""
+    m = coverage_mask(ds)
+    return {"input_mask": None if m is None else torch.from_numpy(m),
             "conditioning": conditioning_range(ds, cfg["radius_range"], cfg["w_limit_range"])}
 
 
@@ -534,7 +535,7 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
     if ck.get("input_size"):
         cfg["image_size"] = list(ck["input_size"])  # the resolved (w, h), also for a height-only setting
     # a run folder older than the coverage mask and the conditioning record loads without them
-    cfg["input_mask"] = None if ck.get("input_mask") is None else np.asarray(ck["input_mask"], bool)
+    cfg["input_mask"] = None if ck.get("input_mask") is None else np.asarray(ck["input_mask"].cpu().numpy(), bool)
     cfg["trained_conditioning"] = ck.get("conditioning")
     return model, cfg
 
