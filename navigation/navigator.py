@@ -16,7 +16,8 @@ Given the robot's current image I_c and a topological map of subgoal images I_g0
    ``confirm_steps`` consecutive steps: a policy trained on goals 1..N_p frames ahead also
    "finds" nodes 1.4-3.3 m away within d_l on 13-27 % of steps (issue 22), and one such
    false fire under the paper's rule hands it a subgoal several metres away that it never
-   saw in training.
+   saw in training.  ``localisation: next`` (beyond the paper) tests only n_c+1: the robot
+   never skips a node, and a node it passes without the rule firing holds it back.
 2. **Policy** (receding horizon).  The commands towards the next subgoal I_g(n_c+1); only
    the first (v_1, ω_1) is executed.
 3. **Safety**.  If the traversability of that first step t_1 is not above ``trav_threshold``
@@ -46,15 +47,16 @@ import numpy as np
 
 
 #: Localisation rules (module docstring, step 1).
-LOCALISATIONS = ("paper", "confirmed")
+LOCALISATIONS = ("paper", "confirmed", "next")
 
 
 @dataclass(frozen=True)
 class NavSettings:
     """Algorithm 1's constants and the choices beyond it.
 
-    ``localisation``: "paper" (the farthest passing node of the window) or "confirmed" (one
-    node per step, farther only after ``confirm_steps`` consecutive passes).  ``input_mask``:
+    ``localisation``: "paper" (the farthest passing node of the window), "confirmed" (one
+    node per step, farther only after ``confirm_steps`` consecutive passes) or "next" (only
+    n_c+1 is tested).  ``input_mask``:
     multiply the current and subgoal images by the policy's training coverage mask (its
     ``prepare``; the authors' inference node does the same with a fixed lens mask)."""
 
@@ -203,6 +205,8 @@ def nav_step(n_c: int, n_last: int, outputs: dict, nodes: list[int], settings: N
     ends = {n: outputs["waypoints"][k][-1] for k, n in enumerate(nodes)}
     if settings.localisation == "paper":
         new, streak = localise(n_c, ends, settings.n_t, settings.d_l, settings.theta_l), {}
+    elif settings.localisation == "next":
+        new, streak = localise(n_c, ends, 1, settings.d_l, settings.theta_l), {}
     else:
         new, streak = localise_confirmed(n_c, ends, settings.n_t, settings.d_l, settings.theta_l, streak or {},
                                          settings.confirm_steps)
@@ -247,7 +251,9 @@ class Navigator:
         if self.done:
             return 0.0, 0.0, {"n_c": self.n_c, "subgoal": self.n_last, "done": True, "localised": False,
                               "t1": None, "pivot": False}
-        nodes = candidate_nodes(self.n_c, self.n_last, self.settings.n_t)
+        # "next" tests n_c+1 only: the policy is asked about it and the node after it
+        window = 1 if self.settings.localisation == "next" else self.settings.n_t
+        nodes = candidate_nodes(self.n_c, self.n_last, window)
         out = self.policy.predict(self.policy.prepare(image), [self.goals[n] for n in nodes], self.cond)
         v, w, info = nav_step(self.n_c, self.n_last, out, nodes, self.settings, self.cond.w_limit, self.streak)
         self.n_c = info["n_c"]

@@ -318,9 +318,9 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
 @click.option("--dt", type=float, default=None,
               help="The policy's step time (s); default: from the run's training record, so the reach input "
                    "v_max·dt·N_s is one it trained on (0.5 s for a run folder without one).")
-@click.option("--localisation", type=click.Choice(("paper", "confirmed")), default="confirmed", show_default=True,
+@click.option("--localisation", type=click.Choice(("paper", "confirmed", "next")), default="confirmed", show_default=True,
               help="paper: Algorithm 1's farthest passing node; confirmed: one node per step, farther only "
-                   "after two consecutive passes.")
+                   "after two consecutive passes; next: only the next node.")
 @click.option("--mask/--no-mask", "input_mask", default=True, show_default=True,
               help="Multiply the images by the run's training coverage mask (mask.png).")
 @click.option("--route-m", type=float, default=None,

@@ -120,6 +120,16 @@ def test_the_navigator_keeps_the_confirmation_state_between_steps():
         NavSettings(localisation="farthest")
 
 
+def test_next_localisation_tests_only_the_next_node():
+    near = (0.1, 0.0, 0.0)
+    pol = StubPolicy({1: near, 3: near})
+    nav = Navigator(pol, _map(8), COND, NavSettings(localisation="next"))
+    _v, _w, info = nav.step(np.zeros((4, 4, 3), np.uint8))
+    assert info["n_c"] == 1 and pol.calls[0] == [1, 2]  # node 3 passing is never asked about
+    _v, _w, info = nav.step(np.zeros((4, 4, 3), np.uint8))
+    assert info["n_c"] == 1 and pol.calls[1] == [2, 3]
+
+
 TRAINED = {"n_steps": 8, "radius": [0.0, 1.0], "w_limit": [0.5, 1.5],
            "stores": [{"dataset": "gs", "v_max": 0.5, "dt": 0.5, "reach": 2.0, "weight": 0.5},
                       {"dataset": "recon", "v_max": 1.0, "dt": 0.375, "reach": 3.0, "weight": 0.5}]}
