@@ -71,7 +71,6 @@ from exaug.trainer.dvmpc.data import SequenceDataset, free_ahead
 from exaug.trainer.dvmpc.losses import mpc_objective, predictor_loss, traversability_loss
 from exaug.trainer.dvmpc.networks import DVMPCPolicy, PoliNet, Predictor, Traversability
 from exaug.trainer.train import (
-    ADDED_LEARNING_DEFAULTS,
     _image_size,
     _non_negative,
     _positive,
@@ -140,6 +139,11 @@ def validate_settings(settings: dict, file=None, prefix: str = "") -> dict:
 
 def resolve_config(config: dict, base: Path | None = None, file=None) -> dict:
     return resolve_paths(validate(config, DVMPC_SETTINGS, file, base or Path.cwd()), base, file)
+
+
+#: Settings added to DVMPC's learning key after runs were recorded: their value for an older run
+#: (the ExAug trainer's own list also holds settings DVMPC does not have).
+ADDED_LEARNING_DEFAULTS = {"threads": 1}
 
 
 def learning_key(cfg: dict) -> dict:
