@@ -639,7 +639,22 @@ CLOSED_LOOP_SCHEMA = {
     "policies": Field("list[str]", default=["imitation", "full"]),
     "baselines": Field("list[str]", default=["replay", "random"]),
     "settings": Field("mapping", default={}),  # exaug.sim.trials.Settings fields (worlds, trials, ...)
+    # The closed loop's own training (issue 22): its learned policies are trained again, as their
+    # Table I[a] rows are, but for ``steps`` on ``datasets`` only (the world kinds they drive in).
+    # Absent: the closed loop drives Table I[a]'s own policies.
+    "train": Field("mapping", check=lambda d: _closed_loop_train_check(d)),
 }
+
+
+def _closed_loop_train_check(d: dict) -> str | None:
+    if set(d) != {"steps", "datasets"}:
+        return f"{{steps: a positive integer, datasets: [dataset names]}}, got {d!r}"
+    steps, sets = d["steps"], d["datasets"]
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
+        return f"steps: a positive integer, got {steps!r}"
+    if not isinstance(sets, list) or not sets or not all(isinstance(x, str) for x in sets):
+        return f"datasets: a non-empty list of dataset names, got {sets!r}"
+    return None
 #: One named closed-loop experiment of ``experiments.closed_loops`` (stages/closed_loop.py):
 #: several (robot, camera) pairs, each driven by its own policies, under
 #: OUT/closed_loop/<experiment>/<pair>/<method>/.  A policy is "variant@train_camera" (trained on
@@ -897,6 +912,10 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
                 raise ManifestError(run_file, "experiments.closed_loop.policies",
                                     "expected Table I[a] variants (imitation, no-aug, no-geo, full) or dvmpc "
                                     f"(with experiments.dvmpc), got {name!r}")
+        for name in (cl["train"] or {}).get("datasets", []):
+            if name not in dataset_names:
+                raise ManifestError(run_file, "experiments.closed_loop.train.datasets",
+                                    f"expected dataset names of the run ({', '.join(dataset_names)}), got {name!r}")
         for name in cl["baselines"]:
             if name not in ("replay", "random"):
                 raise ManifestError(run_file, "experiments.closed_loop.baselines",

@@ -88,6 +88,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
     ds_weights = ex.get("dataset_weights") or {}
     n_seeds = int(ex.get("seeds") or 1)
     seeds: dict[str, list[str]] = {}  # a policy's name -> the names of its training seeds (itself first)
+    specs: dict[str, dict] = {}  # a policy's name -> what it trains on (the closed loop retrains from it)
     base_seed = int(train.get("seed") or 0)
 
     def policy(name: str, variant: str, camera: str, sets: list[str], steps: int | None = None,
@@ -96,6 +97,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         """Add the ``n`` (default: the run's ``seeds``) training seeds of one policy, once; its name.
         ``offpath`` (table_a.offpath): the shards also hold off-path views, the training uses them."""
         if name not in policies:
+            specs[name] = {"variant": variant, "camera": camera, "sets": list(sets), "cam": cam, "offpath": offpath}
             inputs, weights = {}, {}
             dw = ds_weights if dataset_weights is None else dataset_weights
             cam = cam or next((c for c in target_cameras if c["name"] == camera), None)
@@ -220,7 +222,22 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         inputs[f"policy:{name}"] = Input(st.out, producer=st)
     closed = []
     if ex.get("closed_loop"):
-        closed = closed_loop(ex["closed_loop"], out, {v: n for v, n in variants.items()}, policies)
+        cl_variants = dict(variants)
+        tr = ex["closed_loop"].get("train")
+        if tr:  # the closed loop's own training: each learned row again, for its steps on its datasets
+            for v in ex["closed_loop"]["policies"]:
+                if v == "dvmpc":
+                    continue  # DVMPC trains on GS's source views in phases of its own (experiments.dvmpc)
+                sp = specs[variants[v]]
+                sets = [d for d in sp["sets"] if d in tr["datasets"]]
+                if not sets:
+                    from exaug.pipeline.manifests import ManifestError
+
+                    raise ManifestError(ex["closed_loop"]["file"], "experiments.closed_loop.train.datasets",
+                                        f"the {v} policy trains on {', '.join(sp['sets'])}: expected one of them")
+                cl_variants[v] = policy(f"{variants[v]}-closed-loop", sp["variant"], sp["camera"], sets,
+                                        int(tr["steps"]), {}, cam=sp["cam"], offpath=sp["offpath"])
+        closed = closed_loop(ex["closed_loop"], out, cl_variants, policies)
     if ex.get("closed_loops"):
         from exaug.stages.closed_loop import closed_loops_stages, policy_name
 

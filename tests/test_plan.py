@@ -114,6 +114,25 @@ def test_closed_loop_drives_the_table_a_policies_and_refuses_unknown_settings(tm
         build_plan(load_run(bad))
 
 
+def test_closed_loop_train_retrains_its_policies_for_its_steps_on_its_datasets_only(tmp_path):
+    exp = TABLE_A_AND_CLOSED_LOOP.replace("policies: [imitation, full],",
+                                          "policies: [imitation, full], train: {steps: 7, datasets: [recon]},")
+    plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
+    nav = {st.out.name: st for st in plan.stages if st.out.parent.name == "closed_loop"}
+    trained = {st.out: st for st in stages_named(plan, "train")}
+    table_a = {st.out.name: st for st in trained.values()}
+    for name, row in (("imitation", "imitation"), ("full", "full-realsense_d435i")):
+        own = trained[nav[name].inputs["policy"].path]
+        assert own.out.name == f"{row}-closed-loop" and own.config["train"]["steps"] == 7
+        assert set(own.inputs) == set(table_a[row].inputs)  # same camera and datasets (recon is all)
+        assert own.config["variant"] == table_a[row].config["variant"]
+    # Table I[a] keeps its own policies
+    assert "imitation" in table_a and table_a["imitation"].config["train"].get("steps") != 7
+    bad = write_run(tmp_path / "bad", experiments=exp.replace("steps: 7, datasets: [recon]", "steps: 7, datasets: [gs]"))
+    with pytest.raises(ManifestError, match="experiments.closed_loop.train.datasets"):
+        build_plan(load_run(bad))
+
+
 def test_every_produced_input_is_its_producers_output(tmp_path):
     """The runner checks a produced input's own report (``<path>/_stage.json``) before running a
     stage: an input pointing inside its producer's output (say ``train/full/model.pt``) would never
