@@ -9,4 +9,4 @@ camera: ../cameras/theta_s_raw.yaml
 image_kind: raw_dual
 lens: front
 pair_window: 12
-synth: {seed: 0, episodes: 3, frames: 40}
+synth: {seed: 0, episodes: 16, frames: 60}
