@@ -669,6 +669,8 @@ CLOSED_LOOPS_SCHEMA = {
     "settings": Field("mapping", default={}),  # exaug.sim.trials.Settings fields
     "conditioning": Field("mapping", default={}),  # r_s etc. for every policy: radius, radius_trav, w_limit, dt
     "pairs": Field("any", required=True),  # a list of CLOSED_LOOP_PAIR_SCHEMA
+    # as experiments.closed_loop.train: the pairs' learned policies trained for this experiment
+    "train": Field("mapping", check=lambda d: _closed_loop_train_check(d)),
 }
 CLOSED_LOOP_PAIR_SCHEMA = {
     "name": Field("str"),  # its folder (default: the camera's name)

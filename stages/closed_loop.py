@@ -81,8 +81,9 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
     """The stages of ``experiments.closed_loops`` (validated by pipeline.manifests.load_closed_loops):
     per experiment and pair, closed_loop_stages(); then one :class:`ClosedLoopTablesStage`.
 
-    ``policy(spec)`` returns the TrainStages of a policy spec ({variant, camera}), one per
-    training seed (seed 0 first), adding them to the run's plan once.  Each seed gets its own
+    ``policy(spec[, train])`` returns the TrainStages of a policy spec ({variant, camera}), one per
+    training seed (seed 0 first), adding them to the run's plan once; with the experiment's
+    ``train`` ({steps, datasets}) the policy trained for the closed loop (``<name>-closed-loop``).  Each seed gets its own
     trial set: method ``m``'s seed 0 drives into ``<pair>/m`` (a one-seed run's folders are
     unchanged), seed k into ``<pair>/m.s<k>``; the tables config lists them under the method's
     ``seeds``."""
@@ -123,7 +124,8 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
             inputs, methods, conditions = {}, [], {}
             taken = set(p["policies"]) | set(e["baselines"])
             for m, spec in p["policies"].items():
-                sts = policy(spec)
+                # with the experiment's own training (``train``), its policies are trained for it
+                sts = policy(spec, e["train"]) if e.get("train") else policy(spec)
                 sts = list(sts) if isinstance(sts, (list, tuple)) else [sts]
                 folders = [seed_name(m, k) for k in range(len(sts))]
                 for f in folders[1:]:

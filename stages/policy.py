@@ -246,8 +246,9 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         il_sets = ex["table_a"]["imitation_datasets"] if ex.get("table_a") else \
             [d for d in datasets if d == "gs"] or list(datasets)
 
-        def cl_policy(spec: dict) -> list["TrainStage"]:
-            """The TrainStages of a policy spec, one per training seed (seed 0 first)."""
+        def cl_policy(spec: dict, tr: dict | None = None) -> list["TrainStage"]:
+            """The TrainStages of a policy spec, one per training seed (seed 0 first); with ``tr``
+            ({steps, datasets}) the policy trained for the closed loop on those datasets only."""
             variant = spec["variant"]
             if variant == "dvmpc":
                 if ex.get("dvmpc") is None:
@@ -257,7 +258,23 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                                         "a pair's policy is dvmpc: expected experiments.dvmpc (its settings)")
                 return dvmpc_policy(il_sets)  # Table I[a]'s when the run has one
             camera = spec["camera"] or SOURCE_CAMERA
-            name = policy(policy_name(spec), variant, camera, il_sets if variant == "imitation" else datasets, n_a)
+            sets = il_sets if variant == "imitation" else datasets
+            if tr:
+                from exaug.pipeline.manifests import ManifestError
+
+                key = "experiments.closed_loops.train.datasets"
+                file = next(iter(ex["closed_loops"].values()))["file"]
+                for d in tr["datasets"]:
+                    if d not in datasets:
+                        raise ManifestError(file, key, f"expected dataset names of the run ({', '.join(datasets)}), "
+                                                       f"got {d!r}")
+                sets = [d for d in sets if d in tr["datasets"]]
+                if not sets:
+                    raise ManifestError(file, key, f"the {variant} policy trains on "
+                                        f"{', '.join(il_sets if variant == 'imitation' else datasets)}: expected one of them")
+                name = policy(f"{policy_name(spec)}-closed-loop", variant, camera, sets, int(tr["steps"]), {})
+            else:
+                name = policy(policy_name(spec), variant, camera, sets, n_a)
             return [policies[n] for n in seeds[name]]
 
         closed += closed_loops_stages(ex["closed_loops"], out, cl_policy, target_cameras,

@@ -165,6 +165,25 @@ def test_closed_loops_build_one_map_stage_per_pair_and_one_trial_set_per_method_
     assert not [st for st in plan.stages if st.name == "evaluate"]
 
 
+def test_a_closed_loops_experiment_with_train_drives_policies_trained_for_it_and_others_keep_theirs(tmp_path):
+    exp = CLOSED_LOOPS.replace("      baselines: [random]\n",
+                               "      baselines: [random]\n      train: {steps: 11, datasets: [recon]}\n", 1)
+    plan = build_plan(load_run(write_run(tmp_path, exp)))
+    out = tmp_path / "out" / "closed_loop"
+    nav = {st.out: st for st in plan.stages if st.name == "navigate"}
+    trains = {st.out.name: st for st in plan.stages if st.name == "train"}
+    own = nav[out / "table_b" / "vizbot_spherical" / "exaug"].inputs["policy"].producer
+    assert own is trains["full-theta_s_spherical-closed-loop"] and own.config["train"]["steps"] == 11
+    assert nav[out / "table_b" / "vizbot_spherical" / "imitation"].inputs["policy"].producer is \
+        trains["imitation-closed-loop"]
+    # fig5 has no train: it drives the run's own policy
+    assert nav[out / "fig5" / "vizbot_spherical" / "small"].inputs["policy"].producer is \
+        trains["full-theta_s_spherical"]
+    bad = write_run(tmp_path / "bad", exp.replace("datasets: [recon]}", "datasets: [kitti]}"))
+    with pytest.raises(ManifestError, match="closed_loops.train.datasets"):
+        build_plan(load_run(bad))
+
+
 def test_the_shipped_closed_loop_run_builds_every_experiment_without_output_collisions():
     plan = build_plan(load_run(MANIFESTS / "runs" / "closed_loop.yaml"))
     outs = [st.out for st in plan.stages]
