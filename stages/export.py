@@ -334,9 +334,11 @@ def export_cmd(shard, out_format, out, frames_per_tar, cloud_points, crop, pad, 
     if out_format == "gnm":
         out_dir = Path(out)
         name = stage.vint_name(store)
-        click.echo(f"\nViNT / NoMaD (visualnav-transformer/train): split with\n"
+        click.echo(f"\nViNT / NoMaD (visualnav-transformer/train): split with (again after every export: "
+                   f"ViNT caches images by path in the split folder)\n"
                    f"  python data_split.py -i {os.path.abspath(out)} -d {name}\n"
-                   f"append to vint_train/data/data_config.yaml:\n\n"
+                   f"append to vint_train/data/data_config.yaml (after a newline):\n\n"
                    f"{(out_dir / 'data_config.yaml').read_text()}\n"
-                   f"and under datasets: in config/vint.yaml (or nomad.yaml, gnm.yaml):\n\n"
+                   f"and replace the whole datasets: block of config/vint.yaml (or nomad.yaml, gnm.yaml) "
+                   f"with (its upstream entries name data you do not have):\n\n"
                    f"{(out_dir / 'vint_datasets.yaml').read_text().split(chr(10), 1)[1]}")
