@@ -47,8 +47,10 @@ def _equal(a: dict, b: dict) -> bool:
 
 
 def _losses(run) -> dict:
-    """{step: the logged loss terms} (a resumed run logs some steps twice: the last one counts)."""
+    """{step: the logged loss terms}; each step is logged once, a resumed run's too."""
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in lines]
+    assert steps == sorted(set(steps)), f"metrics.jsonl repeats or reorders steps: {steps}"
     return {r["step"]: {k: v for k, v in r.items() if k not in TIMING} for r in lines}
 
 

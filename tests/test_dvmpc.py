@@ -167,6 +167,11 @@ def test_resumed_run_equals_uninterrupted(toy_shard, tmp_path, monkeypatch):
         with pytest.raises(Killed):
             dvt.train_dvmpc(cfg, run_dir=tmp_path / "b", progress=False)
     b = dvt.train_dvmpc(cfg, run_dir=tmp_path / "b", progress=False)
+
+    def logged(run):
+        return [(r["phase"], r["step"]) for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())]
+
+    assert logged(b) == logged(a)  # each step once: the killed runs' lines past a checkpoint are gone
     sa = torch.load(a / "model.pt", weights_only=False)["model"]
     sb = torch.load(b / "model.pt", weights_only=False)["model"]
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)

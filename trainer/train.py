@@ -273,6 +273,25 @@ def compat_key(key: dict | None, defaults: dict) -> dict | None:
     return None if key is None else {**{k: v for k, v in defaults.items() if k not in key}, **key}
 
 
+def trim_metrics(path: Path, keep) -> None:
+    """Rewrite ``path`` (metrics.jsonl) with only the records ``keep(record)`` accepts: a resumed run
+    logs again every step after its checkpoint, so the lines a killed run wrote past it go (else
+    the file would hold those steps twice).  An unreadable line (a kill mid-write) goes too."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict) and keep(rec):
+            kept.append(line)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(k + "\n" for k in kept))
+    tmp.replace(path)
+
+
 #: Settings added to the learning key after runs were recorded: their value for an older run.
 ADDED_LEARNING_DEFAULTS = {"threads": 1}
 ADDED_LEARNING_DEFAULTS.update(offpath=0.0, radius_trav_extra=None)  # off-path training (issue 22)
@@ -466,6 +485,8 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
                         num_workers=cfg["workers"], persistent_workers=False, drop_last=False,
                         prefetch_factor=4 if cfg["workers"] else None, pin_memory=device.type == "cuda",
                         worker_init_fn=seed_worker, generator=loader_generator(cfg["seed"]))
+    if dd.main:
+        trim_metrics(out / "metrics.jsonl", lambda r: int(r.get("step", 0)) <= step)
     metrics = (out / "metrics.jsonl").open("a") if dd.main else None  # metrics and checkpoints: rank 0
     from exaug.pipeline.progress import Progress
 

@@ -81,6 +81,7 @@ from exaug.trainer.train import (
     loader_generator,
     resolve_paths,
     seed_worker,
+    trim_metrics,
 )
 
 PHASES = ("predictor", "traversability", "policy")
@@ -309,6 +310,11 @@ def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress
     model = build_networks(cfg, training_w_max(probe)).to(device)
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
     t0 = time.perf_counter()
+    done = {}  # phase -> the step its checkpoint holds: the metrics of a killed run end there
+    for phase in PHASES:
+        f = out / "checkpoints" / f"{phase}.pt"
+        done[phase] = int(load_torch(f, map_location="cpu", what="DVMPC checkpoint")["step"]) if f.is_file() else 0
+    trim_metrics(out / "metrics.jsonl", lambda r: int(r.get("step", 0)) <= done.get(r.get("phase"), 0))
     with (out / "metrics.jsonl").open("a") as metrics:
         for k, phase in enumerate(PHASES):
             _train_phase(phase, k, model, cfg, out, device, metrics, progress)
