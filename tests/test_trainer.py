@@ -10,7 +10,7 @@ import torch
 from click.testing import CliRunner
 
 from exaug.cli import main as cli
-from exaug.pipeline.errors import StoreError
+from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import ManifestError
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.evaluate import evaluate
@@ -146,6 +146,20 @@ def test_train_writes_a_run_and_resumes_to_the_same_weights(shards, tmp_path):
     mtime = (full / "train.json").stat().st_mtime_ns
     train(_cfg(shards, tmp_path / "full"), progress=False)
     assert (full / "train.json").stat().st_mtime_ns == mtime
+
+
+def test_a_policy_with_nan_weights_or_foreign_tensors_is_refused_naming_the_file(shards, tmp_path):
+    run = train(_cfg(shards, tmp_path / "run", steps=2), progress=False)
+    ck = torch.load(run / "model.pt", weights_only=False)
+    name = next(k for k, v in ck["model"].items() if v.is_floating_point())
+    ck["model"][name] = torch.full_like(ck["model"][name], float("nan"))
+    torch.save(ck, run / "model.pt")
+    with pytest.raises(StageError, match=f"model.pt: 1 weight tensor.*NaN or Inf.*{name}"):
+        load_policy(run)  # a diverged run would drive, and stand still, without a word
+    ck["model"] = {"cnn.0.weight": torch.zeros(3)}  # another network's tensors
+    torch.save(ck, run / "model.pt")
+    with pytest.raises(StageError, match="model.pt: not a policy checkpoint this exaug can load"):
+        load_policy(run)
 
 
 def test_train_refuses_bad_configs(shards, tmp_path):

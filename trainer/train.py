@@ -578,14 +578,29 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
     if not f.is_file():
         raise StageError(f"{run_dir}: no trained policy (model.pt or checkpoints/latest.pt); run exaug train")
     ck = load_torch(f, map_location=device, what="policy checkpoint")
+    if not isinstance(ck, dict):
+        raise StageError(f"{f}: not a policy checkpoint (expected a mapping with model and policy_config, "
+                         f"got {type(ck).__name__})")
+    state = ck.get("model")
+    if isinstance(state, dict):
+        # a diverged run's weights load and run, and the robot silently stands still: refuse them
+        bad = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point()
+               and not bool(torch.isfinite(v).all())]
+        if bad:
+            raise StageError(f"{f}: {len(bad)} weight tensor(s) hold NaN or Inf (first: {bad[0]}); "
+                             "the training diverged: retrain (a lower lr)")
     if ck.get("kind") == "dvmpc":  # the DVMPC baseline: the same calling convention (trainer/dvmpc)
         from exaug.trainer.dvmpc.train import load_dvmpc
 
         return load_dvmpc(ck, device)
-    model = Policy.from_config(ck["policy_config"]).to(device)
-    model.load_state_dict(ck["model"])
+    try:
+        model = Policy.from_config(ck["policy_config"]).to(device)
+        model.load_state_dict(state)
+        cfg = dict(ck["config"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise StageError(f"{f}: not a policy checkpoint this exaug can load ({type(e).__name__}: {first})") from None
     model.eval()
-    cfg = dict(ck["config"])
     if ck.get("input_size"):
         cfg["image_size"] = list(ck["input_size"])  # the resolved (w, h), also for a height-only setting
     # a run folder older than the coverage mask and the conditioning record loads without them
