@@ -91,17 +91,34 @@ class TopoMap:
             doc = json.loads(p.read_text())
         except json.JSONDecodeError as e:
             raise InputError(p, f"expected valid JSON: {e}") from None
-        imgs = []
-        for n in doc["nodes"]:
-            f = folder / "images" / f"node_{n['index']:03d}.png"
+        nodes = doc.get("nodes") if isinstance(doc, dict) else None
+        if not isinstance(nodes, list) or len(nodes) < 2:
+            raise InputError(p, "expected 'nodes': a list of at least two nodes (the start and the goal)")
+        for key in ("robot", "camera"):
+            if not isinstance(doc.get(key), dict):
+                raise InputError(p, f"expected '{key}': a mapping (the robot and camera the map was recorded with)")
+        imgs, poses, times = [], [], []
+        for k, n in enumerate(nodes):
+            try:
+                index, pose, t = int(n["index"]), [float(x) for x in n["pose"]], float(n["time"])
+            except (KeyError, TypeError, ValueError):
+                raise InputError(p, "expected a node {index, pose: [x, y, yaw], time}", frame=k) from None
+            if len(pose) != 3 or not all(np.isfinite(pose + [t])):
+                raise InputError(p, f"expected a finite pose [x, y, yaw] and time, got {n['pose']!r}, {n['time']!r}",
+                                 frame=index)
+            f = folder / "images" / f"node_{index:03d}.png"
             im = cv2.imread(str(f), cv2.IMREAD_COLOR)
             if im is None:
-                raise InputError(f, "expected the node image (PNG)", frame=n["index"])
+                raise InputError(f, "expected the node image (PNG)", frame=index)
+            if imgs and im.shape != imgs[0].shape:
+                raise InputError(f, f"expected {imgs[0].shape[1]}x{imgs[0].shape[0]} px like the map's first "
+                                    f"node, got {im.shape[1]}x{im.shape[0]}", frame=index)
             imgs.append(im[..., ::-1])
+            poses.append(pose)
+            times.append(t)
         rec = {k: np.asarray(v, np.float64) for k, v in (doc.get("record") or {}).items()}
-        return cls(np.stack(imgs), np.array([n["pose"] for n in doc["nodes"]], np.float64),
-                   np.array([n["time"] for n in doc["nodes"]], np.float64), doc["robot"], doc["camera"], rec,
-                   doc.get("source", {}))
+        return cls(np.stack(imgs), np.array(poses, np.float64), np.array(times, np.float64), doc["robot"],
+                   doc["camera"], rec, doc.get("source", {}))
 
 
 def node_indices(time: np.ndarray, node_period: float = 2.0) -> np.ndarray:

@@ -178,6 +178,40 @@ def test_map_nodes_every_two_seconds_and_the_artefact_round_trips(tmp_path):
     assert back.path_length() == pytest.approx(9.0)
 
 
+def test_a_damaged_map_folder_is_refused_naming_the_file_and_the_node(tmp_path):
+    import json
+
+    import cv2
+
+    from exaug.pipeline.errors import InputError
+
+    t = np.arange(3.0)
+    m = TopoMap(np.zeros((3, 6, 8, 3), np.uint8), np.c_[t, t * 0, t * 0], t, {"radius": 0.2}, {"model": "pinhole"},
+                {}, {})
+
+    def damaged(name, edit):
+        folder = m.save(tmp_path / name)
+        doc = json.loads((folder / "map.json").read_text())
+        edit(folder, doc)
+        (folder / "map.json").write_text(json.dumps(doc))
+        return folder
+
+    cases = [
+        (damaged("one", lambda f, d: d.update(nodes=d["nodes"][:1])), "at least two nodes"),
+        (damaged("pose", lambda f, d: d["nodes"][1].update(pose=[0.0, 1.0])), "x, y, yaw"),
+        (damaged("nan", lambda f, d: d["nodes"][2].update(time=float("nan"))), "finite"),
+        (damaged("nokey", lambda f, d: d["nodes"][1].pop("time")), "index, pose"),
+        (damaged("robot", lambda f, d: d.pop("robot")), "'robot'"),
+        (damaged("gone", lambda f, d: (f / "images" / "node_001.png").unlink()), "node image"),
+        (damaged("size", lambda f, d: cv2.imwrite(str(f / "images" / "node_002.png"), np.zeros((5, 5, 3), np.uint8))),
+         "8x6 px"),
+    ]
+    for folder, text in cases:
+        with pytest.raises(InputError, match=text) as e:
+            TopoMap.load(folder)
+        assert str(folder) in str(e.value)
+
+
 def test_integrate_matches_the_trainer():
     import torch
 
