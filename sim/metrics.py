@@ -12,6 +12,9 @@
   L the driven path length and L_ref the recorded (teleoperated) route's length plus the
   distance from the trial's start to the map's start.
 * time (s), path length (m), the final distance to the goal (m) and why the trial ended.
+* **Traversability tracking** (:func:`trav_tracking`): how often the policy's t_1 says
+  "blocked" (<= the safety threshold) on steps the body is in contact or within 0.1 m of it,
+  and "free" on the other steps: whether the safety module can fire where it should.
 """
 
 from __future__ import annotations
@@ -60,3 +63,37 @@ def summarise(rows: list[dict]) -> dict:
     m["collisions"] = int(sum(int(r["collisions"]) for r in rows))
     m["trials"] = len(rows)
     return m
+
+
+#: A step is "near contact" when the body's clearance is at most this much beyond its radius (m).
+NEAR_CONTACT_M = 0.1
+
+
+def trav_tracking(t1: list, clearance: list, radius: float, threshold: float = 0.5,
+                  near_m: float = NEAR_CONTACT_M) -> dict:
+    """Per-trial counts from the step log: ``t1`` (T,) the policy's first traversability (None:
+    no head or no prediction that step), ``clearance`` (T,) the distance (m) from the robot's
+    centre to the nearest obstacle in its body band (None: beyond the query's reach, free).
+    Returns {near_steps, near_fired (t_1 <= threshold), free_steps, free_clear (t_1 > threshold)};
+    steps without a t_1 are not counted."""
+    out = {"near_steps": 0, "near_fired": 0, "free_steps": 0, "free_clear": 0}
+    for t, c in zip(t1, clearance):
+        if t is None:
+            continue
+        if c is not None and c <= radius + near_m:
+            out["near_steps"] += 1
+            out["near_fired"] += int(t <= threshold)
+        else:
+            out["free_steps"] += 1
+            out["free_clear"] += int(t > threshold)
+    return out
+
+
+def trav_rates(rows: list[dict]) -> dict:
+    """Pooled over trials (rows with :func:`trav_tracking`'s counts): ``t1_fires_near`` the share of
+    near-contact steps where t_1 said blocked, ``t1_clear_free`` the share of free steps where it
+    said free (None where no step counted), and the step counts."""
+    tot = {k: sum(int(r.get(k) or 0) for r in rows) for k in ("near_steps", "near_fired", "free_steps", "free_clear")}
+    return {"t1_fires_near": tot["near_fired"] / tot["near_steps"] if tot["near_steps"] else None,
+            "t1_clear_free": tot["free_clear"] / tot["free_steps"] if tot["free_steps"] else None,
+            "near_steps": tot["near_steps"], "free_steps": tot["free_steps"]}

@@ -150,12 +150,16 @@ class NavigateStage(Stage):
         write_png(d / "birdseye.png", birdseye(world, topomap, res["log"], spec, robot, settings.goal_radius))
         n_frames = write_video(d / "video.mp4", res["frames"], topomap, fps=1.0 / (settings.dt * max(1, settings.video_every)))
         m = res["metrics"]
+        from exaug.sim.metrics import trav_tracking
+
+        trav = trav_tracking(log["t1"], log["clearance"], robot.radius,
+                             ctl.nav.settings.trav_threshold if hasattr(ctl, "nav") else 0.5)
         return PartResult(counts={"items_in": 1, "items_out": 1, "steps": len(log["cmd"]), "video_frames": n_frames},
                           extra={**{k: m[k] for k in ("GA", "CF", "TC", "SPL", "collisions", "time_s",
                                                       "path_length_m", "end")}, "wall_s": round(wall, 3),
                                  "kind": env.kind, "novel": env.novel,
                                  "localisation": ctl.nav.settings.localisation if hasattr(ctl, "nav") else None,
-                                 "input_mask": None if pol is None else pol.mask is not None})
+                                 "input_mask": None if pol is None else pol.mask is not None, **trav})
 
     def finalize(self, results, parts, final):
         (final / "trials").mkdir()
@@ -164,7 +168,7 @@ class NavigateStage(Stage):
         rows = {k: r.extra for k, r in results.items()}
         summary = summarise_rows(rows)
         (final / "summary.json").write_text(json.dumps({"trials": rows, "summary": summary}, indent=1))
-        (final / "summary.md").write_text(summary_table({self.label: summary}) + "\n")
+        (final / "summary.md").write_text(summary_table({self.label: summary}) + "\n" + trav_line(summary["all"]))
         return {"summary": summary}
 
 
@@ -204,13 +208,19 @@ def hash_seed(seed: int, env_key: str, trial: int) -> int:
 
 def summarise_rows(rows: dict) -> dict:
     """Means per world kind, per obstacle condition and overall."""
-    from exaug.sim.metrics import summarise
+    from exaug.sim.metrics import summarise, trav_rates
 
-    out = {"all": summarise(list(rows.values()))}
+    def group(rs: list) -> dict:
+        m = summarise(rs)
+        if rs and any(r.get("near_steps") is not None for r in rs):
+            m.update(trav_rates(rs))  # how well t_1 tracks contact (sim.metrics.trav_tracking)
+        return m
+
+    out = {"all": group(list(rows.values()))}
     for kind in sorted({r["kind"] for r in rows.values()}):
-        out[kind] = summarise([r for r in rows.values() if r["kind"] == kind])
-    out["novel_obstacles"] = summarise([r for r in rows.values() if r["novel"]])
-    out["no_obstacles"] = summarise([r for r in rows.values() if not r["novel"]])
+        out[kind] = group([r for r in rows.values() if r["kind"] == kind])
+    out["novel_obstacles"] = group([r for r in rows.values() if r["novel"]])
+    out["no_obstacles"] = group([r for r in rows.values() if not r["novel"]])
     # which navigator drove the rows (one trial set has one): the tables say it
     for key in ("localisation", "input_mask"):
         vals = {r.get(key) for r in rows.values()}
@@ -218,6 +228,18 @@ def summarise_rows(rows: dict) -> dict:
             for m in out.values():
                 m[key] = next(iter(vals))
     return out
+
+
+def trav_line(m: dict) -> str:
+    """One line on how well t_1 tracked contact over a trial set ("" without a traversability head)."""
+    if m.get("t1_fires_near") is None and m.get("t1_clear_free") is None:
+        return ""
+
+    def pct(x):
+        return "–" if x is None else f"{100 * x:.0f} %"
+
+    return (f"\nTraversability: t_1 said blocked on {pct(m['t1_fires_near'])} of {m['near_steps']} steps in contact "
+            f"or within 0.1 m of it, and free on {pct(m['t1_clear_free'])} of {m['free_steps']} other steps.\n")
 
 
 def summary_table(summaries: dict[str, dict]) -> str:
@@ -366,6 +388,10 @@ def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, see
         if isinstance(st, NavigateStage):
             summaries[st.out.name] = o.report["summary"]
     click.echo(summary_table(summaries), file=sys.stdout)
+    for name, summ in summaries.items():
+        line = trav_line(summ.get("all", {})).strip()
+        if line:
+            click.echo(f"{name}: {line}", file=sys.stdout)
     click.echo(f"trials, pictures and videos under {Path(out)}/<method>/trials/", err=True)
 
 

@@ -171,3 +171,16 @@ def test_metrics_on_hand_made_trajectories():
                     "collisions": 0}, {"GA": False, "CF": False, "TC": 0.5, "SPL": 0.0, "time_s": 20,
                                        "path_length_m": 1, "collisions": 3}])
     assert s["GA"] == 0.5 and s["TC"] == 0.75 and s["collisions"] == 3 and s["trials"] == 2
+
+
+def test_traversability_tracking_counts_blocked_near_contact_and_free_elsewhere():
+    from exaug.sim.metrics import trav_rates, trav_tracking
+
+    # radius 0.35: clearance 0.35 is touching, 0.44 within 0.1 m, 0.5 and None (out of reach) free
+    t1 = [0.9, 0.2, 0.9, 0.4, None, 0.1, 0.8]
+    clearance = [None, 0.35, 0.35, 0.44, 0.35, 0.5, 0.5]
+    c = trav_tracking(t1, clearance, radius=0.35, threshold=0.5)
+    assert c == {"near_steps": 3, "near_fired": 2, "free_steps": 3, "free_clear": 2}  # the None t_1 is not counted
+    r = trav_rates([c, trav_tracking([0.3], [0.36], 0.35)])
+    assert r["t1_fires_near"] == pytest.approx(3 / 4) and r["t1_clear_free"] == pytest.approx(2 / 3)
+    assert trav_rates([trav_tracking([None, None], [0.35, None], 0.35)])["t1_fires_near"] is None  # no head
