@@ -226,7 +226,7 @@ def train_only(model: DVMPCPolicy, net: torch.nn.Module) -> None:
         p.requires_grad_(True)
 
 
-def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, device, metrics, progress: bool):
+def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, device, progress: bool):
     from exaug.pipeline.progress import Progress
 
     net = _params(model, phase)
@@ -243,6 +243,9 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
         step = int(ck["step"])
     if step >= steps:
         return
+    # a killed run logged this phase past its checkpoint: those lines are logged again below
+    log = out / "metrics.jsonl"
+    trim_metrics(log, lambda r: r.get("phase") != phase or int(r.get("step", 0)) <= step)
     train_only(model, net)
     cls = SequenceDataset if phase == "predictor" else ShardDataset
     ds = _dataset(cfg, cls, steps * B, cfg["seed"] + k)
@@ -253,28 +256,29 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
                         generator=loader_generator(cfg["seed"] + k))
     bar = Progress(steps, f"train dvmpc {phase}", initial=step, enabled=progress)
     t0 = time.perf_counter()
-    for batch in loader:
-        b = {kk: v.to(device, non_blocking=True) for kk, v in batch.items()}
-        terms = _phase_loss(phase, model, b, cfg)
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        opt.step()
-        step += 1
-        bar.update(1, frames=B)
-        if not math.isfinite(terms["loss"].item()):
-            raise StageError(f"{out}: the DVMPC {phase} loss became {terms['loss'].item()} at step {step}; lower lr")
-        if step % cfg["log_every"] == 0 or step == steps:
-            rec = {"phase": phase, "step": step, **{kk: float(v.detach()) for kk, v in terms.items()},
-                   "time": time.perf_counter() - t0}
-            metrics.write(json.dumps(rec) + "\n")
-            metrics.flush()
-        if step % cfg["checkpoint_every"] == 0 or step == steps:
-            tmp = ck_file.with_suffix(".pt.tmp")
-            save_torch({"key": learning_key(cfg), "step": step, "model": net.state_dict(),
-                        "optimizer": opt.state_dict()}, tmp)
-            tmp.replace(ck_file)  # atomic: a kill never leaves half a checkpoint
-        if _after_step is not None:
-            _after_step(phase, step)
+    with log.open("a") as metrics:
+        for batch in loader:
+            b = {kk: v.to(device, non_blocking=True) for kk, v in batch.items()}
+            terms = _phase_loss(phase, model, b, cfg)
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            opt.step()
+            step += 1
+            bar.update(1, frames=B)
+            if not math.isfinite(terms["loss"].item()):
+                raise StageError(f"{out}: the DVMPC {phase} loss became {terms['loss'].item()} at step {step}; lower lr")
+            if step % cfg["log_every"] == 0 or step == steps:
+                rec = {"phase": phase, "step": step, **{kk: float(v.detach()) for kk, v in terms.items()},
+                       "time": time.perf_counter() - t0}
+                metrics.write(json.dumps(rec) + "\n")
+                metrics.flush()
+            if step % cfg["checkpoint_every"] == 0 or step == steps:
+                tmp = ck_file.with_suffix(".pt.tmp")
+                save_torch({"key": learning_key(cfg), "step": step, "model": net.state_dict(),
+                            "optimizer": opt.state_dict()}, tmp)
+                tmp.replace(ck_file)  # atomic: a kill never leaves half a checkpoint
+            if _after_step is not None:
+                _after_step(phase, step)
     bar.close()
     net.eval()
 
@@ -310,17 +314,11 @@ def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress
     model = build_networks(cfg, training_w_max(probe)).to(device)
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
     t0 = time.perf_counter()
-    done = {}  # phase -> the step its checkpoint holds: the metrics of a killed run end there
-    for phase in PHASES:
-        f = out / "checkpoints" / f"{phase}.pt"
-        done[phase] = int(load_torch(f, map_location="cpu", what="DVMPC checkpoint")["step"]) if f.is_file() else 0
-    trim_metrics(out / "metrics.jsonl", lambda r: int(r.get("step", 0)) <= done.get(r.get("phase"), 0))
-    with (out / "metrics.jsonl").open("a") as metrics:
-        for k, phase in enumerate(PHASES):
-            _train_phase(phase, k, model, cfg, out, device, metrics, progress)
-            # A later phase (or a resumed run) starts from this phase's final weights.
-            ck = load_torch(out / "checkpoints" / f"{phase}.pt", map_location=device, what="DVMPC checkpoint")
-            _params(model, phase).load_state_dict(ck["model"])
+    for k, phase in enumerate(PHASES):
+        _train_phase(phase, k, model, cfg, out, device, progress)
+        # A later phase (or a resumed run) starts from this phase's final weights.
+        ck = load_torch(out / "checkpoints" / f"{phase}.pt", map_location=device, what="DVMPC checkpoint")
+        _params(model, phase).load_state_dict(ck["model"])
     model.eval()
     seconds = time.perf_counter() - t0
     total = sum(cfg["steps"].values())
