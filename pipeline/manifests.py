@@ -932,6 +932,11 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
                                      "experiments.conditioning.")
     if e["closed_loops"] is not None:
         e["closed_loops"] = load_closed_loops(e["closed_loops"], run_file, base, camera_names)
+        for exp in e["closed_loops"].values():
+            for name in (exp.get("train") or {}).get("datasets", []):
+                if name not in dataset_names:
+                    raise ManifestError(run_file, "experiments.closed_loops.train.datasets",
+                                        f"expected dataset names of the run ({', '.join(dataset_names)}), got {name!r}")
     return e
 
 

@@ -120,6 +120,17 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 seeds[name].append(sname)
         return name
 
+    def closed_loop_policy(name: str, variant: str, camera: str, sets: list[str], tr: dict, file, key: str,
+                           cam: dict | None = None, offpath: dict | None = None) -> str:
+        """Policy ``name`` trained again for a closed loop (``tr``: {steps, datasets}, validated by
+        the manifest): ``tr``'s steps on those of ``sets`` it names, equal weights; its name."""
+        kept = [d for d in sets if d in tr["datasets"]]
+        if not kept:
+            from exaug.pipeline.manifests import ManifestError
+
+            raise ManifestError(file, key, f"the {variant} policy trains on {', '.join(sets)}: expected one of them")
+        return policy(f"{name}-closed-loop", variant, camera, kept, int(tr["steps"]), {}, cam=cam, offpath=offpath)
+
     def dvmpc_policy(sets: list[str]) -> list[TrainStage]:
         """The run's DVMPC baseline (stages/dvmpc.py) on the source views of ``sets``, one stage per
         training seed, added once."""
@@ -229,14 +240,9 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 if v == "dvmpc":
                     continue  # DVMPC trains on GS's source views in phases of its own (experiments.dvmpc)
                 sp = specs[variants[v]]
-                sets = [d for d in sp["sets"] if d in tr["datasets"]]
-                if not sets:
-                    from exaug.pipeline.manifests import ManifestError
-
-                    raise ManifestError(ex["closed_loop"]["file"], "experiments.closed_loop.train.datasets",
-                                        f"the {v} policy trains on {', '.join(sp['sets'])}: expected one of them")
-                cl_variants[v] = policy(f"{variants[v]}-closed-loop", sp["variant"], sp["camera"], sets,
-                                        int(tr["steps"]), {}, cam=sp["cam"], offpath=sp["offpath"])
+                cl_variants[v] = closed_loop_policy(variants[v], sp["variant"], sp["camera"], sp["sets"], tr,
+                                                    ex["closed_loop"]["file"], "experiments.closed_loop.train.datasets",
+                                                    cam=sp["cam"], offpath=sp["offpath"])
         closed = closed_loop(ex["closed_loop"], out, cl_variants, policies)
     if ex.get("closed_loops"):
         from exaug.stages.closed_loop import closed_loops_stages, policy_name
@@ -260,19 +266,9 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             camera = spec["camera"] or SOURCE_CAMERA
             sets = il_sets if variant == "imitation" else datasets
             if tr:
-                from exaug.pipeline.manifests import ManifestError
-
-                key = "experiments.closed_loops.train.datasets"
-                file = next(iter(ex["closed_loops"].values()))["file"]
-                for d in tr["datasets"]:
-                    if d not in datasets:
-                        raise ManifestError(file, key, f"expected dataset names of the run ({', '.join(datasets)}), "
-                                                       f"got {d!r}")
-                sets = [d for d in sets if d in tr["datasets"]]
-                if not sets:
-                    raise ManifestError(file, key, f"the {variant} policy trains on "
-                                        f"{', '.join(il_sets if variant == 'imitation' else datasets)}: expected one of them")
-                name = policy(f"{policy_name(spec)}-closed-loop", variant, camera, sets, int(tr["steps"]), {})
+                name = closed_loop_policy(policy_name(spec), variant, camera, sets, tr,
+                                          next(iter(ex["closed_loops"].values()))["file"],
+                                          "experiments.closed_loops.train.datasets")
             else:
                 name = policy(policy_name(spec), variant, camera, sets, n_a)
             return [policies[n] for n in seeds[name]]
