@@ -232,6 +232,8 @@ def summarise_rows(rows: dict) -> dict:
 
 def trav_line(m: dict) -> str:
     """One line on how well t_1 tracked contact over a trial set ("" without a traversability head)."""
+    from exaug.sim.metrics import NEAR_CONTACT_M
+
     if m.get("t1_fires_near") is None and m.get("t1_clear_free") is None:
         return ""
 
@@ -239,7 +241,7 @@ def trav_line(m: dict) -> str:
         return "–" if x is None else f"{100 * x:.0f} %"
 
     return (f"\nTraversability: t_1 said blocked on {pct(m['t1_fires_near'])} of {m['near_steps']} steps in contact "
-            f"or within 0.1 m of it, and free on {pct(m['t1_clear_free'])} of {m['free_steps']} other steps.\n")
+            f"or within {NEAR_CONTACT_M} m of it, and free on {pct(m['t1_clear_free'])} of {m['free_steps']} other steps.\n")
 
 
 def summary_table(summaries: dict[str, dict]) -> str:
