@@ -119,18 +119,22 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
     out = run.out
     est = run.depth["estimator"]
 
-    def source_stages(ds, est: str, checkpoint, scale) -> tuple[Input, Input, Input]:
-        """[synth ->] ingest -> depth (``est``) -> clouds of one dataset; (episodes, depth, clouds)."""
-        producer = None
-        if ds.synth is not None:
-            producer = SynthStage(ds.source, params=_params(run, "synth"),
-                                  config={"dataset": ds.format, **ds.synth, "camera": ds.camera, "robot": ds.robot},
-                                  label=f"synth:{ds.name}")
-            plan.stages.append(producer)
-        ingest = IngestStage(out / EPISODES_DIR / f"{ds.name}.zarr",
-                             inputs={"source": Input(ds.source, producer=producer)},
-                             params=_params(run, "ingest"), config=dataset_config(ds), label=f"ingest:{ds.name}")
-        ep = Input(ingest.out, producer=ingest)
+    def source_stages(ds, est: str, checkpoint, scale, ep: Input | None = None) -> tuple[Input, Input, Input]:
+        """[synth ->] ingest -> depth (``est``) -> clouds of one dataset; (episodes, depth, clouds).
+        ``ep``: the dataset's episode store where the run ingests it already."""
+        if ep is None:
+            producer = None
+            if ds.synth is not None:
+                producer = SynthStage(ds.source, params=_params(run, "synth"),
+                                      config={"dataset": ds.format, **ds.synth, "camera": ds.camera,
+                                              "robot": ds.robot},
+                                      label=f"synth:{ds.name}")
+                plan.stages.append(producer)
+            ingest = IngestStage(out / EPISODES_DIR / f"{ds.name}.zarr",
+                                 inputs={"source": Input(ds.source, producer=producer)},
+                                 params=_params(run, "ingest"), config=dataset_config(ds), label=f"ingest:{ds.name}")
+            plan.stages.append(ingest)
+            ep = Input(ingest.out, producer=ingest)
         depth_inputs = {"episodes": ep}
         if checkpoint is not None:
             depth_inputs["checkpoint"] = Input(checkpoint)
@@ -142,7 +146,7 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
         dp = Input(depth.out, producer=depth)
         clouds = CloudStage(out / CLOUDS_DIR / ds.name / f"{est}.zarr", inputs={"episodes": ep, "depth": dp},
                             params=render_params(run, CLOUD_PARAMS), label=f"clouds:{ds.name}")
-        plan.stages += [ingest, depth, clouds]
+        plan.stages += [depth, clouds]
         return ep, dp, Input(clouds.out, producer=clouds)
 
     for ds in run.datasets:
@@ -158,15 +162,28 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
 
         truths: dict[str, tuple[Input, Input, Input]] = {}
 
-        def truth(camera: dict, camera_name: str, ds, radii: list[float]) -> Input:
-            """The true views of held-out dataset ``ds`` by ``camera`` (its clouds from true depth)."""
+        def truth(camera: dict, camera_name: str, ds, radii: list[float], offpath: dict | None = None) -> Input:
+            """The true views of dataset ``ds`` by ``camera`` (its clouds from true depth): a held-out
+            dataset manifest, or the name of one of the run's (synthetic) training datasets; with
+            ``offpath`` ({lateral, yaw, seed}) its off-path views too."""
+            if isinstance(ds, str):  # a training dataset: its episodes are the run's own
+                ds = next(d for d in run.datasets if d.name == ds)
+                if ds.name not in truths:
+                    truths[ds.name] = source_stages(ds, "gt", None, None, ep=renders[ds.name][0])
             if ds.name not in truths:
                 truths[ds.name] = source_stages(ds, "gt", None, None)
             ep, dp, cl = truths[ds.name]
-            st = TruthViewStage(out / TRUTH_DIR / camera_name / f"{ds.name}.zarr",
+            path = out / TRUTH_DIR / camera_name / f"{ds.name}.zarr"
+            for st in plan.stages:  # one stage per output: the oracle and its closed-loop retraining share it
+                if st.name == TruthViewStage.name and st.out == path:
+                    if st.config.get("offpath") != offpath or st.config.get("radii") != list(radii):
+                        raise ValueError(f"{path}: two true-view shards of different settings")
+                    return Input(st.out, producer=st)
+            st = TruthViewStage(path,
                                 inputs={"episodes": ep, "depth": dp, "clouds": cl},
                                 params={k: v for k, v in _params(run, "render").items() if k in TruthViewStage.PARAMS},
-                                config={"camera": camera, "camera_name": camera_name, "radii": list(radii)},
+                                config={"camera": camera, "camera_name": camera_name, "radii": list(radii),
+                                        **({"offpath": dict(offpath)} if offpath else {})},
                                 label=f"truth-render:{camera_name}/{ds.name}")
             plan.stages.append(st)
             return Input(st.out, producer=st)

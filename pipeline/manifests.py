@@ -658,8 +658,9 @@ def _closed_loop_train_check(d: dict) -> str | None:
 #: One named closed-loop experiment of ``experiments.closed_loops`` (stages/closed_loop.py):
 #: several (robot, camera) pairs, each driven by its own policies, under
 #: OUT/closed_loop/<experiment>/<pair>/<method>/.  A policy is "variant@train_camera" (trained on
-#: the run's shards of that target camera: ExAug) or a bare "imitation" / "no-aug" (the datasets'
-#: source views, as Table I[a] trains them).
+#: the run's shards of that target camera: ExAug), "oracle@camera" (full ExAug trained on that
+#: camera's true views of the training worlds: table_a.oracle's row) or a bare "imitation" /
+#: "no-aug" (the datasets' source views, as Table I[a] trains them).
 CLOSED_LOOPS_SCHEMA = {
     # which table the experiment fills: cameras (Table I[b]), heights (Table II),
     # conditioning (Fig. 5), robots (new robots)
@@ -695,10 +696,11 @@ def parse_policy_spec(spec, file, key: str, camera_names: list[str]) -> dict:
     if spec == "dvmpc":  # the run's DVMPC baseline (experiments.dvmpc): trained on source views
         return {"variant": "dvmpc", "camera": None}
     variant, _, camera = spec.partition("@")
-    if variant not in CLOSED_LOOP_VARIANTS:
-        raise ManifestError(file, key, f"expected a variant ({', '.join(CLOSED_LOOP_VARIANTS)}), got {variant!r}")
+    if variant not in (*CLOSED_LOOP_VARIANTS, "oracle"):
+        raise ManifestError(file, key, f"expected a variant ({', '.join(CLOSED_LOOP_VARIANTS)}, oracle), "
+                            f"got {variant!r}")
     if not camera:
-        if variant in ("no-geo", "full"):
+        if variant in ("no-geo", "full", "oracle"):
             raise ManifestError(file, key, f"expected {variant}@TRAIN_CAMERA (ExAug trains on rendered target "
                                 "views), got {spec!r}")
         return {"variant": variant, "camera": None}
@@ -809,6 +811,9 @@ TABLE_A_SCHEMA = {
     # rendered from a robot offset by dy ~ U(+-lateral) m, dyaw ~ U(+-yaw) rad (goal and J_geo cloud
     # relabelled into that frame), and r_s' = r_s + U(radius_trav_extra) for the traversability head
     "offpath": Field("mapping", check=lambda d: _offpath_check(d)),
+    # an "Oracle" row: full ExAug trained on eval_camera's true views of the training datasets'
+    # worlds (ray-cast; the training datasets must be synthetic): the bound augmentation can reach
+    "oracle": Field("bool", default=False),
 }
 ALL_SUBSETS = [["gs", "recon", "kitti"], ["gs", "recon"], ["gs", "kitti"], ["recon", "kitti"],
                ["gs"], ["recon"], ["kitti"]]
@@ -865,7 +870,9 @@ def _eval_datasets(t: dict, run_file: Path, base: Path, dataset_names: list[str]
     return out
 
 
-def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str], dataset_names: list[str]) -> dict:
+def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str], dataset_names: list[str],
+                     synthetic: dict[str, bool] | None = None) -> dict:
+    """``synthetic``: training dataset name -> whether it is synthesised (has worlds to ray-cast)."""
     e = validate(d, EXPERIMENTS_SCHEMA, run_file, base, "experiments.")
     e["robot"] = load_robot(e["robot"])
     for key, schema in (("table_a", TABLE_A_SCHEMA), ("table_c", TABLE_C_SCHEMA)):
@@ -877,6 +884,12 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
             if t["train_camera"] is None and not t["eval_datasets"]:
                 raise ManifestError(run_file, "experiments.table_a", "expected train_camera (the cross-camera "
                                     "table), eval_datasets (the paper's setting), or both")
+            if t["oracle"] and synthetic is not None:
+                real = [n for n in dataset_names if not synthetic.get(n)]
+                if real:
+                    raise ManifestError(run_file, "experiments.table_a.oracle", "expected synthetic training "
+                                        "datasets (the oracle trains on true views ray-cast in their worlds), "
+                                        f"{', '.join(real)} has no synth: section")
         if t["train_camera"] is not None and t["train_camera"] not in camera_names:
             raise ManifestError(run_file, f"experiments.{key}.train_camera",
                                 f"expected one of the run's target cameras ({', '.join(camera_names)}), "
@@ -910,6 +923,8 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
                 continue  # the run's DVMPC baseline
             if name == "offpath" and (e["table_a"] or {}).get("offpath"):
                 continue  # table_a's off-path row (beyond the paper)
+            if name == "oracle" and (e["table_a"] or {}).get("oracle"):
+                continue  # table_a's oracle row (trained on the evaluation camera's true views)
             if name not in ("imitation", "no-aug", "no-geo", "full"):
                 raise ManifestError(run_file, "experiments.closed_loop.policies",
                                     "expected Table I[a] variants (imitation, no-aug, no-geo, full) or dvmpc "
@@ -932,6 +947,13 @@ def load_experiments(d: dict, run_file: Path, base: Path, camera_names: list[str
                                      "experiments.conditioning.")
     if e["closed_loops"] is not None:
         e["closed_loops"] = load_closed_loops(e["closed_loops"], run_file, base, camera_names)
+        real = [n for n in dataset_names if synthetic is not None and not synthetic.get(n)]
+        for name, ex in e["closed_loops"].items():
+            for p in ex["pairs"]:
+                if real and any(m.get("variant") == "oracle" for m in p["policies"].values()):
+                    raise ManifestError(run_file, f"experiments.closed_loops.{name}", "an oracle policy trains "
+                                        "on true views ray-cast in the training worlds: expected synthetic "
+                                        f"training datasets, {', '.join(real)} has no synth: section")
         for exp in e["closed_loops"].values():
             for name in (exp.get("train") or {}).get("datasets", []):
                 if name not in dataset_names:
@@ -978,7 +1000,8 @@ def load_run(path: str | Path, extra_cameras: list[str | Path] = ()) -> RunManif
             raise ManifestError(path, f"params.{k}", _type_error("a mapping of stage params", v))
     experiments = None
     if d["experiments"] is not None:
-        experiments = load_experiments(d["experiments"], path, base, [c["name"] for c in cams], names)
+        experiments = load_experiments(d["experiments"], path, base, [c["name"] for c in cams], names,
+                                       {ds.name: ds.synth is not None for ds in datasets})
     return RunManifest(
         name=d["name"] or path.stem, out=d["out"], datasets=datasets, target_cameras=cams,
         target_camera_files=cam_files, depth=depth, params=params, file=path, experiments=experiments,

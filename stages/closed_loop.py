@@ -42,7 +42,8 @@ from exaug.pipeline.runner import Input, PartResult, Stage
 
 #: Row labels of the methods.
 VARIANT_LABEL = {"imitation": "Imitation Learning", "no-aug": "ExAug wo data aug.", "no-geo": "ExAug wo geo. loss",
-                 "full": "ExAug (full)", "dvmpc": "DVMPC", "offpath": "ExAug + off-path (beyond the paper)"}
+                 "full": "ExAug (full)", "dvmpc": "DVMPC", "offpath": "ExAug + off-path (beyond the paper)",
+                 "oracle": "Oracle (true views)"}
 BASELINE_LABEL = {"random": "Random", "replay": "Replay (the map's commands, open loop)"}
 KIND_ENV = {"gs": "Indoor", "recon": "Outdoor", "gap": "Indoor (gap)"}
 
@@ -501,3 +502,88 @@ def _gap_world(obstacles):
 
     world, _route = gapworld.build_gap_world(gapworld.params(8))
     return SimWorld(world, obstacles or None)
+
+
+# ----------------------------------------------------------------------------- predictor ranks
+
+
+def spearman(x: list[float], y: list[float]) -> float | None:
+    """Spearman's rank correlation of paired values (average ranks for ties); None for fewer than
+    three pairs or a constant side."""
+    if len(x) < 3:
+        return None
+
+    def ranks(v):
+        v = np.asarray(v, np.float64)
+        order = np.argsort(v, kind="stable")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v), dtype=np.float64)
+        for u in np.unique(v):  # ties share their mean rank
+            r[v == u] = r[v == u].mean()
+        return r
+
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return None
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+#: The offline columns a predictor-ranks table compares with the closed loop: (key, label, higher
+#: is better).  PGA and PCF are Table I[a]'s own; the rest are trainer/predictors.py's.
+RANKED = (("pga", "PGA", True), ("pcf", "PCF", True), ("pga_offpath", "PGA off-path", True),
+          ("false_loc", "false localisation", False), ("loc_hit", "own node found", True),
+          ("loc_lead", "localisation lead", False), ("t1_contact", "t_1 fires in contact", True))
+
+
+class PredictorRanksStage(Stage):
+    """How well each offline metric ranks the closed loop's policies (issue 22, item 6).
+
+    ``inputs``: ``eval`` -> the EvaluateStage output (tables.json's ``closed_loop_predictors``:
+    the closed loop's policies scored offline on the evaluation shards of its world kinds),
+    ``navigate:<row>`` -> each policy row's NavigateStage output.  ``config``: {"rows": [row, ...]}.
+    Output ``ranks.md`` / ``ranks.json``: per row the offline columns beside closed-loop GA / CF,
+    and per column Spearman's ρ with GA over the rows (sign-adjusted: +1 means the column, read
+    the right way up, orders the policies exactly as the closed loop does)."""
+
+    name = "closed-loop-predictors"
+    version = "1"
+
+    def partitions(self):
+        return ["ranks"]
+
+    def process(self, key, work):
+        ev = json.loads((Path(self.inputs["eval"].path) / "tables.json").read_text())
+        offline = {r["label"]: r for r in (ev.get("closed_loop_predictors") or {}).get("rows", [])}
+        rows = []
+        for name in self.config["rows"]:
+            summ = json.loads((Path(self.inputs[f"navigate:{name}"].path) / "summary.json").read_text())["summary"]
+            o = offline.get(name) or {}
+            vals = {k: (o.get("predictors") or {}).get(k, o.get(k)) for k, _l, _h in RANKED}
+            rows.append({"row": name, "GA": summ["all"]["GA"], "CF": summ["all"]["CF"],
+                         "GA_no_obstacles": (summ.get("no_obstacles") or {}).get("GA"), "trials": summ["all"]["trials"],
+                         **vals})
+        rho = {}
+        for k, _label, higher in RANKED:
+            pairs = [(r[k], r["GA"]) for r in rows if r[k] is not None and r["GA"] is not None]
+            r_ = spearman([p[0] for p in pairs], [p[1] for p in pairs])
+            rho[k] = {"rho": None if r_ is None else (r_ if higher else -r_), "n": len(pairs)}
+        head = "| row | trials | GA | CF | " + " | ".join(label for _k, label, _h in RANKED) + " |"
+        md = ["## Offline metrics against the closed loop", "",
+              f"The closed loop's policies scored offline on {', '.join(Path(s).stem for s in (ev.get('closed_loop_predictors') or {}).get('shards', []))} "
+              "(trainer/predictors.py); ρ = Spearman's rank correlation with closed-loop GA over the rows, "
+              "sign-adjusted so that +1 orders the policies as the closed loop does.", "", head,
+              "|---|---|---|---|" + "---|" * len(RANKED)]
+        for r in rows:
+            md.append(f"| {r['row']} | {r['trials']} | {r['GA']:.2f} | {r['CF']:.2f} | "
+                      + " | ".join(_f(r[k]) for k, _l, _h in RANKED) + " |")
+        md.append("| **ρ with GA** | | | | " + " | ".join(
+            "–" if rho[k]["rho"] is None else f"{rho[k]['rho']:+.2f}" for k, _l, _h in RANKED) + " |")
+        (work / "ranks.md").write_text("\n".join(md) + "\n")
+        (work / "ranks.json").write_text(json.dumps({"rows": rows, "spearman": rho}, indent=1))
+        return PartResult(counts={"items_in": len(rows), "items_out": len(rows)})
+
+    def finalize(self, results, parts, final):
+        for p in sorted(parts["ranks"].iterdir()):
+            if not p.name.startswith("_"):
+                shutil.move(str(p), final / p.name)
+        return {}

@@ -55,6 +55,12 @@ def offpath_train(off: dict) -> dict:
             **({"radius_trav_extra": list(off["radius_trav_extra"])} if off.get("radius_trav_extra") else {})}
 
 
+#: ``table_a.oracle``'s row: full ExAug trained on the evaluation camera's true views (ray-cast in
+#: the training datasets' worlds) with the same steps and settings: what augmentation could reach.
+ORACLE_VARIANT = "oracle"
+ORACLE_LABEL = "Oracle (true views of the evaluation camera)"
+
+
 #: The camera name of a dataset's own camera at its own mount (shards of the raw views).
 SOURCE_CAMERA = "source"
 #: r_s [m] at which a true-view shard records how often its paths pass near an obstacle (with the
@@ -93,17 +99,23 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
 
     def policy(name: str, variant: str, camera: str, sets: list[str], steps: int | None = None,
                dataset_weights: dict | None = None, cam: dict | None = None, n: int | None = None,
-               offpath: dict | None = None) -> str:
+               offpath: dict | None = None, true_views: bool = False) -> str:
         """Add the ``n`` (default: the run's ``seeds``) training seeds of one policy, once; its name.
-        ``offpath`` (table_a.offpath): the shards also hold off-path views, the training uses them."""
+        ``offpath`` (table_a.offpath): the shards also hold off-path views, the training uses them.
+        ``true_views`` (the oracle): the shards are ``cam``'s true views of the datasets' worlds."""
         if name not in policies:
-            specs[name] = {"variant": variant, "camera": camera, "sets": list(sets), "cam": cam, "offpath": offpath}
+            specs[name] = {"variant": variant, "camera": camera, "sets": list(sets), "cam": cam, "offpath": offpath,
+                           "true_views": true_views}
             inputs, weights = {}, {}
             dw = ds_weights if dataset_weights is None else dataset_weights
             cam = cam or next((c for c in target_cameras if c["name"] == camera), None)
             for ds in sets:
-                inputs[f"shard:{camera}/{ds}"] = shard(cam, camera, ds, offpath=offpath) if offpath else \
-                    shard(cam, camera, ds)
+                if true_views:
+                    inputs[f"shard:{camera}/{ds}"] = truth(cam, cam["name"], ds, [])
+                elif offpath:
+                    inputs[f"shard:{camera}/{ds}"] = shard(cam, camera, ds, offpath=offpath)
+                else:
+                    inputs[f"shard:{camera}/{ds}"] = shard(cam, camera, ds)
                 if ds in dw:
                     weights[f"shard:{camera}/{ds}"] = float(dw[ds])
             seeds[name] = []
@@ -121,7 +133,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         return name
 
     def closed_loop_policy(name: str, variant: str, camera: str, sets: list[str], tr: dict, file, key: str,
-                           cam: dict | None = None, offpath: dict | None = None) -> str:
+                           cam: dict | None = None, offpath: dict | None = None, true_views: bool = False) -> str:
         """Policy ``name`` trained again for a closed loop (``tr``: {steps, datasets}, validated by
         the manifest): ``tr``'s steps on those of ``sets`` it names, equal weights; its name."""
         kept = [d for d in sets if d in tr["datasets"]]
@@ -129,7 +141,8 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             from exaug.pipeline.manifests import ManifestError
 
             raise ManifestError(file, key, f"the {variant} policy trains on {', '.join(sets)}: expected one of them")
-        return policy(f"{name}-closed-loop", variant, camera, kept, int(tr["steps"]), {}, cam=cam, offpath=offpath)
+        return policy(f"{name}-closed-loop", variant, camera, kept, int(tr["steps"]), {}, cam=cam, offpath=offpath,
+                      true_views=true_views)
 
     def dvmpc_policy(sets: list[str]) -> list[TrainStage]:
         """The run's DVMPC baseline (stages/dvmpc.py) on the source views of ``sets``, one stage per
@@ -160,6 +173,9 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         a = ex["table_a"]
         cam_a = a["eval_camera"]["name"]
         n = a.get("steps")  # the compared policies train equally long
+        # the evaluation shards hold off-path views too (the closed-loop predictors' off-path starts,
+        # trainer/predictors.py): table_a.offpath's offsets, else the defaults
+        eval_offpath = offpath_render(a.get("offpath") or {})
         train_cam = a.get("train_camera")
         # (the paper's setting: ExAug renders for the evaluation camera; the cross-camera test)
         settings = ([("paper", cam_a, a["eval_camera"])] if a.get("eval_datasets") else []) + \
@@ -180,6 +196,11 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 rows.append({"label": OFFPATH_LABEL, "policies": seeds[policy(
                     name, "full", f"{tcam}-{OFFPATH_VARIANT}", datasets, n, cam=cam_dict, offpath=a["offpath"])]})
                 vs[OFFPATH_VARIANT] = name
+            if a.get("oracle") and setting == "paper":  # the bound: trained on the evaluation camera's true views
+                name = f"{ORACLE_VARIANT}-{tcam}"
+                rows.append({"label": ORACLE_LABEL, "policies": seeds[policy(
+                    name, "full", f"{tcam}-true", datasets, n, cam=tdict, true_views=True)]})
+                vs[ORACLE_VARIANT] = name
             tables[setting] = (rows, vs)
         methods, variants = tables.get("cross", ([], {}))
         if "paper" in tables:
@@ -192,7 +213,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             radii = sorted({float(ex["robot"]["radius"]), *[float(r) for r in
                                                             (ex.get("conditioning") or {}).get("radii", NEAR_RADII)]})
             for ds in a["eval_datasets"]:
-                eval_inputs[f"eval_p:{ds.name}"] = truth(a["eval_camera"], cam_a, ds, radii)
+                eval_inputs[f"eval_p:{ds.name}"] = truth(a["eval_camera"], cam_a, ds, radii, offpath=eval_offpath)
         if not train_cam:
             cam_a = None
         if ex.get("dvmpc") is not None:  # the DVMPC baseline (stages/dvmpc.py), after IL as in the paper
@@ -203,7 +224,8 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             variants["dvmpc"] = "dvmpc"
         if train_cam:
             for ds in datasets:
-                eval_inputs[f"eval_a:{ds}"] = shard(a["eval_camera"], cam_a, ds)
+                eval_inputs[f"eval_a:{ds}"] = shard(a["eval_camera"], f"{cam_a}-{OFFPATH_VARIANT}", ds,
+                                                    offpath=eval_offpath)
         if ex.get("conditioning"):
             # the probe: the cross-camera table's full ExAug when the run has it, else the paper setting's
             c = ex["conditioning"]
@@ -242,7 +264,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 sp = specs[variants[v]]
                 cl_variants[v] = closed_loop_policy(variants[v], sp["variant"], sp["camera"], sp["sets"], tr,
                                                     ex["closed_loop"]["file"], "experiments.closed_loop.train.datasets",
-                                                    cam=sp["cam"], offpath=sp["offpath"])
+                                                    cam=sp["cam"], offpath=sp["offpath"], true_views=sp["true_views"])
         closed = closed_loop(ex["closed_loop"], out, cl_variants, policies)
     if ex.get("closed_loops"):
         from exaug.stages.closed_loop import closed_loops_stages, policy_name
@@ -265,18 +287,32 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 return dvmpc_policy(il_sets)  # Table I[a]'s when the run has one
             camera = spec["camera"] or SOURCE_CAMERA
             sets = il_sets if variant == "imitation" else datasets
+            oracle = variant == ORACLE_VARIANT  # full ExAug on the camera's true views (table_a.oracle's row)
+            kw = {"cam": next(c for c in target_cameras if c["name"] == camera), "true_views": True} if oracle else {}
+            tv = (f"{camera}-true",) if oracle else (camera,)
             if tr:
-                name = closed_loop_policy(policy_name(spec), variant, camera, sets, tr,
+                name = closed_loop_policy(policy_name(spec), "full" if oracle else variant, *tv, sets, tr,
                                           next(iter(ex["closed_loops"].values()))["file"],
-                                          "experiments.closed_loops.train.datasets")
+                                          "experiments.closed_loops.train.datasets", **kw)
             else:
-                name = policy(policy_name(spec), variant, camera, sets, n_a)
+                name = policy(policy_name(spec), "full" if oracle else variant, *tv, sets, n_a, **kw)
             return [policies[n] for n in seeds[name]]
 
         closed += closed_loops_stages(ex["closed_loops"], out, cl_policy, target_cameras,
                                       next(iter(ex["closed_loops"].values()))["file"])
     if not (ex.get("table_a") or ex.get("table_c")):  # a closed-loop-only run: no offline tables
         return [*policies.values(), *closed]
+    cl_methods, cl_kinds = [], []
+    if ex.get("closed_loop") and ex.get("table_a"):
+        from exaug.sim.trials import Settings  # the simulator's world kinds (synth worlds: imported late)
+        from exaug.stages.navigate import split_nav_settings
+
+        cl_kinds = list(Settings.from_json(split_nav_settings(ex["closed_loop"]["settings"])[0]).kinds)
+        # the closed loop's own policies scored offline too: its predictor ranks (stages/closed_loop.py)
+        for v in ex["closed_loop"]["policies"]:
+            cl_methods.append({"label": v, "policies": seeds[cl_variants[v]]})
+            for sname in seeds[cl_variants[v]]:
+                inputs[f"policy:{sname}"] = Input(policies[sname].out, producer=policies[sname])
     robot = ex["robot"]
     evaluate = EvaluateStage(
         out / "eval", inputs=inputs, label="evaluate",
@@ -284,7 +320,19 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 "methods": methods, "ablation": ablation, "conditioning": cond,
                 "settings": dict(ex.get("evaluate") or {}), "camera_a": cam_a, "camera_c": cam_c,
                 **({"table_c_true_views": True} if (ex.get("table_c") or {}).get("true_views") else {}),
-                **({"methods_paper": methods_paper, "camera_paper": cam_p} if methods_paper else {})})
+                **({"methods_paper": methods_paper, "camera_paper": cam_p} if methods_paper else {}),
+                **({"closed_loop_methods": cl_methods, "closed_loop_datasets": cl_kinds} if cl_methods else {})})
+    if cl_methods:
+        from exaug.stages.closed_loop import PredictorRanksStage
+
+        nav = {st.config.get("controller") == "policy" and st.out.name: st for st in closed if st.name == "navigate"}
+        ranks = PredictorRanksStage(out / "closed_loop" / "predictors", label="closed-loop-predictors",
+                                    inputs={"eval": Input(evaluate.out, producer=evaluate),
+                                            **{f"navigate:{m['label']}": Input(nav[m["label"]].out,
+                                                                                producer=nav[m["label"]])
+                                               for m in cl_methods}},
+                                    config={"rows": [m["label"] for m in cl_methods]})
+        closed.append(ranks)
     return [*policies.values(), evaluate, *closed]
 
 
@@ -356,7 +404,7 @@ class EvaluateStage(Stage):
     """
 
     name = "evaluate"
-    version = "2"  # methods with several training seeds; intervals
+    version = "3"  # the closed-loop predictors (trainer/predictors.py) beside Table I[a]
 
     def partitions(self):
         return ["tables"]
@@ -402,7 +450,18 @@ class EvaluateStage(Stage):
         elif self._shards("eval_c:"):
             res_c = evaluate(dict(common, out=str(work / "c"), shards=self._shards("eval_c:"),
                                   dataset_ablation=ablation), worlds=worlds)
+        if c.get("closed_loop_methods"):
+            # the closed loop's own policies on the evaluation shards of its world kinds
+            prefix = "eval_p:" if c.get("methods_paper") else "eval_a:"
+            kinds = set(c.get("closed_loop_datasets") or [])
+            shards = [str(v.path) for k, v in sorted(self.inputs.items())
+                      if k.startswith(prefix) and (not kinds or k[len(prefix):] in kinds)] or self._shards(prefix)
+            res_cl = evaluate(dict(common, out=str(work / "cl"), shards=shards, split="all" if prefix == "eval_p:"
+                                   else common.get("split", "test"), methods=rows(c["closed_loop_methods"])),
+                              worlds=worlds)
         result = dict(res_a) if res_a else dict(res_p, table_a=[], shards=[], significance_a=[])
+        if c.get("closed_loop_methods"):
+            result["closed_loop_predictors"] = {"shards": res_cl["shards"], "rows": res_cl["table_a"]}
         result.pop("conditioning", None)
         for res in (res_a, res_p):
             if res and res.get("conditioning"):
@@ -426,7 +485,7 @@ class EvaluateStage(Stage):
         for sub in ("p", "a"):
             if (work / sub / "conditioning.png").is_file():
                 shutil.copy2(work / sub / "conditioning.png", work / "conditioning.png")
-        for sub in ("p", "a", "c"):
+        for sub in ("p", "a", "c", "cl"):
             if (work / sub).is_dir():
                 shutil.rmtree(work / sub)
         n_items = len(methods) + len(ablation) + len(c.get("methods_paper") or [])

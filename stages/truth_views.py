@@ -21,6 +21,7 @@ Partitions are frame ranges of ``block_frames`` frames (or ``--partition-frames`
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from exaug.pipeline.errors import InputError, StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import PartResult, Stage
 from exaug.pipeline.stores import CloudStore
+from exaug.pipeline.viewsynth import offpath_offsets
 
 #: Views of a true-view shard (its ``views`` attribute); a rendered shard has none.
 TRUE_VIEWS = "true"
@@ -60,6 +62,16 @@ def frame_pose(es, tdir: Path, e: int, i: int, cache: dict) -> list[float]:
     return [x, y, float(gz[int(es.data["source_frame"][i])]), yaw]
 
 
+def offset_pose(pose: list[float], offset) -> list[float]:
+    """[x, y, yaw] (world frame) of a robot at ``pose`` ([x, y, yaw] or [x, y, z, yaw]) moved by
+    ``offset`` [dx, dy, dyaw] in its own frame (x forward, y left): the off-path view's pose.  It
+    stands on the ground where it is (the world's ground height there), not at the recording's."""
+    dx, dy, dyaw = (float(v) for v in offset)
+    x, y, yaw = pose[0], pose[1], pose[-1]
+    c, s = math.cos(yaw), math.sin(yaw)
+    return [x + c * dx - s * dy, y + s * dx + c * dy, yaw + dyaw]
+
+
 def episode_world(es, tdir: Path, e: int, cache: dict):
     from exaug.synth import load_world
 
@@ -76,7 +88,11 @@ class TruthViewStage(Stage):
     """episodes (synthetic, with truth) + true depth + its clouds x evaluation camera -> exaug.shard/1.
 
     config: {"camera": camera dict (validate_camera), "camera_name": str, "radii": [r_s, ...] m
-    of the ``near_obstacle`` record (default: the evaluation robot's radius is the caller's to give)}.
+    of the ``near_obstacle`` record (default: the evaluation robot's radius is the caller's to give),
+    "offpath": {lateral m, yaw rad, seed} (optional)}.  With ``offpath`` every frame also gets the
+    true view from a robot offset as the render stage's off-path views are (``viewsynth.offpath_offsets``,
+    the same arrays ``data/offpath_image``, ``data/offpath_valid``, ``data/offpath``): the
+    evaluation's off-path starts (trainer/predictors.py).
     """
 
     name = "truth-render"
@@ -104,13 +120,20 @@ class TruthViewStage(Stage):
         a, b = partition_range(key)
         images = np.zeros((b - a, cam.height, cam.width, 3), np.uint8)
         valid = np.broadcast_to(mask, (b - a, *mask.shape)).copy()
+        off = self.config.get("offpath")
+        offsets = offpath_offsets(range(a, b), off["lateral"], off["yaw"], off.get("seed", 0)) if off else None
+        oimages = np.zeros_like(images) if off else None
         cache: dict = {}
         for e, s, t in episode_segments(es, a, b):
             world = episode_world(es, tdir, e, cache)
             for i in range(s, t):
-                rgb, _z = world.render(cam, frame_pose(es, tdir, e, i, cache))
+                pose = frame_pose(es, tdir, e, i, cache)
+                rgb, _z = world.render(cam, pose)
                 images[i - a] = rgb
-        np.savez(work / "render.npz", image=images, valid=valid)
+                if off:
+                    oimages[i - a], _z = world.render(cam, offset_pose(pose, offsets[i - a]))
+        extra = {"offpath_image": oimages, "offpath_valid": valid, "offpath": offsets} if off else {}
+        np.savez(work / "render.npz", image=images, valid=valid, **extra)
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
 
     def finalize(self, results, parts, final: Path) -> dict:
@@ -130,7 +153,8 @@ class TruthViewStage(Stage):
         near = self._near_obstacle(es, cs, path_obstacle_proximity)
         cam = self._camera()
         attrs = shard_attrs(self, es, ds, cs, self.config["camera"], self.config.get("camera_name"),
-                            {"method": "ray-cast", "views": TRUE_VIEWS, "near_obstacle": near})
+                            {"method": "ray-cast", "views": TRUE_VIEWS, "near_obstacle": near,
+                             **({"offpath": dict(self.config["offpath"])} if self.config.get("offpath") else {})})
         write_shard(final, attrs, es, cs, (cam.height, cam.width), self.params["block_frames"],
                     (parts[k] / "render.npz" for k in parts))
         return {"near_obstacle": near}

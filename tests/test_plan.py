@@ -103,12 +103,18 @@ def test_closed_loop_drives_the_table_a_policies_and_refuses_unknown_settings(tm
     exp = TABLE_A_AND_CLOSED_LOOP
     plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
     nav = {st.out.name: st for st in plan.stages if st.out.parent.name == "closed_loop"}
-    assert set(nav) == {"maps", "imitation", "full", "replay", "random"}
+    assert set(nav) == {"maps", "imitation", "full", "replay", "random", "predictors"}
     trained = {st.out: st for st in stages_named(plan, "train")}
     for name in ("imitation", "full"):
         pol = nav[name].inputs["policy"]
         assert pol.producer is trained[pol.path]  # the run folder, whose report the runner checks
     assert plan.stages.index(nav["full"]) > plan.stages.index(pol.producer)
+    # the offline predictors of the closed loop's own policies are ranked against its trial sets
+    ranks, evaluate = nav["predictors"], stages_named(plan, "evaluate")[0]
+    assert ranks.inputs["eval"].producer is evaluate
+    assert {k: v.producer for k, v in ranks.inputs.items() if k != "eval"} == \
+        {"navigate:imitation": nav["imitation"], "navigate:full": nav["full"]}
+    assert [m["label"] for m in evaluate.config["closed_loop_methods"]] == ["imitation", "full"]
     bad = write_run(tmp_path / "bad", experiments=exp.replace("trials: 1", "trails: 1"))
     with pytest.raises(ManifestError, match="experiments.closed_loop.settings"):
         build_plan(load_run(bad))
@@ -211,3 +217,46 @@ experiments:
         load_run(write_run(tmp_path, experiments=exp))
     with pytest.raises(ManifestError, match="experiments.table_a"):
         load_run(write_run(tmp_path / "none", experiments=exp.replace(f"eval_datasets: [{ev}],", "")))
+
+
+def test_the_oracle_row_trains_full_exaug_on_the_evaluation_cameras_true_views_of_the_training_worlds(tmp_path):
+    ev = write_eval_dataset(tmp_path)
+    train = write_eval_dataset(tmp_path, name="recon_s", clutter=0.0)  # a synthetic training dataset
+    run = tmp_path / "m" / "run.yaml"
+    run.write_text(f"""\
+out: ../out
+datasets: [{train}]
+target_cameras: [{MANIFESTS}/cameras/realsense_d435i.yaml]
+experiments:
+  robot: {MANIFESTS}/robots/vizbot.yaml
+  table_a: {{eval_camera: {MANIFESTS}/cameras/vizbot_spherical.yaml, eval_datasets: [{ev}],
+             imitation_datasets: [recon_s], oracle: true, steps: 5}}
+  closed_loop: {{robot: {MANIFESTS}/robots/vizbot.yaml, camera: {MANIFESTS}/cameras/vizbot_spherical.yaml,
+                 policies: [full, oracle], settings: {{kinds: [recon], envs_per_kind: 1, trials: 1}}}}
+""")
+    plan = build_plan(load_run(run))
+    trained = {st.out.name: st for st in stages_named(plan, "train")}
+    oracle, full = trained["oracle-vizbot_spherical"], trained["full-vizbot_spherical"]
+    (shard,) = oracle.inputs.values()
+    truth = shard.producer
+    assert truth.name == "truth-render" and truth.out == tmp_path / "out" / "truth" / "vizbot_spherical" / "recon_s.zarr"
+    assert truth.inputs["depth"].producer.config["estimator"] == "gt"
+    # the training worlds' own episodes (the run's ingest), not a second ingest of them
+    (full_shard,) = full.inputs.values()
+    assert truth.inputs["episodes"].path == full_shard.producer.inputs["episodes"].path
+    assert len([st for st in stages_named(plan, "ingest") if st.label == "ingest:recon_s"]) == 1
+    # same variant, steps and settings as full ExAug: only the views differ
+    assert oracle.config == full.config
+    (ev_stage,) = stages_named(plan, "evaluate")
+    assert ev_stage.config["methods_paper"][-1] == {"label": "Oracle (true views of the evaluation camera)",
+                                                    "policies": ["oracle-vizbot_spherical"]}
+    nav = {st.out.name: st for st in plan.stages if st.out.parent.name == "closed_loop"}
+    assert nav["oracle"].inputs["policy"].producer is oracle
+    # the oracle needs worlds to ray-cast: a recorded (non-synthetic) training dataset is refused
+    bad = write_run(tmp_path / "real", experiments=TABLE_A.replace("imitation_datasets: [recon]",
+                                                                   "imitation_datasets: [recon], oracle: true"))
+    recorded = bad.parent / "recon.yaml"
+    recorded.write_text("\n".join(ln for ln in recorded.read_text().splitlines() if not ln.startswith("synth:")))
+    (bad.parent.parent / "raw" / "recon").mkdir(parents=True, exist_ok=True)
+    with pytest.raises(ManifestError, match="experiments.table_a.oracle"):
+        load_run(bad)

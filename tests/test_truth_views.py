@@ -28,18 +28,18 @@ def truth_shard(tmp_path_factory):
     for st in (synth, ingest, depth, clouds):
         run_stage(st, progress=False)
     cam = load_camera(REPO / "manifests" / "cameras" / "vizbot_spherical.yaml")
-    st = TruthViewStage(root / "truth" / cam["name"] / "recon.zarr",
-                        inputs={"episodes": Input(ingest.out, producer=ingest), "depth": Input(depth.out, producer=depth),
-                                "clouds": Input(clouds.out, producer=clouds)},
+    inputs = {"episodes": Input(ingest.out, producer=ingest), "depth": Input(depth.out, producer=depth),
+              "clouds": Input(clouds.out, producer=clouds)}
+    st = TruthViewStage(root / "truth" / cam["name"] / "recon.zarr", inputs=inputs,
                         params={"block_frames": tiny_chain.BLOCK},
                         config={"camera": cam, "camera_name": cam["name"], "radii": [0.35, 1.0]},
                         label="truth-render")
     run_stage(st, progress=False)
-    return st.out, synth.out, cam, clouds.out
+    return st.out, synth.out, cam, clouds.out, inputs
 
 
 def test_true_view_is_the_world_seen_by_the_evaluation_camera_at_the_frame_pose(truth_shard):
-    out, raw, cam_dict, clouds = truth_shard
+    out, raw, cam_dict, clouds, _inputs = truth_shard
     sh = ShardStore(out)
     cam = Camera.from_manifest(cam_dict)
     assert sh.attrs["views"] == TRUE_VIEWS and sh.attrs["camera"]["mount"] == cam_dict["mount"]
@@ -66,3 +66,27 @@ def test_true_view_shard_records_how_often_paths_pass_near_obstacles(truth_shard
     near = sh.attrs["near_obstacle"]
     assert near["r_s"] == [0.35, 1.0] and near["n_frames"] == sh.n_frames
     assert 0.0 <= near["paths"][0] <= near["paths"][1] <= 1.0
+
+
+def test_true_off_path_views_are_the_world_seen_from_the_offset_robot(truth_shard, tmp_path):
+    from exaug.pipeline.viewsynth import offpath_offsets
+    from exaug.stages.truth_views import offset_pose
+
+    out, raw, cam_dict, _clouds, inputs = truth_shard
+    plain = ShardStore(out)
+    st = TruthViewStage(tmp_path / "off.zarr", inputs=inputs,
+                        params={"block_frames": tiny_chain.BLOCK},
+                        config={"camera": cam_dict, "camera_name": cam_dict["name"],
+                                "offpath": {"lateral": 0.3, "yaw": 0.4, "seed": 0}},
+                        label="truth-render")
+    run_stage(st, progress=False)
+    sh = ShardStore(st.out)
+    cam = Camera.from_manifest(cam_dict)
+    offs = offpath_offsets(range(sh.n_frames), 0.3, 0.4, 0)
+    assert np.array_equal(sh.data["offpath"][:], offs) and sh.attrs["offpath"]["lateral"] == 0.3
+    for i in (1, sh.n_frames - 2):
+        assert np.array_equal(sh.image(i), plain.image(i))  # the recorded views are unchanged
+        e = int(sh.data["episode"][i])
+        x, y, yaw = sh.data["pose"][i]
+        want, _z = load_world(raw, sh.attrs["episodes"][e]["truth_id"]).render(cam, offset_pose([x, y, yaw], offs[i]))
+        assert np.array_equal(sh.data["offpath_image"][i], want), i

@@ -66,6 +66,7 @@ from pathlib import Path
 
 import click
 
+from exaug.navigation.navigator import LOCALISATIONS
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.conditioning import conditioning
@@ -113,6 +114,10 @@ EVAL_SETTINGS: dict[str, Field] = {
     # multiply I_c and I_g by each policy's training coverage mask (its run folder's mask.png /
     # model.pt input_mask), as the closed loop and the authors' inference node do
     "input_mask": Field("bool", default=True),
+    # the closed-loop predictors of every trained method (trainer/predictors.py), with the
+    # navigator's localisation rule they replay
+    "predictors": Field("bool", default=True),
+    "localisation": Field("choice", default="confirmed", choices=LOCALISATIONS),
     "weights": Field("mapping", schema={k: Field("float", default=v, check=_non_negative)
                                         for k, v in DEFAULT_WEIGHTS.items()}),
 }
@@ -207,8 +212,9 @@ def _evaluate(cfg: dict, worlds: WorldCache | None) -> dict:
     table_c, scores_c = [], []
     for m in cfg["dataset_ablation"]:
         label = "+".join(m["datasets"])
-        row, sc = evaluate_seeds(cfg, {"label": label, **{k: m[k] for k in ("run", "runs") if k in m}}, truth,
-                                 cache=cache)
+        # (Table I[c] compares training data offline: no closed-loop predictors)
+        row, sc = evaluate_seeds(dict(cfg, predictors=False), {"label": label, **{k: m[k] for k in ("run", "runs")
+                                                                                  if k in m}}, truth, cache=cache)
         row["datasets"] = list(m["datasets"])
         table_c.append(row)
         scores_c.append(sc)

@@ -25,6 +25,7 @@ from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.geometry import integrate_unicycle
 from exaug.trainer.objective import cylinder_mask, objective
 from exaug.trainer.policy import random_policy
+from exaug.trainer.predictors import closed_loop_predictors
 from exaug.trainer.scene import TruthScenes
 from exaug.trainer.train import load_policy
 
@@ -170,6 +171,8 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
            "goal_error_m": mean("err"), "terms": {k: mean(k) for k in ("pose", "geo", "diff", "trav")},
            "pcf_source": "mesh" if truth is not None and all(truth.available(i) for i in range(len(cfg["shards"])))
            else "cloud", "per_sample": per_sample}
+    if model is not None and cfg.get("predictors", True):
+        res["predictors"] = closed_loop_predictors(cfg, model, mask, tcfg["image_size"], tcfg["n_steps"])
     return res
 
 
@@ -202,6 +205,10 @@ def evaluate_seeds(cfg: dict, method: dict, truth: TruthScenes | None, cache: di
     row["terms"] = {t: (float(sum(r["terms"][t] for r in rows) / len(rows)) if rows[0]["terms"][t] is not None
                         else None) for t in rows[0]["terms"]}
     row["ci"] = {k: {kk: iv[kk] for kk in ("lo", "hi")} for k, v in scores.items() for iv in [interval(v)]}
+    if rows[0].get("predictors"):  # means over seeds (None where a seed has none)
+        row["predictors"] = {k: (float(np.mean(v)) if (v := [r["predictors"][k] for r in rows
+                                                               if isinstance(r["predictors"].get(k), (int, float))])
+                                 else rows[0]["predictors"][k]) for k in rows[0]["predictors"]}
     if len(rows) > 1:
         row["per_seed"] = [{k: r[k] for k in ("run", "pga", "pcf", "pta", "j", "j_dagger")} for r in rows]
         row["by_dataset"] = {ds: {k: float(sum(r["by_dataset"][ds][k] for r in rows) / len(rows))

@@ -50,6 +50,7 @@ def render_tables(result: dict) -> str:
                   *_table_a_rows(result["table_a_paper"])]
         if result.get("significance_a_paper"):
             lines += ["", *_significance(result["significance_a_paper"])]
+        lines += _predictor_rows(result["table_a_paper"])
         near = _near_obstacle(result.get("near_obstacle") or {})
         if near:
             lines += ["", *near]
@@ -64,6 +65,7 @@ def render_tables(result: dict) -> str:
         lines += _table_a_rows(result["table_a"])
         if result.get("significance_a"):
             lines += ["", *_significance(result["significance_a"])]
+        lines += _predictor_rows(result["table_a"])
     if result["table_c"]:
         lines += ["", "## Table I[c]: training datasets", "",
                   "| GS | RECON | KITTI | seeds | PGA | PCF | PTA | J | paper PGA | paper PCF | paper PTA | paper J |",
@@ -121,6 +123,29 @@ def _table_a_rows(rows: list[dict]) -> list[str]:
         out.append(f"| {r['label']} |{seeds} {_cell(r, 'pga')} | {_cell(r, 'pcf')} | {_cell(r, 'pta')} | "
                    f"{_cell(r, 'j_dagger')} | {_fmt(p.get('pga'))} | {_fmt(p.get('pcf'))} | {_fmt(p.get('pta'))} | "
                    f"{_fmt(p.get('j_dagger'))} |")
+    return out
+
+
+def _predictor_rows(rows: list[dict]) -> list[str]:
+    """The closed-loop predictors of Table I[a]'s trained methods (trainer/predictors.py)."""
+    rows = [r for r in rows if r.get("predictors")]
+    if not rows:
+        return []
+
+    def pct(x):
+        return "-" if x is None else f"{100 * x:.0f} %"
+
+    loc = rows[0]["predictors"].get("localisation", "confirmed")
+    out = ["", f"Closed-loop predictors (offline, same evaluation shards; replay with localisation `{loc}`):", "",
+           "| Method | PGA off-path | false localisation (nodes >= 2 ahead) | own node found | lead (nodes) | "
+           "steps ahead | t_1 <= 0.5 in contact | t_1 > 0.5 free |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        p = r["predictors"]
+        lead = "-" if p.get("loc_lead") is None else f"{p['loc_lead']:+.2f}"
+        contact = pct(p.get("t1_contact")) + (f" (n = {int(p['t1_contact_n'])})" if p.get("t1_contact_n") else "")
+        out.append(f"| {r['label']} | {_fmt(p.get('pga_offpath'))} | {pct(p.get('false_loc'))} | "
+                   f"{pct(p.get('loc_hit'))} | {lead} | {pct(p.get('loc_ahead'))} | {contact} | "
+                   f"{pct(p.get('t1_free'))} |")
     return out
 
 

@@ -42,6 +42,9 @@ experiments:
     steps: 500
     # beyond the paper: full ExAug that also learns from off-path views (see demo.yaml)
     offpath: {lateral: 0.3, yaw: 0.4, probability: 0.5, radius_trav_extra: [0.0, 0.5]}
+    # the bound augmentation can reach: full ExAug trained on vizbot_spherical's true views of the
+    # training worlds (ray-cast), same steps and settings
+    oracle: true
   # Table I[c] in the paper's setting too: full ExAug per training-dataset subset, on the true views
   table_c: {train_camera: vizbot_spherical, eval_camera: ../cameras/vizbot_spherical.yaml, true_views: true}
   # Fig. 6: Table I[a]'s full ExAug (every seed) swept over r_s and w_l on the true views
@@ -59,9 +62,13 @@ experiments:
       robot: ../robots/vizbot.yaml
       baselines: [random]
       settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
+      # the learned rows trained again for the closed loop, on the world kinds it drives in (Table I[a]'s
+      # 500-step mixture with KITTI does not drive indoors: README, closed loop)
+      train: {steps: 1000, datasets: [gs, recon]}
       pairs:
         - {label: spherical, camera: ../cameras/vizbot_spherical.yaml,
-           policies: {exaug: full@vizbot_spherical, no_aug: no-aug, imitation: imitation, dvmpc: dvmpc}}
+           policies: {exaug: full@vizbot_spherical, no_aug: no-aug, imitation: imitation, dvmpc: dvmpc,
+                      oracle: oracle@vizbot_spherical}}
         # The wide- and narrow-FoV pairs (ExAug trained for vizbot_elp / vizbot_realsense) are in
         # closed_loop.yaml: their six more policies do not fit this run's two hours.
     # Fig. 5: Table I[a]'s full ExAug (every seed) told r_s = 0.2 vs 1.0 and a low vs high ω_l,
