@@ -86,7 +86,7 @@ gpu-check: setup
 	$(BIN)/python -m exaug.gpu_check --out gpu_check.json
 
 lint: setup
-	$(BIN)/ruff check exaug pipeline stages trainer synth depthnet sim navigation manifests tests
+	$(BIN)/ruff check exaug pipeline stages trainer synth depthnet sim navigation evaluation manifests tests
 
 clean:
 	rm -rf out bench.json gpu_check.json

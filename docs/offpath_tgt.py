@@ -13,9 +13,10 @@ from exaug.pipeline.manifests import load_camera, shipped_manifest
 from exaug.pipeline.runner import Input, run_stage
 from exaug.stages.render import RenderStage
 from exaug.trainer.dataset import ShardDataset, collate
+from exaug.trainer.loading import load_policy
 from exaug.trainer.objective import traversability_gt
 from exaug.trainer.policy import policy_inputs
-from exaug.trainer.train import load_policy, train
+from exaug.trainer.train import train
 
 torch.set_num_threads(1)
 M = Path(sys.argv[1])  # the folder of `exaug run` on a gs + theta_s_spherical manifest (gt depth)

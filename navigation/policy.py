@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.trainer.loading import load_policy
+
 
 class TrainedPolicy:
     """``run_dir``: a trained run folder (model.pt, else checkpoints/latest.pt).  ``mask``:
@@ -32,8 +34,6 @@ class TrainedPolicy:
 
     def __init__(self, run_dir: str | Path, device: str = "cpu", mask: bool = True):
         import torch
-
-        from exaug.trainer.train import load_policy
 
         self.torch = torch
         self.run_dir = Path(run_dir)

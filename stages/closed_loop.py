@@ -87,10 +87,10 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
     trial set: method ``m``'s seed 0 drives into ``<pair>/m`` (a one-seed run's folders are
     unchanged), seed k into ``<pair>/m.s<k>``; the tables config lists them under the method's
     ``seeds``."""
+    from exaug.evaluation.trials import Settings
     from exaug.pipeline.manifests import ManifestError
     from exaug.sim import gapworld
     from exaug.sim.robot import SimRobot
-    from exaug.sim.trials import Settings
     from exaug.stages.navigate import (
         MapStage,
         NavigateStage,
@@ -197,7 +197,7 @@ def pooled(seeds: list[tuple[str, dict]]) -> dict:
     as in a NavigateStage's summary.json ``trials``): exaug.sim.metrics.summarise over every
     trial of every seed, plus ``seeds``, ``ci`` ({GA, CF, TC: {lo, hi}}, 95 %, bootstrap over
     seeds and trials) and ``per_seed`` (each seed's means)."""
-    from exaug.sim.metrics import summarise
+    from exaug.evaluation.metrics import summarise
     from exaug.trainer import stats
 
     s = summarise([r for _f, rows in seeds for r in rows.values()])
@@ -410,9 +410,9 @@ class ClosedLoopTablesStage(Stage):
 
     # -- Fig. 5
     def _conditioning(self, exp, e, work):
+        from exaug.evaluation.trials import body_clearance
         from exaug.sim import gapworld
         from exaug.sim.robot import SimRobot
-        from exaug.sim.trials import body_clearance
 
         lines = [f"### {exp}: Fig. 5 analogue (robot conditioning in the gap world: gap "
                  f"{gapworld.GAP_WIDTH:.2f} m wide, a way round {gapworld.ROUND_WIDTH:.1f} m wide)", "",

@@ -3,7 +3,7 @@
 Two stages on the project's runner (partitions, atomic publish, resume after a kill):
 
 * :class:`MapStage` (``navigate-maps``): one partition per environment; records the
-  teleoperated topological map of each (:func:`exaug.sim.trials.record_map`)::
+  teleoperated topological map of each (:func:`exaug.evaluation.trials.record_map`)::
 
       OUT/maps/<env>/map.json, images/node_XXX.png
 
@@ -40,7 +40,7 @@ BUILTIN = ("replay", "random")
 
 
 def _settings(d: dict):
-    from exaug.sim.trials import Settings
+    from exaug.evaluation.trials import Settings
 
     return Settings.from_json(d)
 
@@ -58,7 +58,7 @@ class MapStage(Stage):
     version = "1"
 
     def _envs(self):
-        from exaug.sim.trials import environments
+        from exaug.evaluation.trials import environments
 
         return environments(_settings(self.config["settings"]), _robot(self.config["robot"]))
 
@@ -66,7 +66,7 @@ class MapStage(Stage):
         return sorted(e.key for e in self._envs())
 
     def process(self, key, work):
-        from exaug.sim.trials import record_map
+        from exaug.evaluation.trials import record_map
 
         env = {e.key: e for e in self._envs()}[key]
         m = record_map(env, _robot(self.config["robot"]), _settings(self.config["settings"]))
@@ -92,7 +92,7 @@ class NavigateStage(Stage):
     version = "1"
 
     def _envs(self):
-        from exaug.sim.trials import environments
+        from exaug.evaluation.trials import environments
 
         return environments(_settings(self.config["settings"]), _robot(self.config["robot"]))
 
@@ -101,8 +101,8 @@ class NavigateStage(Stage):
         return sorted(f"{e.key}-t{t}" for e in self._envs() for t in range(n))
 
     def controller(self, topomap, robot, settings, trial_seed: int):
+        from exaug.evaluation.trials import NavigatorController, RandomController, ReplayController
         from exaug.navigation.navigator import Navigator, NavSettings
-        from exaug.sim.trials import NavigatorController, RandomController, ReplayController
 
         kind = self.config["controller"]
         if kind == "replay":
@@ -119,10 +119,10 @@ class NavigateStage(Stage):
         return NavigatorController(nav), pol
 
     def process(self, key, work):
+        from exaug.evaluation.trials import build_env, run_trial, trial_spec
         from exaug.navigation.topomap import TopoMap
         from exaug.sim.pictures import birdseye, write_png, write_video
         from exaug.sim.simulator import Simulator
-        from exaug.sim.trials import build_env, run_trial, trial_spec
 
         env_key, t = key.rsplit("-t", 1)
         env = {e.key: e for e in self._envs()}[env_key]
@@ -150,7 +150,7 @@ class NavigateStage(Stage):
         write_png(d / "birdseye.png", birdseye(world, topomap, res["log"], spec, robot, settings.goal_radius))
         n_frames = write_video(d / "video.mp4", res["frames"], topomap, fps=1.0 / (settings.dt * max(1, settings.video_every)))
         m = res["metrics"]
-        from exaug.sim.metrics import trav_tracking
+        from exaug.evaluation.metrics import trav_tracking
 
         trav = trav_tracking(log["t1"], log["clearance"], robot.radius,
                              ctl.nav.settings.trav_threshold if hasattr(ctl, "nav") else 0.5)
@@ -208,12 +208,12 @@ def hash_seed(seed: int, env_key: str, trial: int) -> int:
 
 def summarise_rows(rows: dict) -> dict:
     """Means per world kind, per obstacle condition and overall."""
-    from exaug.sim.metrics import summarise, trav_rates
+    from exaug.evaluation.metrics import summarise, trav_rates
 
     def group(rs: list) -> dict:
         m = summarise(rs)
         if rs and any(r.get("near_steps") is not None for r in rs):
-            m.update(trav_rates(rs))  # how well t_1 tracks contact (sim.metrics.trav_tracking)
+            m.update(trav_rates(rs))  # how well t_1 tracks contact (evaluation.metrics.trav_tracking)
         return m
 
     out = {"all": group(list(rows.values()))}
@@ -232,7 +232,7 @@ def summarise_rows(rows: dict) -> dict:
 
 def trav_line(m: dict) -> str:
     """One line on how well t_1 tracked contact over a trial set ("" without a traversability head)."""
-    from exaug.sim.metrics import NEAR_CONTACT_M
+    from exaug.evaluation.metrics import NEAR_CONTACT_M
 
     if m.get("t1_fires_near") is None and m.get("t1_clear_free") is None:
         return ""
@@ -264,7 +264,7 @@ def summary_table(summaries: dict[str, dict]) -> str:
 
 
 def split_nav_settings(settings: dict | None) -> tuple[dict, dict]:
-    """A closed-loop manifest's ``settings`` split into (sim.trials.Settings fields, NavSettings
+    """A closed-loop manifest's ``settings`` split into (evaluation.trials.Settings fields, NavSettings
     fields): ``localisation``, ``confirm_steps``, ``input_mask``, ``n_t``, ... sit beside the
     world and trial settings in the manifest."""
     from dataclasses import fields
@@ -293,14 +293,14 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
     paths or dicts) and one NavigateStage per policy (``name -> Input`` of a trained run folder,
     e.g. ``Input(train_stage.out, producer=train_stage)``) and per built-in baseline.
 
-    ``settings``: :class:`exaug.sim.trials.Settings` fields; ``conditioning``: r_s etc.
+    ``settings``: :class:`exaug.evaluation.trials.Settings` fields; ``conditioning``: r_s etc.
     overrides (radius, radius_trav, w_limit, dt); ``conditions``: per policy name, overrides of
     ``conditioning`` (Fig. 5: one policy under several r_s); ``nav``: NavSettings fields;
     ``tag``: the labels' prefix (default ``out_dir``'s name).  Outputs: ``out_dir/maps`` and
     ``out_dir/<name>``.
     """
+    from exaug.evaluation.trials import Settings
     from exaug.sim.robot import SimRobot
-    from exaug.sim.trials import Settings
 
     out_dir = Path(out_dir)
     r = SimRobot.from_manifests(robot, camera)
@@ -407,12 +407,12 @@ def bench() -> dict:
 
     import torch
 
+    from exaug.evaluation.trials import EnvSpec, ReplayController, Settings, build_env, record_map, run_trial
     from exaug.navigation.navigator import Conditioning, Navigator
     from exaug.navigation.policy import TrainedPolicy
     from exaug.pipeline.manifests import shipped_manifest
     from exaug.sim.robot import SimRobot
     from exaug.sim.simulator import Simulator
-    from exaug.sim.trials import EnvSpec, ReplayController, Settings, build_env, record_map, run_trial
     from exaug.trainer.policy import Policy
 
     robot = SimRobot.from_manifests(shipped_manifest("robots", "vizbot.yaml"), shipped_manifest("cameras", "vizbot_cam.yaml"))

@@ -9,10 +9,10 @@ import pytest
 from run_fixtures import write_recon_dataset
 
 from exaug.app import build_plan
+from exaug.evaluation.trials import EnvSpec, Settings, body_clearance, build_env, environments
 from exaug.pipeline.manifests import ManifestError, load_camera, load_robot, load_run
 from exaug.sim import gapworld
 from exaug.sim.robot import SimRobot
-from exaug.sim.trials import EnvSpec, Settings, body_clearance, build_env, environments
 
 REPO = Path(__file__).resolve().parents[1]
 MANIFESTS = REPO / "manifests"
@@ -46,7 +46,7 @@ def test_passage_names_which_way_a_path_passed_the_partition():
 
 
 def test_the_map_of_the_gap_world_drives_through_the_gap_without_collision():
-    from exaug.sim.trials import record_map
+    from exaug.evaluation.trials import record_map
 
     robot = SimRobot.from_manifests(MANIFESTS / "robots" / "vizbot.yaml", MANIFESTS / "cameras" / "vizbot_cam.yaml")
     st = Settings(kinds=("gap",), envs_per_kind=1, trials=1, video_every=0)

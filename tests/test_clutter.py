@@ -63,7 +63,7 @@ def test_path_obstacle_proximity_counts_frames_and_goal_paths():
 def test_closed_loop_worlds_take_the_generator_clutter_and_keep_their_settings_without_it():
     from types import SimpleNamespace
 
-    from exaug.sim.trials import Settings, build_env, environments
+    from exaug.evaluation.trials import Settings, build_env, environments
 
     assert "world_clutter" not in Settings().to_json()  # fingerprints of runs without the knob
     robot = SimpleNamespace(radius=0.35)

@@ -177,7 +177,7 @@ def test_hostile_depth_checkpoint_runs_no_code(tmp_path):
 
 
 def test_hostile_policy_checkpoint_runs_no_code(tmp_path):
-    from exaug.trainer.train import load_policy
+    from exaug.trainer.loading import load_policy
 
     target = tmp_path / "pwned"
     _hostile_checkpoint(tmp_path / "model.pt", target)

@@ -127,8 +127,9 @@ def test_torchrun_two_processes_train_like_one_at_the_same_global_batch(tmp_path
 
     import yaml
 
+    from exaug.trainer.loading import load_policy
     from exaug.trainer.synthetic import write_synthetic_shard
-    from exaug.trainer.train import load_policy, train
+    from exaug.trainer.train import train
 
     shard = write_synthetic_shard(tmp_path / "gs.zarr", dataset="gs", episodes=3, frames=20, size=(32, 32),
                                   rate=3.0, pair_window=12, seed=1)

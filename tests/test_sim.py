@@ -116,7 +116,7 @@ def test_terrain_tilts_the_base_and_the_simulator_is_deterministic():
 
 
 def _replay_setup():
-    from exaug.sim.trials import EnvSpec, Settings, build_env, record_map
+    from exaug.evaluation.trials import EnvSpec, Settings, build_env, record_map
 
     robot = SimRobot.from_manifests(shipped_manifest("robots", "vizbot.yaml"), PINHOLE)
     st = Settings(kinds=("gs",), envs_per_kind=2, route_m={"gs": 5.0, "recon": 10.0}, video_every=0)
@@ -127,7 +127,7 @@ def _replay_setup():
 
 
 def test_replay_self_check_reaches_the_goal_and_collides_with_a_placed_obstacle():
-    from exaug.sim.trials import ReplayController, run_trial, trial_spec
+    from exaug.evaluation.trials import ReplayController, run_trial, trial_spec
 
     robot, st, env, topomap, sw = _replay_setup()
     assert topomap.source["recording_collisions"] == 0
@@ -150,7 +150,7 @@ def test_replay_self_check_reaches_the_goal_and_collides_with_a_placed_obstacle(
 
 
 def test_metrics_on_hand_made_trajectories():
-    from exaug.sim.metrics import summarise, trial_metrics
+    from exaug.evaluation.metrics import summarise, trial_metrics
 
     nodes = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
     straight = np.c_[np.linspace(0, 2.8, 15), np.zeros(15)]
@@ -174,7 +174,7 @@ def test_metrics_on_hand_made_trajectories():
 
 
 def test_traversability_tracking_counts_blocked_near_contact_and_free_elsewhere():
-    from exaug.sim.metrics import trav_rates, trav_tracking
+    from exaug.evaluation.metrics import trav_rates, trav_tracking
 
     # radius 0.35: clearance 0.35 is touching, 0.44 within 0.1 m, 0.5 and None (out of reach) free
     t1 = [0.9, 0.2, 0.9, 0.4, None, 0.1, 0.8]

@@ -15,11 +15,12 @@ from exaug.pipeline.manifests import ManifestError
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.evaluate import evaluate
 from exaug.trainer.geometry import relative_pose
+from exaug.trainer.loading import load_policy
 from exaug.trainer.objective import cylinder_mask
 from exaug.trainer.policy import Policy
 from exaug.trainer.scene import TruthScenes
 from exaug.trainer.synthetic import write_synthetic_shard
-from exaug.trainer.train import load_policy, train
+from exaug.trainer.train import train
 
 torch.set_num_threads(1)
 #: The synthetic shards' body height band [m] (write_synthetic_shard's default).

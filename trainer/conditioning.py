@@ -12,8 +12,8 @@ from pathlib import Path
 import torch
 
 from exaug.trainer.dataset import collate
+from exaug.trainer.loading import load_policy
 from exaug.trainer.metrics import eval_dataset
-from exaug.trainer.train import load_policy
 
 #: A sweep "increases" when it never drops by more than this [m or rad] from one setting to the
 #: next (noise of a few samples) ...

@@ -23,10 +23,10 @@ from torch.utils.data import DataLoader
 
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.geometry import integrate_unicycle
+from exaug.trainer.loading import load_policy
 from exaug.trainer.objective import cylinder_mask, objective
 from exaug.trainer.policy import random_policy
 from exaug.trainer.scene import TruthScenes
-from exaug.trainer.train import load_policy
 
 #: Margin [m] added to the farthest reach of a policy (v_max dt N_s + r_s) when the true
 #: scene around I_c is gathered: a point just outside that circle can never be inside the cylinder.

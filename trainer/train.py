@@ -87,6 +87,7 @@ from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.pipeline.stores import shard_path
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate, conditioning_range, coverage_mask
+from exaug.trainer.loading import CHECKPOINTS_DIR, LATEST_FILE, MODEL_FILE
 from exaug.trainer.objective import DEFAULT_WEIGHTS, j_imitation, objective
 from exaug.trainer.policy import Policy, policy_inputs
 
@@ -452,14 +453,14 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     from exaug.trainer import distributed
 
     B = cfg["batch_size"]
-    ck_dir = out / "checkpoints"
+    ck_dir = out / CHECKPOINTS_DIR
     summary = out / "train.json"
     model = build_policy(cfg).to(device)
     if dd.world > 1:
         distributed.convert_batchnorm(model)  # the global batch's statistics, as in one process
     opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
     step = 0
-    latest = ck_dir / "latest.pt"
+    latest = ck_dir / LATEST_FILE
     if latest.is_file():
         ck = load_torch(latest, map_location=device, what="policy checkpoint")
         if compat_key(learning_key(ck["config"]), ADDED_LEARNING_DEFAULTS) != learning_key(cfg):
@@ -527,7 +528,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     metrics.close()
     seconds = time.perf_counter() - t0
     save_torch({"config": cfg, "policy_config": model.config, "model": model.state_dict(), "step": step,
-                "input_size": input_size, **extras}, out / "model.pt")
+                "input_size": input_size, **extras}, out / MODEL_FILE)
     summary.write_text(json.dumps({
         "name": cfg["name"], "variant": cfg["variant"], "steps": step, "learning_key": learning_key(cfg),
         "seconds": seconds, "steps_per_s": (step - start_step) / max(seconds, 1e-9), "final": last,
@@ -563,50 +564,10 @@ def _save_checkpoint(ck_dir: Path, model, opt, cfg, step, input_size=None, extra
     ck_dir.mkdir(exist_ok=True)
     state = {"config": cfg, "policy_config": model.config, "model": model.state_dict(),
              "optimizer": opt.state_dict(), "step": step, "input_size": input_size, **(extras or {})}
-    tmp = ck_dir / "latest.pt.tmp"
+    tmp = ck_dir / (LATEST_FILE + ".tmp")
     save_torch(state, tmp)
     save_torch(state, ck_dir / f"step_{step:07d}.pt")
-    tmp.replace(ck_dir / "latest.pt")  # atomic: a kill never leaves a half-written latest.pt
-
-
-def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
-    """The trained policy of a run folder (``model.pt``, else the latest checkpoint) and its config."""
-    run_dir = Path(run_dir)
-    f = run_dir / "model.pt"
-    if not f.is_file():
-        f = run_dir / "checkpoints" / "latest.pt"
-    if not f.is_file():
-        raise StageError(f"{run_dir}: no trained policy (model.pt or checkpoints/latest.pt); run exaug train")
-    ck = load_torch(f, map_location=device, what="policy checkpoint")
-    if not isinstance(ck, dict):
-        raise StageError(f"{f}: not a policy checkpoint (expected a mapping with model and policy_config, "
-                         f"got {type(ck).__name__})")
-    state = ck.get("model")
-    if isinstance(state, dict):
-        # a diverged run's weights load and run, and the robot silently stands still: refuse them
-        bad = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point()
-               and not bool(torch.isfinite(v).all())]
-        if bad:
-            raise StageError(f"{f}: {len(bad)} weight tensor(s) hold NaN or Inf (first: {bad[0]}); "
-                             "the training diverged: retrain (a lower lr)")
-    if ck.get("kind") == "dvmpc":  # the DVMPC baseline: the same calling convention (trainer/dvmpc)
-        from exaug.trainer.dvmpc.train import load_dvmpc
-
-        return load_dvmpc(ck, device)
-    try:
-        model = Policy.from_config(ck["policy_config"]).to(device)
-        model.load_state_dict(state)
-        cfg = dict(ck["config"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise StageError(f"{f}: not a policy checkpoint this exaug can load ({type(e).__name__}: {first})") from None
-    model.eval()
-    if ck.get("input_size"):
-        cfg["image_size"] = list(ck["input_size"])  # the resolved (w, h), also for a height-only setting
-    # a run folder older than the coverage mask and the conditioning record loads without them
-    cfg["input_mask"] = None if ck.get("input_mask") is None else np.asarray(ck["input_mask"].cpu().numpy(), bool)
-    cfg["trained_conditioning"] = ck.get("conditioning")
-    return model, cfg
+    tmp.replace(ck_dir / LATEST_FILE)  # atomic: a kill never leaves a half-written latest.pt
 
 
 @click.command("train")

@@ -14,6 +14,6 @@ camera's shards, GS in the paper):
 
 :class:`~exaug.trainer.dvmpc.networks.DVMPCPolicy` wraps the three with the calling
 convention of :class:`exaug.trainer.policy.Policy`, so the offline evaluation and the
-closed-loop navigator run it unchanged (``load_policy`` dispatches on the checkpoint's
+closed-loop navigator run it unchanged (:func:`exaug.trainer.loading.load_policy` dispatches on the checkpoint's
 ``kind``).  Training: :mod:`exaug.trainer.dvmpc.train`.
 """

@@ -40,7 +40,7 @@ Run folder::
                                 the phase it was in, from its last checkpoint, and sees the same
                                 batches as an uninterrupted run
     model.pt                    {"kind": "dvmpc", "config", "policy_config", "model", "step",
-                                "input_size"}: exaug.trainer.train.load_policy loads it
+                                "input_size"}: exaug.trainer.loading.load_policy loads it
     fidelity.json               the predictor's PSNR / SSIM per step on held-out episodes, and
                                 the same scores of copying the current view
     predictions.png             per sample: the current view and the true future views, and
@@ -65,11 +65,13 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import StageError, StoreError
+from exaug.pipeline.image_quality import psnr, ssim
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.dvmpc.data import SequenceDataset, free_ahead
 from exaug.trainer.dvmpc.losses import mpc_objective, predictor_loss, traversability_loss
 from exaug.trainer.dvmpc.networks import DVMPCPolicy, PoliNet, Predictor, Traversability
+from exaug.trainer.loading import CHECKPOINTS_DIR, MODEL_FILE
 from exaug.trainer.train import (
     _image_size,
     _non_negative,
@@ -232,7 +234,7 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
     net = _params(model, phase)
     steps, B = cfg["steps"][phase], cfg["batch_size"]
     opt = torch.optim.Adam(net.parameters(), lr=cfg["lr"])
-    ck_file = out / "checkpoints" / f"{phase}.pt"
+    ck_file = out / CHECKPOINTS_DIR / f"{phase}.pt"
     step = 0
     if ck_file.is_file():
         ck = load_torch(ck_file, map_location=device, what="DVMPC checkpoint")
@@ -295,7 +297,7 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
         raise ManifestError(None, "out", "expected the run folder (config 'out' or run_dir=)")
     out = Path(cfg["out"])
     cfg["name"] = cfg["name"] or out.name
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    (out / CHECKPOINTS_DIR).mkdir(parents=True, exist_ok=True)
     summary = out / "train.json"
     if summary.is_file() and compat_key(json.loads(summary.read_text()).get("learning_key"),
                                         ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
@@ -317,13 +319,13 @@ def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress
     for k, phase in enumerate(PHASES):
         _train_phase(phase, k, model, cfg, out, device, progress)
         # A later phase (or a resumed run) starts from this phase's final weights.
-        ck = load_torch(out / "checkpoints" / f"{phase}.pt", map_location=device, what="DVMPC checkpoint")
+        ck = load_torch(out / CHECKPOINTS_DIR / f"{phase}.pt", map_location=device, what="DVMPC checkpoint")
         _params(model, phase).load_state_dict(ck["model"])
     model.eval()
     seconds = time.perf_counter() - t0
     total = sum(cfg["steps"].values())
     save_torch({"kind": "dvmpc", "config": cfg, "policy_config": model.config, "model": model.state_dict(),
-                "step": total, "input_size": input_size}, out / "model.pt")
+                "step": total, "input_size": input_size}, out / MODEL_FILE)
     fid = fidelity(model, cfg, out, device)
     (out / "fidelity.json").write_text(json.dumps(fid, indent=2))
     summary.write_text(json.dumps({
@@ -332,18 +334,6 @@ def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress
         "determinism": determinism,
         "fidelity": {k: fid.get(k) for k in ("psnr", "ssim", "psnr_copy", "ssim_copy", "samples")}}, indent=2))
     return out
-
-
-def load_dvmpc(ck: dict, device="cpu") -> tuple[DVMPCPolicy, dict]:
-    """The DVMPC policy of a loaded model.pt (``kind: dvmpc``) and its config, in
-    :func:`exaug.trainer.train.load_policy`'s form (``image_size`` the resolved (w, h))."""
-    model = DVMPCPolicy.from_config(ck["policy_config"]).to(device)
-    model.load_state_dict(ck["model"])
-    model.eval()
-    cfg = dict(ck["config"], variant="dvmpc")
-    if ck.get("input_size"):
-        cfg["image_size"] = list(ck["input_size"])
-    return model, cfg
 
 
 def _u8(x: torch.Tensor) -> np.ndarray:
@@ -357,8 +347,6 @@ def fidelity(model: DVMPCPolicy, cfg: dict, out: Path, device) -> dict:
     """The predictor's PSNR / SSIM against the true future views of held-out episodes, per step
     and overall, next to copying the current view; writes predictions.png.  Commands are the
     recorded ones (the predictor is judged, not PoliNet)."""
-    from exaug.stages.fidelity import psnr, ssim
-
     try:
         ds = _dataset(cfg, SequenceDataset, cfg["fidelity_samples"], cfg["seed"] + 100, split="test")
     except StoreError as e:

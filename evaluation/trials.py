@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from exaug.evaluation.metrics import trial_metrics
 from exaug.navigation.topomap import TopoMap, from_recording
-from exaug.sim.metrics import trial_metrics
 from exaug.sim.robot import SimRobot
 from exaug.sim.simulator import Simulator
 from exaug.sim.world import NOVEL_MATERIALS, SimWorld, obstacle_footprint_radius
