@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.layout import DEPTH_DIR, episodes_path
+
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 METRIC_HEADERS = ("AbsRel", "SqRel", "RMSE", "RMSE log", "δ<1.25", "δ<1.25²", "δ<1.25³")
 
@@ -143,9 +145,9 @@ def run_pairs(run_out: str | Path, estimators: tuple[str, ...] = ("selfsup", "ex
 
     run_out = Path(run_out)
     pairs = {}
-    for dpath in sorted(run_out.glob("depth/*/*.zarr")):
+    for dpath in sorted(run_out.glob(f"{DEPTH_DIR}/*/*.zarr")):
         ds_name, est = dpath.parent.name, dpath.stem
-        epath = run_out / "episodes" / f"{ds_name}.zarr"
+        epath = episodes_path(run_out, ds_name)
         if est not in estimators or not (dpath / "_stage.json").is_file() or not (epath / "_stage.json").is_file():
             continue
         if EpisodeStore(epath).has_depth_true:

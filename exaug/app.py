@@ -9,16 +9,7 @@ For every dataset of a run::
 Depth and clouds are camera-independent and computed once per (dataset,
 estimator); each target camera only adds a render stage, so adding a camera
 (``--camera NEW.yaml`` or ``make shards CAMERA=...``) renders and nothing else.
-Output paths (``OUT`` is the run manifest's ``out``)::
-
-    OUT/raw/<dataset>/                       synthetic native-format datasets + _truth/
-    OUT/episodes/<dataset>.zarr              exaug.episodes/1
-    OUT/depth/<dataset>/<estimator>.zarr     exaug.depth/1
-    OUT/clouds/<dataset>/<estimator>.zarr    exaug.clouds/1
-    OUT/shards/<camera>/<dataset>.zarr       exaug.shard/1
-    OUT/truth/<camera>/<dataset>.zarr        exaug.shard/1 of true views (evaluation datasets)
-    OUT/train/<policy>/                      the trainer's run folders
-    OUT/eval/                                tables.md, tables.json, conditioning.png
+Output paths under the run manifest's ``out``: :mod:`exaug.pipeline.layout`.
 
 With an ``experiments`` section the run also trains and evaluates the paper's offline
 comparison (Table I[a]: Random, Imitation Learning, ExAug without view augmentation,
@@ -38,13 +29,22 @@ import click
 
 from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
 from exaug.pipeline.executors import make_executor
+from exaug.pipeline.layout import (
+    CLOSED_LOOP_TABLES_DIR,
+    RUN_CLAIM,
+    TABLES_MD,
+    closed_loop_dir,
+    clouds_path,
+    depth_path,
+    episodes_path,
+    eval_dir,
+    pictures_dir,
+    shard_path,
+    true_views_path,
+)
 from exaug.pipeline.manifests import ManifestError, RunManifest, load_run, validate
 from exaug.pipeline.runner import Input, Stage, format_skips, run_stage, summary_table
-from exaug.pipeline.stores import CLOUDS_DIR, DEPTH_DIR, EPISODES_DIR, shard_path
 from exaug.stages.ingest import ingest_options
-
-#: Under a run's out: the true-view shards of its evaluation datasets (stages/truth_views.py).
-TRUTH_DIR = "truth"
 
 
 @dataclass
@@ -127,20 +127,20 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
                                   config={"dataset": ds.format, **ds.synth, "camera": ds.camera, "robot": ds.robot},
                                   label=f"synth:{ds.name}")
             plan.stages.append(producer)
-        ingest = IngestStage(out / EPISODES_DIR / f"{ds.name}.zarr",
+        ingest = IngestStage(episodes_path(out, ds.name),
                              inputs={"source": Input(ds.source, producer=producer)},
                              params=_params(run, "ingest"), config=dataset_config(ds), label=f"ingest:{ds.name}")
         ep = Input(ingest.out, producer=ingest)
         depth_inputs = {"episodes": ep}
         if checkpoint is not None:
             depth_inputs["checkpoint"] = Input(checkpoint)
-        depth = DepthStage(out / DEPTH_DIR / ds.name / f"{est}.zarr", inputs=depth_inputs,
+        depth = DepthStage(depth_path(out, ds.name, est), inputs=depth_inputs,
                            params=_params(run, "depth"),
                            config={"estimator": est, "scale": scale},
                            label=f"depth:{ds.name}")
         depth.device = device
         dp = Input(depth.out, producer=depth)
-        clouds = CloudStage(out / CLOUDS_DIR / ds.name / f"{est}.zarr", inputs={"episodes": ep, "depth": dp},
+        clouds = CloudStage(clouds_path(out, ds.name, est), inputs={"episodes": ep, "depth": dp},
                             params=render_params(run, CLOUD_PARAMS), label=f"clouds:{ds.name}")
         plan.stages += [ingest, depth, clouds]
         return ep, dp, Input(clouds.out, producer=clouds)
@@ -163,7 +163,7 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
             if ds.name not in truths:
                 truths[ds.name] = source_stages(ds, "gt", None, None)
             ep, dp, cl = truths[ds.name]
-            st = TruthViewStage(out / TRUTH_DIR / camera_name / f"{ds.name}.zarr",
+            st = TruthViewStage(true_views_path(out, camera_name, ds.name),
                                 inputs={"episodes": ep, "depth": dp, "clouds": cl},
                                 params={k: v for k, v in _params(run, "render").items() if k in TruthViewStage.PARAMS},
                                 config={"camera": camera, "camera_name": camera_name, "radii": list(radii)},
@@ -189,7 +189,7 @@ def add_pictures(plan: Plan, run: RunManifest) -> None:
     for st in plan.stages:
         if st.name == "render" and st.config.get("camera_name") in [c["name"] for c in run.target_cameras]:
             inputs[f"{st.config['camera_name']}__{st.out.stem}"] = Input(st.out, producer=st)
-    plan.stages.append(PicturesStage(run.out / "pictures", inputs=inputs, label="pictures"))
+    plan.stages.append(PicturesStage(pictures_dir(run.out), inputs=inputs, label="pictures"))
 
 
 def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | None, name: str,
@@ -212,10 +212,6 @@ def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | N
     plan.stages.append(st)
     plan.shards[key] = st.out
     return Input(st.out, producer=st)
-
-
-#: In a run's out: which run manifest writes there (exaug run refuses another).
-RUN_CLAIM = "_run.json"
 
 
 def claim_run_out(run: RunManifest, overwrite: bool) -> None:
@@ -272,25 +268,25 @@ def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
     for (cam, ds), path in plan.shards.items():
         if (path / "_stage.json").is_file():
             click.echo(f"  shards    {cam:<20} {ds:<8} {path}")
-    pictures = run.out / "pictures"
+    pictures = pictures_dir(run.out)
     if (pictures / "_stage.json").is_file():
         click.echo(f"  pictures  {pictures}/*.png  (exaug inspect SHARD --frame K for any other frame)")
-    tables = run.out / "eval" / "tables.md"
+    tables = eval_dir(run.out) / TABLES_MD
     if tables.is_file():
         click.echo(f"  tables    {tables}  (and tables.json, conditioning.png)")
-    closed = sorted(p.parent for p in (run.out / "closed_loop").glob("*/summary.json"))
+    closed = sorted(p.parent for p in closed_loop_dir(run.out).glob("*/summary.json"))
     if closed:
         from exaug.stages.navigate import summary_table as closed_loop_table
 
-        click.echo(f"  closed loop  {run.out / 'closed_loop'}/<method>/trials/*/{{birdseye.png,video.mp4}}\n")
+        click.echo(f"  closed loop  {closed_loop_dir(run.out)}/<method>/trials/*/{{birdseye.png,video.mp4}}\n")
         summaries = {p.name: json.loads((p / "summary.json").read_text())["summary"] for p in closed}
         click.echo(closed_loop_table(summaries))
-    cl_tables = run.out / "closed_loop" / "tables"
+    cl_tables = closed_loop_dir(run.out) / CLOSED_LOOP_TABLES_DIR
     if (cl_tables / "_stage.json").is_file():
         # written by the closed-loop-tables stage (experiments.closed_loops), printed as it is
-        click.echo(f"\n  closed-loop tables  {cl_tables}/tables.md  (and tables.json, paths_*.png; trials under "
-                   f"{run.out / 'closed_loop'}/<experiment>/<pair>/<method>/trials/)\n")
-        click.echo((cl_tables / "tables.md").read_text())
+        click.echo(f"\n  closed-loop tables  {cl_tables}/{TABLES_MD}  (and tables.json, paths_*.png; trials under "
+                   f"{closed_loop_dir(run.out)}/<experiment>/<pair>/<method>/trials/)\n")
+        click.echo((cl_tables / TABLES_MD).read_text())
 
 
 @click.command("status")

@@ -25,7 +25,7 @@ COMMANDS = {
     "render": "exaug.stages.render:render_cmd",
     "inspect": "exaug.stages.inspect:inspect_cmd",
     "export": "exaug.stages.export:export_cmd",
-    "train": "exaug.trainer.train:train_cmd",
+    "train": "exaug.train_cmd:train_cmd",
     "dvmpc-train": "exaug.trainer.dvmpc.train:dvmpc_train_cmd",
     "evaluate": "exaug.trainer.evaluate:evaluate_cmd",
     "navigate": "exaug.stages.navigate:navigate_cmd",

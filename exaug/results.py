@@ -25,6 +25,15 @@ from pathlib import Path
 import click
 
 from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.layout import (
+    CLOSED_LOOP_DIR,
+    CLOSED_LOOP_TABLES_DIR,
+    PICTURES_DIR,
+    TABLES_MD,
+    closed_loop_dir,
+    eval_dir,
+    pictures_dir,
+)
 
 
 def _git(args: list[str], cwd: Path) -> str | None:
@@ -75,24 +84,24 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
     provenance.json's content."""
     from exaug.pipeline.errors import InputError
 
-    tables = out / "eval" / "tables.md"
+    tables = eval_dir(out) / TABLES_MD
     if not tables.is_file():
         raise InputError(tables, "expected the evaluate stage's tables (run the manifest first)")
     dest.mkdir(parents=True, exist_ok=True)
     for name in ("tables.md", "tables.json", "conditioning.png"):
-        if (out / "eval" / name).is_file():
-            shutil.copy2(out / "eval" / name, dest / name)
-    cl = out / "closed_loop" / "tables"
-    if (cl / "tables.md").is_file():
-        (dest / "closed_loop").mkdir(exist_ok=True)
+        if (eval_dir(out) / name).is_file():
+            shutil.copy2(eval_dir(out) / name, dest / name)
+    cl = closed_loop_dir(out) / CLOSED_LOOP_TABLES_DIR
+    if (cl / TABLES_MD).is_file():
+        (dest / CLOSED_LOOP_DIR).mkdir(exist_ok=True)
         for p in sorted(cl.iterdir()):
             if p.suffix in (".md", ".json", ".png") and not p.name.startswith("_"):
-                shutil.copy2(p, dest / "closed_loop" / p.name)
-    pics = out / "pictures"
+                shutil.copy2(p, dest / CLOSED_LOOP_DIR / p.name)
+    pics = pictures_dir(out)
     if pics.is_dir():
-        (dest / "pictures").mkdir(exist_ok=True)
+        (dest / PICTURES_DIR).mkdir(exist_ok=True)
         for p in sorted(pics.glob("*.png")):
-            shutil.copy2(p, dest / "pictures" / p.name)
+            shutil.copy2(p, dest / PICTURES_DIR / p.name)
     repo = Path(__file__).resolve().parents[1]
     times = stage_times(out, outputs)
     by_kind: dict[str, float] = {}
@@ -122,10 +131,10 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
     files = ["`tables.md` / `tables.json` (Table I[a], I[c], the conditioning probe)"]
     if (dest / "conditioning.png").is_file():
         files.append("`conditioning.png` (Fig. 6)")
-    if (dest / "closed_loop" / "tables.json").is_file():
-        exps = [k for k in json.loads((dest / "closed_loop" / "tables.json").read_text()) if k != "significance"]
+    if (dest / CLOSED_LOOP_DIR / "tables.json").is_file():
+        exps = [k for k in json.loads((dest / CLOSED_LOOP_DIR / "tables.json").read_text()) if k != "significance"]
         files.append(f"`closed_loop/` (the closed-loop tables: {', '.join(exps)}; paths_*.png)")
-    if (dest / "pictures").is_dir():
+    if (dest / PICTURES_DIR).is_dir():
         files.append("`pictures/` (a contact sheet per shard)")
     lines += ["", "Files: " + ", ".join(files) + ".", ""]
     (dest / "README.md").write_text("\n".join(lines))

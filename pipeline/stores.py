@@ -33,7 +33,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from exaug.pipeline import zarr_decode
-from exaug.pipeline.errors import StoreError
+from exaug.pipeline.errors import InputError, StoreError
 from exaug.pipeline.integrity import check_files, write_manifest
 from exaug.pipeline.schemas import (  # noqa: F401 - re-exported: writers name schemas through stores
     CLOUD_CHUNK_POINTS,
@@ -53,15 +53,6 @@ from exaug.pipeline.schemas import (  # noqa: F401 - re-exported: writers name s
 )
 
 zarr_decode.install()  # a damaged chunk is a StoreError naming store, array and chunk
-
-#: Where a run's stores live, relative to the run's ``out`` folder: the one place that
-#: says it (the DAG writes there; the trainer's run-manifest shortcut reads from there).
-EPISODES_DIR, DEPTH_DIR, CLOUDS_DIR, SHARDS_DIR = "episodes", "depth", "clouds", "shards"
-
-
-def shard_path(out: str | Path, camera: str, dataset: str) -> Path:
-    """``OUT/shards/<camera>/<dataset>.zarr``: the shard of ``dataset`` rendered for ``camera``."""
-    return Path(out) / SHARDS_DIR / camera / f"{dataset}.zarr"
 
 #: Frames per zarr shard for per-frame image-like arrays (chunks are one frame).
 DEFAULT_SHARD_FRAMES = 256
@@ -426,6 +417,19 @@ def _jsonable(o):
     if hasattr(o, "tolist"):
         return o.tolist()
     raise TypeError(type(o).__name__)
+
+
+def store_height_band(store) -> tuple[float, float]:
+    """The body height band [lo, hi] m of a clouds or shard store: its ``height_band`` attribute,
+    the band its J_geo clouds were cut to (the clouds stage records it).  The trainer's J_geo,
+    t_gt and collision checks and the true-view stage use the same band, so it is read here,
+    never restated.  InputError when the store does not say."""
+    band = store.attrs.get("height_band")
+    ok = (isinstance(band, (list, tuple)) and len(band) == 2
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in band))
+    if not ok or not band[0] < band[1]:
+        raise InputError(store.path, f"a 'height_band' attribute [lo, hi] m with lo < hi, got {band!r}")
+    return float(band[0]), float(band[1])
 
 
 class ReplayStore:

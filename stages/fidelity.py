@@ -24,6 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from exaug.pipeline.image_quality import psnr, ssim
+from exaug.pipeline.layout import EPISODES_DIR
+from exaug.pipeline.truth import truth_folder
+from exaug.synth import load_episode_world
 
 
 def synthesise(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lenses=None) -> dict:
@@ -64,7 +67,6 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
     from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
     from exaug.pipeline.stores import EpisodeStore
     from exaug.pipeline.viewsynth import target_lenses
-    from exaug.synth import load_world
 
     cams = []
     for c in cameras or [shipped_manifest("cameras", n) for n in PAPER_TARGET_CAMERAS]:
@@ -73,10 +75,8 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
     rows = []
     for path in episode_stores:
         es = EpisodeStore(path)
-        truth = es.attrs.get("truth")
-        if not truth:
+        if truth_folder(es) is None:
             raise StoreError(f"{es.path}: no truth attribute: fidelity needs a synthetic dataset")
-        truth_dir = (es.path.parent / truth).resolve()
         src_cam = es.camera(0) if es.attrs.get("camera_per_episode") else es.camera()
         n = es.n_frames
         picks = np.unique(np.linspace(0, n - 1, min(frames, n)).round().astype(int))
@@ -85,10 +85,9 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
         samples = []
         for i in picks:
             e = int(es.episode_of(np.array([i]))[0])
-            tid = (es.attrs.get("episodes") or [{}])[e].get("truth_id")
-            if tid not in worlds:
-                worlds[tid] = load_world(truth_dir, tid)
-            samples.append((worlds[tid], poses[i]))
+            if e not in worlds:
+                worlds[e] = load_episode_world(es, e)
+            samples.append((worlds[e], poses[i]))
         for cname, cam in cams:
             lenses = target_lenses(cam)
             acc = {m: [] for m in methods}
@@ -120,7 +119,7 @@ def to_markdown(rows) -> str:
 
 def bench(run_out: str | Path = "out/demo", frames: int = 3) -> dict:
     """Fidelity table on a finished run's synthetic episode stores (``RUN_OUT/episodes/*.zarr``)."""
-    stores = sorted(p for p in (Path(run_out) / "episodes").glob("*.zarr") if (p / "_stage.json").is_file())
+    stores = sorted(p for p in (Path(run_out) / EPISODES_DIR).glob("*.zarr") if (p / "_stage.json").is_file())
     if not stores:
         return {"fidelity_skipped": f"no finished episode stores under {run_out}/episodes"}
     t0 = time.perf_counter()

@@ -60,6 +60,7 @@ from exaug.pipeline.manifests import (
 )
 from exaug.pipeline.runner import Input, PartResult, Stage
 from exaug.pipeline.schemas import SERIES, empty_series
+from exaug.pipeline.truth import TRUE_DEPTH, TRUTH_DIR, TRUTH_INDEX
 from exaug.stages import ingest_gnm, ingest_gs, ingest_kitti, ingest_recon, source_checksums
 from exaug.stages.ingest_common import (
     allocated_memmap,
@@ -76,7 +77,6 @@ READERS = {"kitti": ingest_kitti, "recon": ingest_recon, "gs": ingest_gs, "gnm":
 #: GS frames carry no timestamps; the camera recorded at about 3 fps (datasets.md).
 DEFAULT_RATES = {"gs": 3.0}
 
-TRUTH_DIR = "_truth"
 RGB_FILE = "rgb.npy"
 DEPTH_FILE = "depth_true.npy"
 
@@ -257,7 +257,7 @@ class IngestStage(Stage):
 
     def _ingest_truth(self, ref, src, ops, rows, native_size, work: Path) -> str | None:
         """True depth of a synthetic dataset, through the same steps as the pixels (nearest)."""
-        truth_json = self.src / TRUTH_DIR / "truth.json"
+        truth_json = self.src / TRUTH_DIR / TRUTH_INDEX
         if not truth_json.is_file():
             return None
         try:
@@ -267,7 +267,7 @@ class IngestStage(Stage):
         entry = next((e for e in truth.get("episodes", []) if e.get("source") == ref.rel), None)
         if entry is None:
             return None
-        path = self.src / TRUTH_DIR / entry["id"] / "depth.npy"
+        path = self.src / TRUTH_DIR / entry["id"] / TRUE_DEPTH
         try:
             depth = np.load(path, mmap_mode="r")
         except (OSError, ValueError) as e:

@@ -20,6 +20,8 @@ import numpy as np
 
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import OutputError, StageError
+from exaug.pipeline.truth import truth_folder
+from exaug.synth import load_episode_world
 
 TILE_H = 192
 
@@ -124,14 +126,9 @@ def contact_sheet(shard_path, frame: int):
     valid = np.asarray(sh.data["valid"][frame])
     img[~valid] = (255, 0, 255)
     tiles.append(_tile(img, f"synthetic {sh.attrs.get('camera_name')} ({sh.attrs.get('method')})"))
-    truth = sh.attrs.get("truth")
-    if truth:
+    if truth_folder(sh) is not None:
         try:
-            from exaug.synth import load_world
-
-            e = int(np.asarray(sh.data["episode"][frame]))
-            tid = (sh.attrs.get("episodes") or [{}])[e].get("truth_id")
-            world = load_world((sh.path.parent / truth).resolve(), tid)
+            world = load_episode_world(sh, int(np.asarray(sh.data["episode"][frame])))
             rgb, _ = world.render(Camera.from_manifest(sh.attrs["camera"]), np.asarray(sh.data["pose"][frame]))
             tiles.append(_tile(rgb, "true target view"))
         except Exception as ex:  # noqa: BLE001 - the sheet is still useful without it

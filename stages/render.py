@@ -47,6 +47,7 @@ from exaug.pipeline.depth_inputs import (
     partition_range,
 )
 from exaug.pipeline.errors import StageError, StoreError
+from exaug.pipeline.layout import SHARDS_DIR
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
 from exaug.pipeline.schemas import SERIES
@@ -345,14 +346,14 @@ def bench(run_out: str | Path = "out/demo") -> dict:
     """Per shard of a finished run: bytes per frame (images vs clouds) and random-access read rate.
     (The per-frame synthesis rate is pipeline.viewsynth.bench; the fidelity table stages.fidelity.bench.)"""
     out = {}
-    shards = sorted(p for p in (Path(run_out) / "shards").glob("*/*.zarr") if (p / "_stage.json").is_file())
+    shards = sorted(p for p in (Path(run_out) / SHARDS_DIR).glob("*/*.zarr") if (p / "_stage.json").is_file())
     for p in shards:
         f = shard_figures(p)
         key = f"shard_{p.parent.name}_{p.stem}"
         for k in ("image_bytes_per_frame", "cloud_bytes_per_frame", "random_read_fps"):
             out[f"{key}_{k}"] = f[k]
     if not shards:
-        out["shards_skipped"] = f"no finished shards under {run_out}/shards"
+        out["shards_skipped"] = f"no finished shards under {Path(run_out) / SHARDS_DIR}"
     return out
 
 

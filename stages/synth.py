@@ -32,6 +32,7 @@ from exaug.pipeline.manifests import (
     validate_robot,
 )
 from exaug.pipeline.runner import PART_REPORT, PartResult, Stage, run_stage, summary_table
+from exaug.pipeline.truth import TRUTH_DIR, TRUTH_INDEX
 
 KINDS = ("gs", "recon", "kitti")
 
@@ -131,8 +132,8 @@ class SynthStage(Stage):
             from exaug.synth.writers import _right_camera
 
             truth["camera_right"] = _right_camera(c["camera"])
-        (final / "_truth").mkdir(exist_ok=True)
-        (final / "_truth" / "truth.json").write_text(json.dumps(truth, indent=1, sort_keys=True))
+        (final / TRUTH_DIR).mkdir(exist_ok=True)
+        (final / TRUTH_DIR / TRUTH_INDEX).write_text(json.dumps(truth, indent=1, sort_keys=True))
         return {"episodes": [e["id"] for e in episodes]}
 
 
@@ -203,7 +204,7 @@ def synth_cmd(dataset, out, seed, episodes, frames, camera, robot, clutter, no_s
                        label=f"synth:{dataset}")
     outcome = run_stage(stage, make_executor(workers), overwrite=overwrite)
     click.echo(summary_table([outcome]))
-    click.echo(f"dataset: {stage.out}\ntruth:   {stage.out / '_truth'}")
+    click.echo(f"dataset: {stage.out}\ntruth:   {stage.out / TRUTH_DIR}")
 
 
 # ----------------------------------------------------------------------------- bench

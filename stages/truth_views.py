@@ -26,50 +26,39 @@ from pathlib import Path
 import numpy as np
 
 from exaug.pipeline.depth_inputs import episode_segments, frame_partitions, open_inputs, partition_range
-from exaug.pipeline.errors import InputError, StageError, StoreError
+from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import PartResult, Stage
-from exaug.pipeline.stores import CloudStore
+from exaug.pipeline.stores import CloudStore, store_height_band
+from exaug.pipeline.truth import GROUND_Z, episode_truth
+from exaug.synth import load_episode_world
 
 #: Views of a true-view shard (its ``views`` attribute); a rendered shard has none.
 TRUE_VIEWS = "true"
 
 
-def truth_dir(es) -> Path:
-    """The ``_truth`` folder of a synthetic dataset's episode store (its ``truth`` attribute)."""
-    truth = es.attrs.get("truth")
-    if not truth:
-        raise StoreError(f"{es.path}: no 'truth' attribute: true views need a synthetic dataset (exaug synth) "
-                         "whose worlds can be ray-cast")
-    return (es.path.parent / truth).resolve()
-
-
-def frame_pose(es, tdir: Path, e: int, i: int, cache: dict) -> list[float]:
+def frame_pose(es, e: int, i: int, cache: dict) -> list[float]:
     """[x, y, z, yaw] of global frame ``i`` (episode ``e``): ``data/pose`` on the ground height
-    the recording stood on (``ground_z.npy`` at its source frame)."""
-    tid = (es.attrs.get("episodes") or [{}] * (e + 1))[e].get("truth_id")
-    if tid is None:
-        raise InputError(es.path, f"episode {e} has no truth_id: not a synthetic episode")
-    if ("gz", tid) not in cache:
-        p = tdir / tid / "ground_z.npy"
-        cache[("gz", tid)] = np.load(p).astype(np.float64) if p.is_file() else None
+    the recording stood on (``ground_z.npy`` at its source frame; [x, y, yaw] without one)."""
+    folder = episode_truth(es, e)
+    if ("gz", folder) not in cache:
+        p = folder / GROUND_Z
+        cache[("gz", folder)] = np.load(p).astype(np.float64) if p.is_file() else None
     x, y, yaw = (float(v) for v in es.data["pose"][i])
-    gz = cache[("gz", tid)]
+    gz = cache[("gz", folder)]
     if gz is None:
         return [x, y, yaw]
     return [x, y, float(gz[int(es.data["source_frame"][i])]), yaw]
 
 
-def episode_world(es, tdir: Path, e: int, cache: dict):
-    from exaug.synth import load_world
-
-    tid = (es.attrs.get("episodes") or [{}] * (e + 1))[e].get("truth_id")
-    if tid is None:
-        raise InputError(es.path, f"episode {e} has no truth_id: not a synthetic episode")
-    if ("world", tid) not in cache:
-        cache.clear()  # one world at a time: a frame range rarely spans more than two episodes
-        cache[("world", tid)] = load_world(tdir, tid)
-    return cache[("world", tid)]
+def episode_world(es, e: int, cache: dict):
+    """Episode ``e``'s world, one at a time in ``cache`` (a frame range rarely spans more than two
+    episodes)."""
+    folder = episode_truth(es, e)
+    if ("world", folder) not in cache:
+        cache.clear()
+        cache[("world", folder)] = load_episode_world(es, e)
+    return cache[("world", folder)]
 
 
 class TruthViewStage(Stage):
@@ -98,7 +87,6 @@ class TruthViewStage(Stage):
 
     def process(self, key: str, work: Path) -> PartResult:
         es, _ds = open_inputs(self)
-        tdir = truth_dir(es)
         cam = self._camera()
         mask = np.asarray(cam.valid_mask(), bool)
         a, b = partition_range(key)
@@ -106,9 +94,9 @@ class TruthViewStage(Stage):
         valid = np.broadcast_to(mask, (b - a, *mask.shape)).copy()
         cache: dict = {}
         for e, s, t in episode_segments(es, a, b):
-            world = episode_world(es, tdir, e, cache)
+            world = episode_world(es, e, cache)
             for i in range(s, t):
-                rgb, _z = world.render(cam, frame_pose(es, tdir, e, i, cache))
+                rgb, _z = world.render(cam, frame_pose(es, e, i, cache))
                 images[i - a] = rgb
         np.savez(work / "render.npz", image=images, valid=valid)
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
@@ -140,9 +128,8 @@ class TruthViewStage(Stage):
         radii = [float(r) for r in self.config.get("radii") or []]
         if not radii:
             return {}
-        tdir = truth_dir(es)
         window = int(es.attrs.get("pair_window") or 1)
-        band = cs.attrs.get("height_band") or [0.1, 0.5]
+        band = store_height_band(cs)  # the band its clouds were cut to
         heights = tuple(float(h) for h in np.linspace(float(band[0]), float(band[1]), 3))
         frames = np.zeros(len(radii))
         paths = np.zeros(len(radii))
@@ -150,7 +137,7 @@ class TruthViewStage(Stage):
         cache: dict = {}
         for e in range(es.n_episodes):
             a, b = es.episode_bounds(e)
-            world = episode_world(es, tdir, e, cache)
+            world = episode_world(es, e, cache)
             p = proximity(world, np.asarray(es.data["pose"][a:b], np.float64), radii, window, heights)
             frames += np.asarray(p["frames"]) * p["n_frames"]
             paths += np.asarray(p["paths"]) * p["n_paths"]
@@ -160,4 +147,4 @@ class TruthViewStage(Stage):
                 "frames": [float(x) for x in frames / max(nf, 1)], "paths": [float(x) for x in paths / max(npth, 1)]}
 
 
-__all__ = ["TRUE_VIEWS", "TruthViewStage", "frame_pose", "truth_dir"]
+__all__ = ["TRUE_VIEWS", "TruthViewStage", "episode_world", "frame_pose"]

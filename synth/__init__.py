@@ -16,17 +16,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from exaug.pipeline.errors import InputError
+from exaug.pipeline.truth import TRUTH_INDEX, WORLD_JSON, dataset_truth, episode_truth
 from exaug.synth.world import GENERATOR_VERSION, World
 from exaug.synth.worlds import KINDS, build_world, generate, world_params
 
-__all__ = ["KINDS", "World", "build_world", "generate", "load_world", "load_truth", "world_params"]
+__all__ = ["KINDS", "World", "build_world", "generate", "load_episode_world", "load_world", "load_truth",
+           "world_params"]
 
 
 def load_truth(dataset_dir) -> dict:
-    """``DIR/_truth/truth.json`` of a generated dataset (see the team contract)."""
-    from exaug.pipeline.errors import InputError
-
-    p = Path(dataset_dir) / "_truth" / "truth.json"
+    """``DIR/_truth/truth.json`` of a generated dataset (the layout: :mod:`exaug.pipeline.truth`)."""
+    p = dataset_truth(dataset_dir) / TRUTH_INDEX
     if not p.is_file():
         raise InputError(p, "expected the ground truth of a synthetic dataset (written by `exaug synth`)")
     try:
@@ -42,12 +43,18 @@ def load_world(dataset_dir, episode_id: str) -> World:
     (checked against the stored triangle count).  ``DIR`` may also be the ``_truth``
     folder itself.
     """
-    from exaug.pipeline.errors import InputError
+    return _regenerate(dataset_truth(dataset_dir) / str(episode_id), str(episode_id))
 
-    d = Path(dataset_dir)
-    if d.name != "_truth":
-        d = d / "_truth"
-    p = d / str(episode_id) / "world.json"
+
+def load_episode_world(store, e: int) -> World:
+    """The world of episode ``e`` of a store made from a synthetic dataset (its ``truth``
+    attribute and ``episodes[e].truth_id``: :func:`exaug.pipeline.truth.episode_truth`)."""
+    folder = episode_truth(store, e)
+    return _regenerate(folder, folder.name)
+
+
+def _regenerate(folder: Path, episode_id: str) -> World:
+    p = folder / WORLD_JSON
     if not p.is_file():
         raise InputError(p, f"expected world.json of synthetic episode {episode_id!r}")
     try:

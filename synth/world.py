@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from exaug.synth import textures as tx
+import exaug.synth.textures as tx
 
 #: Bump when the bytes a generator produces change (it is part of world.json).
 GENERATOR_VERSION = "1"

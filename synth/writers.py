@@ -27,7 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from exaug.synth import textures as tx
+import exaug.synth.textures as tx
+from exaug.pipeline.truth import GROUND_Z, TRUE_DEPTH, TRUE_POSES, TRUTH_DIR, WORLD_JSON, WORLD_MESH
 from exaug.synth.world import RayGrid, World, base_matrix
 from exaug.synth.worlds import generate, world_params
 
@@ -145,9 +146,9 @@ def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: 
     T = frames
     gz = world.ground_z(dr.pose[:, :2])
     eid, source = episode_id(episode), episode_source(kind, seed, episode)
-    tdir = work / "_truth" / eid
+    tdir = work / TRUTH_DIR / eid
     tdir.mkdir(parents=True, exist_ok=True)
-    depth = np.lib.format.open_memmap(tdir / "depth.npy", mode="w+", dtype=np.float16, shape=(T, *cam.shape))
+    depth = np.lib.format.open_memmap(tdir / TRUE_DEPTH, mode="w+", dtype=np.float16, shape=(T, *cam.shape))
     poses4 = [(float(p[0]), float(p[1]), float(z), float(p[2])) for p, z in zip(dr.pose, gz)]
     rays = 0
     n_valid = cam.n_valid
@@ -168,14 +169,14 @@ def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: 
         rays += _write_kitti(world, dr, cam, poses4, depth, work, source, episode, velodyne)
     depth.flush()
     del depth
-    np.save(tdir / "poses.npy", dr.pose.astype(np.float64))
-    np.save(tdir / "ground_z.npy", np.asarray(gz, np.float64))
-    world.write_ply(tdir / "world.ply")
+    np.save(tdir / TRUE_POSES, dr.pose.astype(np.float64))
+    np.save(tdir / GROUND_Z, np.asarray(gz, np.float64))
+    world.write_ply(tdir / WORLD_MESH)
     wj = world.to_json()
     wj.update({"id": eid, "source": source, "frames": T, "rate": P["rate"], "camera": camera_dict,
                "robot": {k: P[k] for k in ("radius", "v_max", "w_max", "height")},
                "time": dr.time.tolist(), "velocity": dr.vel.tolist(), "command": dr.cmd.tolist()})
-    (tdir / "world.json").write_text(json.dumps(wj, indent=1, sort_keys=True))
+    (tdir / WORLD_JSON).write_text(json.dumps(wj, indent=1, sort_keys=True))
     return {"id": eid, "source": source, "frames": T, "rays": int(rays), "rate": P["rate"],
             "world": {k: v for k, v in world.info.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}}
 

@@ -211,3 +211,16 @@ experiments:
         load_run(write_run(tmp_path, experiments=exp))
     with pytest.raises(ManifestError, match="experiments.table_a"):
         load_run(write_run(tmp_path / "none", experiments=exp.replace(f"eval_datasets: [{ev}],", "")))
+
+
+def test_exaug_train_on_a_run_manifest_trains_its_first_target_cameras_shards(tmp_path):
+    """`exaug train RUN_MANIFEST`: its params.train on OUT/shards/<first target camera>/<dataset>.zarr,
+    into OUT/train/<name>; the trainer itself is handed the resolved config (it reads no run manifest)."""
+    from exaug.pipeline.layout import shard_path, train_path
+    from exaug.train_cmd import load_train_config
+
+    run_file = write_run(tmp_path, params="  train: {steps: 3, name: quick}")
+    run = load_run(run_file)
+    cfg = load_train_config(run_file)
+    assert [s["path"] for s in cfg["shards"]] == [str(shard_path(run.out, "realsense_d435i", "recon"))]
+    assert cfg["out"] == str(train_path(run.out, "quick")) and cfg["steps"] == 3

@@ -388,7 +388,7 @@ def test_the_body_band_is_the_shards_own(tmp_path):
     from types import SimpleNamespace
 
     from exaug.pipeline.errors import InputError
-    from exaug.trainer.dataset import shard_band
+    from exaug.pipeline.stores import store_height_band as shard_band
 
     s = write_synthetic_shard(tmp_path / "b.zarr", dataset="recon", episodes=1, frames=8, size=(16, 16),
                               band=(0.3, 0.6), with_truth=False)

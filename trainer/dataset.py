@@ -48,6 +48,7 @@ from exaug.pipeline.stores import (
     ShardStore,
     jgeo_reach,
     pair_window,
+    store_height_band,
     trainer_v_max,
 )
 from exaug.trainer.geometry import relative_pose
@@ -84,19 +85,6 @@ class ShardSource:
             p = (base / p).resolve()
         return cls(path=p, weight=float(x.get("weight", 1.0)),
                    pair_window=int(x["pair_window"]) if x.get("pair_window") is not None else None)
-
-
-def shard_band(store: ShardStore) -> tuple[float, float]:
-    """The body height band [lo, hi] m of a shard store: its ``height_band`` attribute, the band
-    its J_geo clouds were cut to (the clouds stage records it).  The trainer's J_geo, t_gt and
-    collision checks use the same band, so it is read here, never restated.  InputError when
-    the store does not say."""
-    band = store.attrs.get("height_band")
-    ok = (isinstance(band, (list, tuple)) and len(band) == 2
-          and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in band))
-    if not ok or not band[0] < band[1]:
-        raise InputError(store.path, f"a 'height_band' attribute [lo, hi] m with lo < hi, got {band!r}")
-    return float(band[0]), float(band[1])
 
 
 class FrameReader:
@@ -161,7 +149,7 @@ class _SourceIndex:
         if not pw or int(pw) < 1:
             raise InputError(src.path, f"a pair window (N_p) for dataset {self.dataset!r}: set 'pair_window'")
         self.pair_window = int(pw)
-        self.band = shard_band(store)
+        self.band = store_height_band(store)
         self.weight = src.weight
         self.time = np.asarray(store.data["time"][:], np.float64)
         self.pose = np.asarray(store.data["pose"][:], np.float64)

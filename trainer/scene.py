@@ -2,7 +2,8 @@
 grid over them, the local ground under them (for PCF against the true world, see
 :mod:`exaug.trainer.metrics`).
 
-Frames and units: a world mesh (``<truth>/<truth_id>/world.ply``, written by ``exaug synth``)
+Frames and units: a world mesh (``world.ply`` of :func:`exaug.pipeline.truth.episode_truth`, written
+by ``exaug synth``)
 is in its episode's odometry frame, metres, z up; :meth:`TruthScenes.points` hands back
 points in I_c's robot frame (x forward, y left) with z the height above the local ground.
 """
@@ -14,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from exaug.pipeline.errors import InputError
-from exaug.pipeline.stores import ShardStore
-from exaug.trainer.dataset import shard_band
+from exaug.pipeline.stores import ShardStore, store_height_band
+from exaug.pipeline.truth import GROUND_Z, WORLD_MESH, episode_truth, truth_folder
 from exaug.trainer.geometry import relative_pose
 
 #: Grid cell [m] of the spatial index over a world's points: about the robot diameter, so a
@@ -186,15 +187,12 @@ class TruthScenes:
         self.meta = []
         for p in self.paths:
             st = ShardStore(p)
-            truth = st.attrs.get("truth")
-            has = truth is not None and "source_frame" in st.data and "episode" in st.data
-            m = {"truth": (p.parent / truth).resolve() if truth else None, "ok": bool(has),
-                 "band": shard_band(st)}
+            has = truth_folder(st) is not None and "source_frame" in st.data and "episode" in st.data
+            m = {"store": st, "ok": bool(has), "band": store_height_band(st)}
             if has:
                 m.update(pose=np.asarray(st.data["pose"][:], np.float64),
                          episode=np.asarray(st.data["episode"][:], np.int64),
-                         source_frame=np.asarray(st.data["source_frame"][:], np.int64),
-                         episodes=st.attrs.get("episodes") or [])
+                         source_frame=np.asarray(st.data["source_frame"][:], np.int64))
             self.meta.append(m)
         self._world: dict = {}
         self._near: dict = {}  # (store, frame, reach) -> points; the same samples recur for every method
@@ -208,17 +206,13 @@ class TruthScenes:
 
     def _world_points(self, s: int, e: int):
         m = self.meta[s]
-        eps = m["episodes"]
-        tid = eps[e].get("truth_id") if e < len(eps) else None
-        if tid is None:
-            raise InputError(self.paths[s], f"an 'episodes[{e}].truth_id' attribute naming the true world")
-        key = (str(m["truth"]), tid, m["band"])
+        d = episode_truth(m["store"], e)
+        key = (str(d), m["band"])
         if key not in self._world:
-            d = m["truth"] / tid
-            ply = d / "world.ply"
+            ply = d / WORLD_MESH
             if not ply.is_file():
                 raise InputError(ply, "the true world mesh of the episode (the synth stage writes it)")
-            gz = np.load(d / "ground_z.npy").astype(np.float64) if (d / "ground_z.npy").is_file() else np.zeros(1)
+            gz = np.load(d / GROUND_Z).astype(np.float64) if (d / GROUND_Z).is_file() else np.zeros(1)
             self._world[key] = (*self.worlds.get(ply, self.density, m["band"]), gz)
         return self._world[key]
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from exaug.pipeline.integrity import manifest_digest
 from exaug.pipeline.stores import SHARD_SCHEMA, StoreWriter
+from exaug.pipeline.truth import GROUND_Z, TRUTH_INDEX, WORLD_MESH
 from exaug.trainer.geometry import relative_pose
 
 #: Boxes beside the path: (fraction of the episode, side offset m (+ left), half size m, height m).
@@ -175,8 +176,8 @@ def _write_truth(truth_dir: Path, dataset: str, ep_boxes, ep_attrs, frames: int)
         mesh += ground
         d = truth_dir / ep["truth_id"]
         d.mkdir(exist_ok=True)
-        o3d.io.write_triangle_mesh(str(d / "world.ply"), mesh)
-        np.save(d / "ground_z.npy", np.zeros(frames, np.float32))
-    (truth_dir / "truth.json").write_text(json.dumps({
+        o3d.io.write_triangle_mesh(str(d / WORLD_MESH), mesh)
+        np.save(d / GROUND_Z, np.zeros(frames, np.float32))
+    (truth_dir / TRUTH_INDEX).write_text(json.dumps({
         "dataset": dataset, "seed": 0, "camera": {},
         "episodes": [{"id": e["truth_id"], "source": e["source"], "frames": frames} for e in ep_attrs]}))

@@ -71,21 +71,17 @@ import json
 import math
 import os
 import random
-import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import click
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
 from exaug.pipeline.checkpoints import load_torch, save_torch
-from exaug.pipeline.cliutil import handle_errors, overwrite_option
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import Field, ManifestError, validate
-from exaug.pipeline.stores import shard_path
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate, conditioning_range, coverage_mask
 from exaug.trainer.loading import CHECKPOINTS_DIR, LATEST_FILE, MODEL_FILE
 from exaug.trainer.objective import DEFAULT_WEIGHTS, j_imitation, objective
@@ -209,27 +205,6 @@ def resolve_paths(cfg: dict, base: Path | None = None, file=None) -> dict:
         p = Path(cfg["out"])
         cfg["out"] = str(((base or Path.cwd()) / p).resolve() if not p.is_absolute() else p)
     return cfg
-
-
-def load_config(path: str | Path) -> dict:
-    """A train config file, or a run manifest (``exaug run``'s YAML: its ``params.train`` with the
-    shards of its first target camera, ``OUT/shards/<camera>/<dataset>.zarr``)."""
-    from exaug.pipeline.manifests import read_yaml  # one YAML reader: errors with line and column
-
-    path = Path(path).resolve()
-    raw = read_yaml(path)
-    if isinstance(raw, dict) and "datasets" in raw and "target_cameras" in raw:
-        from exaug.pipeline.manifests import load_run
-
-        run = load_run(path)
-        train = dict(run.params.get("train") or {})
-        if not run.target_camera_files:
-            raise ManifestError(path, "target_cameras", "expected a target camera whose shards to train on")
-        cam = run.target_cameras[0].get("name") or run.target_camera_files[0].stem
-        train.setdefault("shards", [str(shard_path(run.out, cam, d.name)) for d in run.datasets])
-        train.setdefault("out", str(run.out / "train" / (train.get("name") or "exaug")))
-        return resolve_config(train, path.parent, path)
-    return resolve_config(raw, path.parent, path)
 
 
 class _StreamSampler(Sampler):
@@ -568,25 +543,3 @@ def _save_checkpoint(ck_dir: Path, model, opt, cfg, step, input_size=None, extra
     save_torch(state, tmp)
     save_torch(state, ck_dir / f"step_{step:07d}.pt")
     tmp.replace(ck_dir / LATEST_FILE)  # atomic: a kill never leaves a half-written latest.pt
-
-
-@click.command("train")
-@click.argument("config", type=click.Path(dir_okay=False))
-@click.option("--out", "out", type=click.Path(file_okay=False), default=None, help="Run folder (overrides 'out').")
-@click.option("--steps", type=int, default=None, help="Optimiser steps (overrides 'steps').")
-@click.option("--workers", type=int, default=None, help="DataLoader workers (overrides 'workers').")
-@click.option("--threads", type=int, default=None,
-              help="Intra-op CPU threads (overrides 'threads'; default every core of the process's affinity).")
-@click.option("--device", default=None, help="auto | cpu | cuda (overrides 'device').")
-@overwrite_option
-@handle_errors
-def train_cmd(config, out, steps, workers, threads, device, overwrite):
-    """Train a policy from a train config (or a run manifest's params.train) on shard stores."""
-    cfg = load_config(config)
-    for k, v in (("steps", steps), ("workers", workers), ("threads", threads), ("device", device)):
-        if v is not None:
-            cfg[k] = v
-    run = train(cfg, run_dir=out, overwrite=overwrite)
-    s = json.loads((run / "train.json").read_text())
-    click.echo(f"{run}: {s['steps']} steps ({s['variant']}), {s['steps_per_s']:.2f} steps/s, "
-               f"final loss {s['final'].get('loss', float('nan')):.4g}", file=sys.stdout)
