@@ -37,6 +37,7 @@ from exaug.pipeline.errors import InputError, StageError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage
 from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DEPTH_SCHEMA, EpisodeStore, StoreWriter
+from exaug.stages.ingest_common import parse_calib
 
 ESTIMATORS = ("gt", "selfsup", "exaug-official")
 
@@ -243,8 +244,7 @@ class DepthStage(Stage):
 
 def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
     """calib.txt -> {"P2": (3, 4), "Tr": (4, 4), ...}, through the one KITTI calib parser
-    (``ingest_kitti.parse_calib``: P2 and Tr required, finite, P2 invertible)."""
-    from exaug.stages.ingest_kitti import parse_calib
+    (``ingest_common.parse_calib``: P2 and Tr required, finite, P2 invertible)."""
 
     calib = parse_calib(path, 0, need=("P2", "Tr"), what="a KITTI calib.txt (P0..P3, Tr) for velodyne truth")
     out = {k: v.reshape(3, 4) for k, v in calib.items() if v.size == 12}

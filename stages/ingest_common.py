@@ -396,6 +396,52 @@ def ops_output_size(size: tuple[int, int], ops) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------
+# KITTI calibration (read by the KITTI reader and by depth's velodyne truth)
+
+
+def parse_calib(path: Path, frames: int, need: tuple[str, ...] = ("P2",),
+                what: str = "the calibration file calib.txt (P0..P3, Tr)") -> dict[str, np.ndarray]:
+    """``key: floats`` lines of a KITTI calib.txt -> flat float64 arrays (the one parser of it).
+
+    Other lines are ignored (as common readers do).  Each key of ``need`` must be a line of 12
+    finite numbers (a 3x4 matrix: P0..P3 projections, Tr velodyne -> cam0), else an InputError of
+    the file costing ``frames``; a ``P*`` of them must also have an invertible intrinsic part
+    (:func:`check_projection`).
+    """
+    out = {}
+    for line in read_text_lines(path, what, frames):
+        key, sep, rest = line.partition(":")
+        if not sep:
+            continue
+        try:
+            vals = np.array([float(v) for v in rest.split()], np.float64)
+        except ValueError:
+            continue
+        out[key.strip()] = vals
+    for key in need:
+        if key not in out or len(out[key]) != 12:
+            got = "missing" if key not in out else f"{len(out[key])} values"
+            raise InputError(path, f"a '{key}:' line with 12 values (a 3x4 matrix), {got}", frames=frames)
+        if not np.isfinite(out[key]).all():
+            raise InputError(path, f"finite numbers in '{key}:', got {out[key].tolist()}", frames=frames)
+        if key.startswith("P"):
+            check_projection(out[key], path, key, frames)
+    return out
+
+
+def check_projection(p: np.ndarray, path: Path, key: str, frames: int) -> None:
+    """A rectified projection P = K [I | t]: K (its left 3x3) upper triangular with fx, fy > 0 and
+    K[2, 2] = 1 up to scale, so K^-1 exists; a singular P makes every point project nowhere."""
+    K = np.asarray(p, np.float64).reshape(3, 4)[:, :3]
+    fx, fy, k22 = K[0, 0], K[1, 1], K[2, 2]
+    cond = np.linalg.cond(K) if np.isfinite(K).all() else np.inf
+    if not (fx > 0 and fy > 0 and k22 > 0 and cond < 1e12):
+        raise InputError(path, f"'{key}:' a projection K [I | t] with an invertible K (fx, fy > 0, K[2,2] > 0); "
+                         f"got K = {K.tolist()} (singular)", frames=frames)
+
+
+
+# ----------------------------------------------------------------------------
 # Planar motion
 
 

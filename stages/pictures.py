@@ -15,6 +15,7 @@ import cv2
 
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.runner import PartResult, Stage
+from exaug.stages.contact_sheet import contact_sheet
 
 
 class PicturesStage(Stage):
@@ -28,7 +29,6 @@ class PicturesStage(Stage):
 
     def process(self, key, work):
         from exaug.pipeline.stores import ShardStore
-        from exaug.stages.inspect import contact_sheet
 
         shard = ShardStore(self.inputs[key].path)
         a, b = shard.episode_bounds(0)

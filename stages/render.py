@@ -29,16 +29,12 @@ writes every shard whole from one writer, so the bytes do not depend on the part
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from pathlib import Path
 
-import click
 import numpy as np
 
 from exaug.pipeline import splat_kernel
-from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
     depth_scale,
@@ -49,9 +45,9 @@ from exaug.pipeline.depth_inputs import (
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.layout import SHARDS_DIR
 from exaug.pipeline.manifests import Field
-from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
-from exaug.pipeline.schemas import SERIES
-from exaug.pipeline.stores import SHARD_SCHEMA, CloudStore, StoreWriter
+from exaug.pipeline.runner import PartResult, Stage
+from exaug.pipeline.shard_writer import shard_attrs, write_shard
+from exaug.pipeline.stores import CloudStore
 from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
 
 #: Params of the render stage (``params.render`` of a run manifest): view synthesis, and the
@@ -180,137 +176,6 @@ class RenderStage(Stage):
 
 
 # ----------------------------------------------------------------------------
-# Shard assembly (shared with the truth-render stage, stages/truth_views.py)
-
-
-def shard_attrs(stage: Stage, es, ds, cs, camera: dict, camera_name: str | None, extra: dict) -> dict:
-    """The attributes of an ``exaug.shard/1`` store written by ``stage`` from episode store ``es``,
-    depth store ``ds`` and clouds store ``cs`` for target ``camera``; ``extra`` adds or overrides keys
-    (the render stage's splatting ``method``, the truth-render stage's ``views``)."""
-    truth = es.attrs.get("truth")
-    if truth:
-        truth = os.path.relpath((es.path.parent / truth).resolve(), stage.out.parent.resolve())
-    attrs = {
-        "camera": camera,
-        "camera_name": camera_name or camera.get("name"),
-        "dataset": es.attrs.get("dataset"), "format": es.attrs.get("format"), "rate": es.attrs.get("rate"),
-        "robot": es.attrs.get("robot"), "pair_window": es.attrs.get("pair_window"),
-        "source_camera": ds.attrs.get("camera") or es.attrs.get("camera"),
-        "depth_estimator": ds.attrs.get("estimator"), "depth_metric": bool(ds.attrs.get("metric", False)),
-        "depth_scale": depth_scale(stage, ds), "scale_source": ds.attrs.get("scale_source"),
-        "height_band": cs.attrs.get("height_band"), "cloud_radius": cs.attrs.get("cloud_radius"),
-        "cloud_reach": cs.attrs.get("cloud_reach"),
-        "truth": truth, "episodes": es.attrs.get("episodes"),
-        # where the inputs were, relative to the shard's folder (for `exaug inspect`)
-        "inputs": {k: os.path.relpath(Path(v.path).resolve(), stage.out.parent.resolve())
-                   for k, v in stage.inputs.items()},
-        "fingerprint": stage.fingerprint(),
-        "fingerprints": {"shard": stage.fingerprint(), **{k: v.fingerprint() for k, v in stage.inputs.items()}},
-        "provenance": {"stage": stage.name, "version": stage.version, "params": stage.params},
-        **extra,
-    }
-    return json.loads(json.dumps(attrs, default=str))
-
-
-def write_shard(final: Path, attrs: dict, es, cs, hw: tuple[int, int], block_frames: int, parts) -> None:
-    """Write an ``exaug.shard/1`` store at ``final``: images and masks from ``parts`` (npz files with
-    ``image`` (n, h, w, 3) uint8 and ``valid`` (n, h, w) bool, in frame order, together the N frames of
-    ``es``), the per-frame series and episode index of ``es``, the J_geo clouds of ``cs``, ``attrs``.
-    With ``attrs["offpath"]`` the parts also hold ``offpath_image``, ``offpath_valid`` and ``offpath``
-    (the off-path views and their offsets, see :class:`RenderStage`)."""
-    N = es.n_frames
-    wr = StoreWriter(final, SHARD_SCHEMA, attrs=attrs)
-    h, w = hw
-    img = wr.appender("data/image", (N, h, w, 3), np.uint8, per_frame=True, shard_frames=block_frames)
-    val = wr.appender("data/valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
-    offpath = bool(attrs.get("offpath"))
-    if offpath:
-        oimg = wr.appender("data/offpath_image", (N, h, w, 3), np.uint8, per_frame=True, shard_frames=block_frames)
-        oval = wr.appender("data/offpath_valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
-        offs = []
-    for f in parts:
-        with np.load(f) as z:
-            img.append(z["image"])
-            val.append(z["valid"])
-            if offpath:
-                oimg.append(z["offpath_image"])
-                oval.append(z["offpath_valid"])
-                offs.append(z["offpath"])
-    if offpath:
-        wr.write("data/offpath", np.concatenate(offs) if offs else np.zeros((0, 3)))
-    for key, (dt, _shape) in SERIES.items():
-        if key in es.data:
-            wr.write(f"data/{key}", np.asarray(es.data[key][:], dtype=dt))
-        elif key == "cmd":
-            wr.write("data/cmd", np.full((N, 2), np.nan))
-        else:
-            raise StoreError(f"{es.path}: missing data/{key}")
-    wr.write("data/episode", es.episode_of(np.arange(N)).astype(np.int64))
-    wr.write("meta/episode_ends", es.episode_ends)
-    P = int(cs.offsets[-1])
-    step = 1 << 20
-    wr_src = ({"points": cs.clouds["points"][i:min(P, i + step)], "weights": cs.clouds["weights"][i:min(P, i + step)]}
-              for i in range(0, P, step))
-    wr.write_ragged(P, wr_src)
-    wr.write("clouds/offsets", cs.offsets)
-    wr.close()
-
-
-# ----------------------------------------------------------------------------
-# CLI
-
-
-@click.command("render")
-@click.option("--episodes", "episodes", required=True, type=click.Path(file_okay=False),
-              help="Episode store (exaug.episodes/1).")
-@click.option("--depth", "depth", required=True, type=click.Path(file_okay=False),
-              help="Depth store (exaug.depth/1) of those episodes.")
-@click.option("--camera", "camera", required=True, type=click.Path(dir_okay=False),
-              help="Target camera manifest (YAML).")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Shard store to write.")
-@click.option("--clouds", "clouds", type=click.Path(file_okay=False),
-              help="Clouds store (exaug.clouds/1); default: computed (once) into OUT's folder _clouds/.")
-@click.option("--method", type=click.Choice(["paper", "nearest"]), default="paper", show_default=True,
-              help="Splatting: the paper's four-corner merge, or a nearest z-buffer.")
-@click.option("--depth-scale", type=float, help="Metres per depth unit, for a non-metric depth store.")
-@click.option("--device", default="cpu", show_default=True,
-              help="Where view synthesis runs: cpu, cuda, cuda:N (not the CPU's bytes to the last bit).")
-@workers_option
-@on_error_option
-@overwrite_option
-@handle_errors
-def render_cmd(episodes, depth, camera, out, clouds, method, depth_scale, device, workers, on_error, overwrite):
-    """Render a target camera's training shards from cached depth (depth is never recomputed)."""
-    from exaug.pipeline.executors import make_executor
-    from exaug.pipeline.manifests import load_camera
-    from exaug.stages.clouds import CloudStage  # the CLI composes the two stages, as exaug run does
-
-    cam = load_camera(camera)
-    shared = {} if depth_scale is None else {"depth_scale": depth_scale}
-    params = {"method": method, **shared}
-    out = Path(out)
-    inputs = {"episodes": Input(Path(episodes)), "depth": Input(Path(depth))}
-    executor = make_executor(workers)
-    outcomes = []
-    if clouds is None:
-        dpath = Path(depth)
-        cstage = CloudStage(out.parent / "_clouds" / f"{dpath.parent.name}-{dpath.stem}.zarr", inputs=dict(inputs),
-                            params=shared, label=f"clouds:{dpath.stem}")
-        outcomes.append(run_stage(cstage, executor, on_error=on_error))
-        inputs["clouds"] = Input(cstage.out, producer=cstage)
-    else:
-        inputs["clouds"] = Input(Path(clouds))
-    stage = RenderStage(out, inputs=inputs, params=params, config={"camera": cam, "camera_name": cam["name"]},
-                        label=f"render:{cam['name']}", device=device)
-    outcomes.append(run_stage(stage, executor, on_error=on_error, overwrite=overwrite))
-    click.echo(summary_table(outcomes))
-    skips = format_skips(outcomes)
-    if skips:
-        click.echo(skips)
-    click.echo(f"shards: {out}")
-
-
-# ----------------------------------------------------------------------------
 # Benchmarks (called by `make bench` through exaug.bench)
 
 
@@ -357,4 +222,4 @@ def bench(run_out: str | Path = "out/demo") -> dict:
     return out
 
 
-__all__ = ["RenderStage", "render_cmd", "bench", "shard_attrs", "shard_figures", "write_shard"]
+__all__ = ["RenderStage", "bench", "shard_figures"]

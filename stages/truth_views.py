@@ -8,7 +8,7 @@ pose (``data/pose``, the ground height of the recording, ``_truth/<id>/ground_z.
 estimate, no view synthesis.
 
 The output is an ``exaug.shard/1`` store (:class:`exaug.pipeline.stores.ShardStore`) assembled
-like the render stage's (:func:`exaug.stages.render.write_shard`, :func:`~exaug.stages.render.shard_attrs`):
+like the render stage's (:func:`exaug.pipeline.shard_writer.write_shard`, :func:`~exaug.pipeline.shard_writer.shard_attrs`):
 ``data/image`` the true views, ``data/valid`` the camera's lens pixels, the episode series, and
 the J_geo clouds of the clouds stage run on the dataset's *true* depth (input ``clouds``; its
 depth store is input ``depth``).  Its attributes say so: ``views: "true"``, ``method: "ray-cast"``.
@@ -29,6 +29,7 @@ from exaug.pipeline.depth_inputs import episode_segments, frame_partitions, open
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import PartResult, Stage
+from exaug.pipeline.shard_writer import shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore, store_height_band
 from exaug.pipeline.truth import GROUND_Z, episode_truth
 from exaug.synth import load_episode_world
@@ -102,7 +103,6 @@ class TruthViewStage(Stage):
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
 
     def finalize(self, results, parts, final: Path) -> dict:
-        from exaug.stages.render import shard_attrs, write_shard
         from exaug.synth.worlds import path_obstacle_proximity
 
         es, ds = open_inputs(self)

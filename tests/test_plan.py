@@ -216,8 +216,8 @@ experiments:
 def test_exaug_train_on_a_run_manifest_trains_its_first_target_cameras_shards(tmp_path):
     """`exaug train RUN_MANIFEST`: its params.train on OUT/shards/<first target camera>/<dataset>.zarr,
     into OUT/train/<name>; the trainer itself is handed the resolved config (it reads no run manifest)."""
+    from exaug.commands import load_train_config
     from exaug.pipeline.layout import shard_path, train_path
-    from exaug.train_cmd import load_train_config
 
     run_file = write_run(tmp_path, params="  train: {steps: 3, name: quick}")
     run = load_run(run_file)

@@ -216,8 +216,8 @@ def test_render_cli_and_inspect(tmp_path):
     import yaml
     from click.testing import CliRunner
 
+    from exaug.commands import render_cmd
     from exaug.stages.inspect import inspect_cmd
-    from exaug.stages.render import render_cmd
 
     ep, dp, _ = make_stores(tmp_path)
     cam = tmp_path / "fish.yaml"
@@ -244,7 +244,7 @@ def test_render_cli_refuses_non_metric_depth_with_a_message(tmp_path):
     import yaml
     from click.testing import CliRunner
 
-    from exaug.stages.render import render_cmd
+    from exaug.commands import render_cmd
 
     ep, dp, _ = make_stores(tmp_path, metric=False)
     cam = tmp_path / "src.yaml"

@@ -1,0 +1,96 @@
+"""Assembling an ``exaug.shard/1`` store (:class:`exaug.pipeline.stores.ShardStore`): its
+attributes and its arrays, shared by the stages that write shards (render: synthesised views;
+truth-render: ray-cast true views).  The attributes every reader may rely on are
+:data:`exaug.pipeline.schemas.SHARD_ATTRS`; :func:`write_shard` refuses a shard without one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from exaug.pipeline.depth_inputs import depth_scale
+from exaug.pipeline.errors import StoreError
+from exaug.pipeline.runner import Stage
+from exaug.pipeline.schemas import SERIES, SHARD_ATTRS
+from exaug.pipeline.stores import SHARD_SCHEMA, StoreWriter
+from exaug.pipeline.truth import truth_folder
+
+
+def shard_attrs(stage: Stage, es, ds, cs, camera: dict, camera_name: str | None, extra: dict) -> dict:
+    """The attributes of an ``exaug.shard/1`` store written by ``stage`` from episode store ``es``,
+    depth store ``ds`` and clouds store ``cs`` for target ``camera``; ``extra`` adds or overrides keys
+    (the render stage's splatting ``method``, the truth-render stage's ``views``)."""
+    truth = truth_folder(es)
+    if truth is not None:  # relative to the shard's folder, as the episode store's is to its own
+        truth = os.path.relpath(truth, stage.out.parent.resolve())
+    attrs = {
+        "camera": camera,
+        "camera_name": camera_name or camera.get("name"),
+        "dataset": es.attrs.get("dataset"), "format": es.attrs.get("format"), "rate": es.attrs.get("rate"),
+        "robot": es.attrs.get("robot"), "pair_window": es.attrs.get("pair_window"),
+        "source_camera": ds.attrs.get("camera") or es.attrs.get("camera"),
+        "depth_estimator": ds.attrs.get("estimator"), "depth_metric": bool(ds.attrs.get("metric", False)),
+        "depth_scale": depth_scale(stage, ds), "scale_source": ds.attrs.get("scale_source"),
+        "height_band": cs.attrs.get("height_band"), "cloud_radius": cs.attrs.get("cloud_radius"),
+        "cloud_reach": cs.attrs.get("cloud_reach"),
+        "truth": truth, "episodes": es.attrs.get("episodes"),
+        # where the inputs were, relative to the shard's folder (for `exaug inspect`)
+        "inputs": {k: os.path.relpath(Path(v.path).resolve(), stage.out.parent.resolve())
+                   for k, v in stage.inputs.items()},
+        "fingerprint": stage.fingerprint(),
+        "fingerprints": {"shard": stage.fingerprint(), **{k: v.fingerprint() for k, v in stage.inputs.items()}},
+        "provenance": {"stage": stage.name, "version": stage.version, "params": stage.params},
+        **extra,
+    }
+    return json.loads(json.dumps(attrs, default=str))
+
+
+def write_shard(final: Path, attrs: dict, es, cs, hw: tuple[int, int], block_frames: int, parts) -> None:
+    """Write an ``exaug.shard/1`` store at ``final``: images and masks from ``parts`` (npz files with
+    ``image`` (n, h, w, 3) uint8 and ``valid`` (n, h, w) bool, in frame order, together the N frames of
+    ``es``), the per-frame series and episode index of ``es``, the J_geo clouds of ``cs``, ``attrs``.
+    With ``attrs["offpath"]`` the parts also hold ``offpath_image``, ``offpath_valid`` and ``offpath``
+    (the off-path views and their offsets, see :class:`RenderStage`)."""
+    missing = [k for k in SHARD_ATTRS if k != "schema" and k not in attrs]
+    if missing:  # every reader may rely on these (schemas.SHARD_ATTRS; stores.ShardStore documents them)
+        raise StoreError(f"{final}: a shard needs the attributes {missing} (schemas.SHARD_ATTRS)")
+    N = es.n_frames
+    wr = StoreWriter(final, SHARD_SCHEMA, attrs=attrs)
+    h, w = hw
+    img = wr.appender("data/image", (N, h, w, 3), np.uint8, per_frame=True, shard_frames=block_frames)
+    val = wr.appender("data/valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
+    offpath = bool(attrs.get("offpath"))
+    if offpath:
+        oimg = wr.appender("data/offpath_image", (N, h, w, 3), np.uint8, per_frame=True, shard_frames=block_frames)
+        oval = wr.appender("data/offpath_valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
+        offs = []
+    for f in parts:
+        with np.load(f) as z:
+            img.append(z["image"])
+            val.append(z["valid"])
+            if offpath:
+                oimg.append(z["offpath_image"])
+                oval.append(z["offpath_valid"])
+                offs.append(z["offpath"])
+    if offpath:
+        wr.write("data/offpath", np.concatenate(offs) if offs else np.zeros((0, 3)))
+    for key, (dt, _shape) in SERIES.items():
+        if key in es.data:
+            wr.write(f"data/{key}", np.asarray(es.data[key][:], dtype=dt))
+        elif key == "cmd":
+            wr.write("data/cmd", np.full((N, 2), np.nan))
+        else:
+            raise StoreError(f"{es.path}: missing data/{key}")
+    wr.write("data/episode", es.episode_of(np.arange(N)).astype(np.int64))
+    wr.write("meta/episode_ends", es.episode_ends)
+    P = int(cs.offsets[-1])
+    step = 1 << 20
+    wr_src = ({"points": cs.clouds["points"][i:min(P, i + step)], "weights": cs.clouds["weights"][i:min(P, i + step)]}
+              for i in range(0, P, step))
+    wr.write_ragged(P, wr_src)
+    wr.write("clouds/offsets", cs.offsets)
+    wr.close()
