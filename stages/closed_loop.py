@@ -88,10 +88,10 @@ def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"],
     trial set: method ``m``'s seed 0 drives into ``<pair>/m`` (a one-seed run's folders are
     unchanged), seed k into ``<pair>/m.s<k>``; the tables config lists them under the method's
     ``seeds``."""
+    from exaug.evaluation.trials import Settings
     from exaug.pipeline.manifests import ManifestError
     from exaug.sim import gapworld
     from exaug.sim.robot import SimRobot
-    from exaug.sim.trials import Settings
     from exaug.stages.navigate import (
         MapStage,
         NavigateStage,
@@ -198,7 +198,7 @@ def pooled(seeds: list[tuple[str, dict]]) -> dict:
     as in a NavigateStage's summary.json ``trials``): exaug.sim.metrics.summarise over every
     trial of every seed, plus ``seeds``, ``ci`` ({GA, CF, TC: {lo, hi}}, 95 %, bootstrap over
     seeds and trials) and ``per_seed`` (each seed's means)."""
-    from exaug.sim.metrics import summarise
+    from exaug.evaluation.metrics import summarise
     from exaug.trainer import stats
 
     s = summarise([r for _f, rows in seeds for r in rows.values()])
@@ -411,9 +411,9 @@ class ClosedLoopTablesStage(Stage):
 
     # -- Fig. 5
     def _conditioning(self, exp, e, work):
+        from exaug.evaluation.trials import body_clearance
         from exaug.sim import gapworld
         from exaug.sim.robot import SimRobot
-        from exaug.sim.trials import body_clearance
 
         lines = [f"### {exp}: Fig. 5 analogue (robot conditioning in the gap world: gap "
                  f"{gapworld.GAP_WIDTH:.2f} m wide, a way round {gapworld.ROUND_WIDTH:.1f} m wide)", "",
@@ -529,7 +529,7 @@ def spearman(x: list[float], y: list[float]) -> float | None:
 
 
 #: The offline columns a predictor-ranks table compares with the closed loop: (key, label, higher
-#: is better).  PGA and PCF are Table I[a]'s own; the rest are trainer/predictors.py's.
+#: is better).  PGA and PCF are Table I[a]'s own; the rest are evaluation/predictors.py's.
 RANKED = (("pga", "PGA", True), ("pcf", "PCF", True), ("pga_offpath", "PGA off-path", True),
           ("false_loc", "false localisation", False), ("loc_hit", "own node found", True),
           ("loc_lead", "localisation lead", False), ("t1_contact", "t_1 fires in contact", True))
@@ -570,7 +570,7 @@ class PredictorRanksStage(Stage):
         head = "| row | trials | GA | CF | " + " | ".join(label for _k, label, _h in RANKED) + " |"
         md = ["## Offline metrics against the closed loop", "",
               f"The closed loop's policies scored offline on {', '.join(Path(s).stem for s in (ev.get('closed_loop_predictors') or {}).get('shards', []))} "
-              "(trainer/predictors.py); ρ = Spearman's rank correlation with closed-loop GA over the rows, "
+              "(evaluation/predictors.py); ρ = Spearman's rank correlation with closed-loop GA over the rows, "
               "sign-adjusted so that +1 orders the policies as the closed loop does.", "", head,
               "|---|---|---|---|" + "---|" * len(RANKED)]
         for r in rows:

@@ -18,53 +18,15 @@ three target cameras and both splat variants.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-
-def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    """PSNR (dB) of uint8 images (H, W, 3) over ``mask`` (H, W)."""
-    if not mask.any():
-        return float("nan")
-    d = a[mask].astype(np.float64) - b[mask].astype(np.float64)
-    mse = float(np.mean(d * d))
-    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
-
-
-def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, sigma: float = 1.5) -> float:
-    """Mean SSIM of uint8 images (H, W, 3) over ``mask`` eroded by the window radius.
-
-    Pixels outside ``mask`` are set to the masked mean in both images before
-    filtering, so they pull windows near the edge of the mask towards a flat patch
-    rather than towards black."""
-    import cv2
-
-    m = mask.astype(bool)
-    if not m.any():
-        return float("nan")
-    r = int(math.ceil(3 * sigma))
-    k = 2 * r + 1
-    er = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-    if not er.any():
-        er = m
-    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
-    vals = []
-    for ch in range(3):
-        x = a[..., ch].astype(np.float64)
-        y = b[..., ch].astype(np.float64)
-        x = np.where(m, x, x[m].mean())
-        y = np.where(m, y, y[m].mean())
-        blur = lambda z: cv2.GaussianBlur(z, (k, k), sigma)  # noqa: E731
-        mx, my = blur(x), blur(y)
-        sxx = blur(x * x) - mx * mx
-        syy = blur(y * y) - my * my
-        sxy = blur(x * y) - mx * my
-        s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
-        vals.append(s[er])
-    return float(np.mean(np.concatenate(vals)))
+from exaug.pipeline.image_quality import psnr, ssim
+from exaug.pipeline.layout import EPISODES_DIR
+from exaug.pipeline.truth import truth_folder
+from exaug.synth import load_episode_world
 
 
 def synthesise(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lenses=None) -> dict:
@@ -105,7 +67,6 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
     from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
     from exaug.pipeline.stores import EpisodeStore
     from exaug.pipeline.viewsynth import target_lenses
-    from exaug.synth import load_world
 
     cams = []
     for c in cameras or [shipped_manifest("cameras", n) for n in PAPER_TARGET_CAMERAS]:
@@ -114,10 +75,8 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
     rows = []
     for path in episode_stores:
         es = EpisodeStore(path)
-        truth = es.attrs.get("truth")
-        if not truth:
+        if truth_folder(es) is None:
             raise StoreError(f"{es.path}: no truth attribute: fidelity needs a synthetic dataset")
-        truth_dir = (es.path.parent / truth).resolve()
         src_cam = es.camera(0) if es.attrs.get("camera_per_episode") else es.camera()
         n = es.n_frames
         picks = np.unique(np.linspace(0, n - 1, min(frames, n)).round().astype(int))
@@ -126,10 +85,9 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
         samples = []
         for i in picks:
             e = int(es.episode_of(np.array([i]))[0])
-            tid = (es.attrs.get("episodes") or [{}])[e].get("truth_id")
-            if tid not in worlds:
-                worlds[tid] = load_world(truth_dir, tid)
-            samples.append((worlds[tid], poses[i]))
+            if e not in worlds:
+                worlds[e] = load_episode_world(es, e)
+            samples.append((worlds[e], poses[i]))
         for cname, cam in cams:
             lenses = target_lenses(cam)
             acc = {m: [] for m in methods}
@@ -161,7 +119,7 @@ def to_markdown(rows) -> str:
 
 def bench(run_out: str | Path = "out/demo", frames: int = 3) -> dict:
     """Fidelity table on a finished run's synthetic episode stores (``RUN_OUT/episodes/*.zarr``)."""
-    stores = sorted(p for p in (Path(run_out) / "episodes").glob("*.zarr") if (p / "_stage.json").is_file())
+    stores = sorted(p for p in (Path(run_out) / EPISODES_DIR).glob("*.zarr") if (p / "_stage.json").is_file())
     if not stores:
         return {"fidelity_skipped": f"no finished episode stores under {run_out}/episodes"}
     t0 = time.perf_counter()

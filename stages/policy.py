@@ -174,7 +174,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         cam_a = a["eval_camera"]["name"]
         n = a.get("steps")  # the compared policies train equally long
         # the evaluation shards hold off-path views too (the closed-loop predictors' off-path starts,
-        # trainer/predictors.py): table_a.offpath's offsets, else the defaults
+        # evaluation/predictors.py): table_a.offpath's offsets, else the defaults
         eval_offpath = offpath_render(a.get("offpath") or {})
         train_cam = a.get("train_camera")
         # (the paper's setting: ExAug renders for the evaluation camera; the cross-camera test)
@@ -304,7 +304,9 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         return [*policies.values(), *closed]
     cl_methods, cl_kinds = [], []
     if ex.get("closed_loop") and ex.get("table_a"):
-        from exaug.sim.trials import Settings  # the simulator's world kinds (synth worlds: imported late)
+        from exaug.evaluation.trials import (
+            Settings,  # the closed loop's world kinds (synth worlds: imported late)
+        )
         from exaug.stages.navigate import split_nav_settings
 
         cl_kinds = list(Settings.from_json(split_nav_settings(ex["closed_loop"]["settings"])[0]).kinds)
@@ -404,7 +406,7 @@ class EvaluateStage(Stage):
     """
 
     name = "evaluate"
-    version = "3"  # the closed-loop predictors (trainer/predictors.py) beside Table I[a]
+    version = "3"  # the closed-loop predictors (evaluation/predictors.py) beside Table I[a]
 
     def partitions(self):
         return ["tables"]
@@ -416,7 +418,14 @@ class EvaluateStage(Stage):
         return str(self.inputs[f"policy:{name}"].path)
 
     def process(self, key, work):
-        from exaug.trainer.evaluate import evaluate, render_tables
+        from functools import partial
+
+        from exaug.evaluation.predictors import closed_loop_predictors
+        from exaug.trainer.evaluate import evaluate as evaluate_tables
+        from exaug.trainer.evaluate import render_tables
+
+        # Table I[a]'s methods also get the closed-loop predictors (Table I[c]'s rows do not)
+        evaluate = partial(evaluate_tables, predictors=closed_loop_predictors)
         from exaug.trainer.scene import WorldCache
 
         worlds = WorldCache()  # both tables judge collisions in the same true worlds: sample each once
@@ -445,10 +454,10 @@ class EvaluateStage(Stage):
                                   conditioning=cond_cfg if cond_on == "eval_a:" else None), worlds=worlds)
         ablation = [{"datasets": a["datasets"], "runs": [self._run(n) for n in a["policies"]]} for a in c["ablation"]]
         if ablation and c.get("table_c_true_views"):
-            res_c = evaluate(dict(common, out=str(work / "c"), shards=self._shards("eval_p:"), split="all",
+            res_c = evaluate_tables(dict(common, out=str(work / "c"), shards=self._shards("eval_p:"), split="all",
                                   dataset_ablation=ablation), worlds=worlds)
         elif self._shards("eval_c:"):
-            res_c = evaluate(dict(common, out=str(work / "c"), shards=self._shards("eval_c:"),
+            res_c = evaluate_tables(dict(common, out=str(work / "c"), shards=self._shards("eval_c:"),
                                   dataset_ablation=ablation), worlds=worlds)
         if c.get("closed_loop_methods"):
             # the closed loop's own policies on the evaluation shards of its world kinds

@@ -8,7 +8,7 @@ pose (``data/pose``, the ground height of the recording, ``_truth/<id>/ground_z.
 estimate, no view synthesis.
 
 The output is an ``exaug.shard/1`` store (:class:`exaug.pipeline.stores.ShardStore`) assembled
-like the render stage's (:func:`exaug.stages.render.write_shard`, :func:`~exaug.stages.render.shard_attrs`):
+like the render stage's (:func:`exaug.pipeline.shard_writer.write_shard`, :func:`~exaug.pipeline.shard_writer.shard_attrs`):
 ``data/image`` the true views, ``data/valid`` the camera's lens pixels, the episode series, and
 the J_geo clouds of the clouds stage run on the dataset's *true* depth (input ``clouds``; its
 depth store is input ``depth``).  Its attributes say so: ``views: "true"``, ``method: "ray-cast"``.
@@ -27,36 +27,28 @@ from pathlib import Path
 import numpy as np
 
 from exaug.pipeline.depth_inputs import episode_segments, frame_partitions, open_inputs, partition_range
-from exaug.pipeline.errors import InputError, StageError, StoreError
+from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import PartResult, Stage
-from exaug.pipeline.stores import CloudStore
+from exaug.pipeline.shard_writer import shard_attrs, write_shard
+from exaug.pipeline.stores import CloudStore, store_height_band
+from exaug.pipeline.truth import GROUND_Z, episode_truth
 from exaug.pipeline.viewsynth import offpath_offsets
+from exaug.synth import load_episode_world
 
 #: Views of a true-view shard (its ``views`` attribute); a rendered shard has none.
 TRUE_VIEWS = "true"
 
 
-def truth_dir(es) -> Path:
-    """The ``_truth`` folder of a synthetic dataset's episode store (its ``truth`` attribute)."""
-    truth = es.attrs.get("truth")
-    if not truth:
-        raise StoreError(f"{es.path}: no 'truth' attribute: true views need a synthetic dataset (exaug synth) "
-                         "whose worlds can be ray-cast")
-    return (es.path.parent / truth).resolve()
-
-
-def frame_pose(es, tdir: Path, e: int, i: int, cache: dict) -> list[float]:
+def frame_pose(es, e: int, i: int, cache: dict) -> list[float]:
     """[x, y, z, yaw] of global frame ``i`` (episode ``e``): ``data/pose`` on the ground height
-    the recording stood on (``ground_z.npy`` at its source frame)."""
-    tid = (es.attrs.get("episodes") or [{}] * (e + 1))[e].get("truth_id")
-    if tid is None:
-        raise InputError(es.path, f"episode {e} has no truth_id: not a synthetic episode")
-    if ("gz", tid) not in cache:
-        p = tdir / tid / "ground_z.npy"
-        cache[("gz", tid)] = np.load(p).astype(np.float64) if p.is_file() else None
+    the recording stood on (``ground_z.npy`` at its source frame; [x, y, yaw] without one)."""
+    folder = episode_truth(es, e)
+    if ("gz", folder) not in cache:
+        p = folder / GROUND_Z
+        cache[("gz", folder)] = np.load(p).astype(np.float64) if p.is_file() else None
     x, y, yaw = (float(v) for v in es.data["pose"][i])
-    gz = cache[("gz", tid)]
+    gz = cache[("gz", folder)]
     if gz is None:
         return [x, y, yaw]
     return [x, y, float(gz[int(es.data["source_frame"][i])]), yaw]
@@ -72,16 +64,14 @@ def offset_pose(pose: list[float], offset) -> list[float]:
     return [x + c * dx - s * dy, y + s * dx + c * dy, yaw + dyaw]
 
 
-def episode_world(es, tdir: Path, e: int, cache: dict):
-    from exaug.synth import load_world
-
-    tid = (es.attrs.get("episodes") or [{}] * (e + 1))[e].get("truth_id")
-    if tid is None:
-        raise InputError(es.path, f"episode {e} has no truth_id: not a synthetic episode")
-    if ("world", tid) not in cache:
-        cache.clear()  # one world at a time: a frame range rarely spans more than two episodes
-        cache[("world", tid)] = load_world(tdir, tid)
-    return cache[("world", tid)]
+def episode_world(es, e: int, cache: dict):
+    """Episode ``e``'s world, one at a time in ``cache`` (a frame range rarely spans more than two
+    episodes)."""
+    folder = episode_truth(es, e)
+    if ("world", folder) not in cache:
+        cache.clear()
+        cache[("world", folder)] = load_episode_world(es, e)
+    return cache[("world", folder)]
 
 
 class TruthViewStage(Stage):
@@ -92,7 +82,7 @@ class TruthViewStage(Stage):
     "offpath": {lateral m, yaw rad, seed} (optional)}.  With ``offpath`` every frame also gets the
     true view from a robot offset as the render stage's off-path views are (``viewsynth.offpath_offsets``,
     the same arrays ``data/offpath_image``, ``data/offpath_valid``, ``data/offpath``): the
-    evaluation's off-path starts (trainer/predictors.py).
+    evaluation's off-path starts (evaluation/predictors.py).
     """
 
     name = "truth-render"
@@ -114,7 +104,6 @@ class TruthViewStage(Stage):
 
     def process(self, key: str, work: Path) -> PartResult:
         es, _ds = open_inputs(self)
-        tdir = truth_dir(es)
         cam = self._camera()
         mask = np.asarray(cam.valid_mask(), bool)
         a, b = partition_range(key)
@@ -125,9 +114,9 @@ class TruthViewStage(Stage):
         oimages = np.zeros_like(images) if off else None
         cache: dict = {}
         for e, s, t in episode_segments(es, a, b):
-            world = episode_world(es, tdir, e, cache)
+            world = episode_world(es, e, cache)
             for i in range(s, t):
-                pose = frame_pose(es, tdir, e, i, cache)
+                pose = frame_pose(es, e, i, cache)
                 rgb, _z = world.render(cam, pose)
                 images[i - a] = rgb
                 if off:
@@ -137,7 +126,6 @@ class TruthViewStage(Stage):
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
 
     def finalize(self, results, parts, final: Path) -> dict:
-        from exaug.stages.render import shard_attrs, write_shard
         from exaug.synth.worlds import path_obstacle_proximity
 
         es, ds = open_inputs(self)
@@ -164,9 +152,8 @@ class TruthViewStage(Stage):
         radii = [float(r) for r in self.config.get("radii") or []]
         if not radii:
             return {}
-        tdir = truth_dir(es)
         window = int(es.attrs.get("pair_window") or 1)
-        band = cs.attrs.get("height_band") or [0.1, 0.5]
+        band = store_height_band(cs)  # the band its clouds were cut to
         heights = tuple(float(h) for h in np.linspace(float(band[0]), float(band[1]), 3))
         frames = np.zeros(len(radii))
         paths = np.zeros(len(radii))
@@ -174,7 +161,7 @@ class TruthViewStage(Stage):
         cache: dict = {}
         for e in range(es.n_episodes):
             a, b = es.episode_bounds(e)
-            world = episode_world(es, tdir, e, cache)
+            world = episode_world(es, e, cache)
             p = proximity(world, np.asarray(es.data["pose"][a:b], np.float64), radii, window, heights)
             frames += np.asarray(p["frames"]) * p["n_frames"]
             paths += np.asarray(p["paths"]) * p["n_paths"]
@@ -184,4 +171,4 @@ class TruthViewStage(Stage):
                 "frames": [float(x) for x in frames / max(nf, 1)], "paths": [float(x) for x in paths / max(npth, 1)]}
 
 
-__all__ = ["TRUE_VIEWS", "TruthViewStage", "frame_pose", "truth_dir"]
+__all__ = ["TRUE_VIEWS", "TruthViewStage", "episode_world", "frame_pose"]

@@ -1,4 +1,4 @@
-"""The closed-loop predictors (trainer/predictors.py) against policies whose answers are known.
+"""The closed-loop predictors (evaluation/predictors.py) against policies whose answers are known.
 
 The frames' images encode their index (red = frame, green = 255 on the off-path views), so a
 stub policy can answer from the true poses: the *oracle* returns the true goal pose, *here*
@@ -15,7 +15,7 @@ from exaug.stages.closed_loop import spearman
 from exaug.trainer.dataset import relabel_offpath
 from exaug.trainer.evaluate import resolve_eval_config
 from exaug.trainer.geometry import relative_pose
-from exaug.trainer.predictors import closed_loop_predictors, true_node
+from exaug.evaluation.predictors import closed_loop_predictors, true_node
 from exaug.trainer.synthetic import write_synthetic_shard
 
 N_S = 4

@@ -15,11 +15,12 @@ from exaug.pipeline.manifests import ManifestError
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.evaluate import evaluate
 from exaug.trainer.geometry import relative_pose
+from exaug.trainer.loading import load_policy
 from exaug.trainer.objective import cylinder_mask
 from exaug.trainer.policy import Policy
 from exaug.trainer.scene import TruthScenes
 from exaug.trainer.synthetic import write_synthetic_shard
-from exaug.trainer.train import load_policy, train
+from exaug.trainer.train import train
 
 torch.set_num_threads(1)
 #: The synthetic shards' body height band [m] (write_synthetic_shard's default).
@@ -387,7 +388,7 @@ def test_the_body_band_is_the_shards_own(tmp_path):
     from types import SimpleNamespace
 
     from exaug.pipeline.errors import InputError
-    from exaug.trainer.dataset import shard_band
+    from exaug.pipeline.stores import store_height_band as shard_band
 
     s = write_synthetic_shard(tmp_path / "b.zarr", dataset="recon", episodes=1, frames=8, size=(16, 16),
                               band=(0.3, 0.6), with_truth=False)

@@ -64,10 +64,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import click
-
-from exaug.navigation.navigator import LOCALISATIONS
-from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.conditioning import conditioning
 from exaug.trainer.dataset import ShardSource
@@ -78,7 +74,7 @@ from exaug.trainer.stats import LEVEL, REPLICATES
 from exaug.trainer.tables import DATASETS as DATASETS_ORDER
 from exaug.trainer.tables import PAPER_TABLE_A, PAPER_TABLE_C, definitions, render_tables
 
-__all__ = ["EVAL_SETTINGS", "evaluate", "evaluate_cmd", "load_eval_config", "render_tables", "resolve_eval_config"]
+__all__ = ["EVAL_SETTINGS", "evaluate", "load_eval_config", "render_tables", "resolve_eval_config"]
 
 def _positive(x):
     return None if x > 0 else f"a positive number, got {x!r}"
@@ -114,10 +110,10 @@ EVAL_SETTINGS: dict[str, Field] = {
     # multiply I_c and I_g by each policy's training coverage mask (its run folder's mask.png /
     # model.pt input_mask), as the closed loop and the authors' inference node do
     "input_mask": Field("bool", default=True),
-    # the closed-loop predictors of every trained method (trainer/predictors.py), with the
+    # the closed-loop predictors of every trained method (evaluation/predictors.py), with the
     # navigator's localisation rule they replay
     "predictors": Field("bool", default=True),
-    "localisation": Field("choice", default="confirmed", choices=LOCALISATIONS),
+    "localisation": Field("str", default="confirmed"),  # a NavSettings localisation (checked there)
     "weights": Field("mapping", schema={k: Field("float", default=v, check=_non_negative)
                                         for k, v in DEFAULT_WEIGHTS.items()}),
 }
@@ -178,24 +174,26 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
     return cfg
 
 
-def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None = None) -> dict:
+def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None = None, predictors=None) -> dict:
     """Evaluate the configured methods, dataset ablation and conditioning; write tables.md,
     tables.json and conditioning.png into ``out``; return the result dict (tables.json's content).
 
     ``worlds``: sampled true worlds to share with other evaluations of the same worlds (a
-    :class:`~exaug.trainer.scene.WorldCache` the caller owns); default one for this call."""
+    :class:`~exaug.trainer.scene.WorldCache` the caller owns); default one for this call.
+    ``predictors``: the closed-loop predictors of each trained method of Table I[a]
+    (:func:`exaug.evaluation.predictors.closed_loop_predictors`, handed in by the layer above)."""
     import torch
 
     cfg = resolve_eval_config(config, base)
     prev = torch.get_num_threads()
     torch.set_num_threads(cfg["threads"])
     try:
-        return _evaluate(cfg, worlds)
+        return _evaluate(cfg, worlds, predictors)
     finally:
         torch.set_num_threads(prev)
 
 
-def _evaluate(cfg: dict, worlds: WorldCache | None) -> dict:
+def _evaluate(cfg: dict, worlds: WorldCache | None, predictors=None) -> dict:
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     paths = [Path(s["path"]) for s in cfg["shards"]]
@@ -206,15 +204,15 @@ def _evaluate(cfg: dict, worlds: WorldCache | None) -> dict:
     cache: dict = {}
     table_a, scores_a = [], []
     for m in cfg["methods"]:
-        row, sc = evaluate_seeds(cfg, m, truth, cache=cache)
+        row, sc = evaluate_seeds(cfg, m, truth, cache=cache, extra=predictors)
         table_a.append(row)
         scores_a.append(sc)
     table_c, scores_c = [], []
     for m in cfg["dataset_ablation"]:
         label = "+".join(m["datasets"])
         # (Table I[c] compares training data offline: no closed-loop predictors)
-        row, sc = evaluate_seeds(dict(cfg, predictors=False), {"label": label, **{k: m[k] for k in ("run", "runs")
-                                                                                  if k in m}}, truth, cache=cache)
+        row, sc = evaluate_seeds(cfg, {"label": label, **{k: m[k] for k in ("run", "runs") if k in m}}, truth,
+                                 cache=cache)
         row["datasets"] = list(m["datasets"])
         table_c.append(row)
         scores_c.append(sc)
@@ -244,16 +242,3 @@ def load_eval_config(path: str | Path) -> dict:
     path = Path(path).resolve()
     raw = read_yaml(path)
     return resolve_eval_config(raw, path.parent, path)
-
-
-@click.command("evaluate")
-@click.argument("config", type=click.Path(dir_okay=False))
-@click.option("--samples", type=int, default=None, help="Evaluation pairs (overrides 'samples').")
-@handle_errors
-def evaluate_cmd(config, samples):
-    """Evaluate policies offline on held-out shards: Table I[a], Table I[c], conditioning plots."""
-    cfg = load_eval_config(config)
-    if samples is not None:
-        cfg["samples"] = samples
-    evaluate(cfg)
-    click.echo((Path(cfg["out"]) / "tables.md").read_text())

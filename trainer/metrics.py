@@ -23,11 +23,10 @@ from torch.utils.data import DataLoader
 
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.geometry import integrate_unicycle
+from exaug.trainer.loading import load_policy
 from exaug.trainer.objective import cylinder_mask, objective
 from exaug.trainer.policy import random_policy
-from exaug.trainer.predictors import closed_loop_predictors
 from exaug.trainer.scene import TruthScenes
-from exaug.trainer.train import load_policy
 
 #: Margin [m] added to the farthest reach of a policy (v_max dt N_s + r_s) when the true
 #: scene around I_c is gathered: a point just outside that circle can never be inside the cylinder.
@@ -90,10 +89,13 @@ def eval_batches(cfg: dict, image_size, n_steps: int, truth: TruthScenes | None,
     return res
 
 
-def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: dict | None = None) -> dict:
+def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: dict | None = None,
+                    extra=None) -> dict:
     """Metrics of one method ({label, run} or {label, kind: random}) on the evaluation set.
 
-    ``cache``: a dict shared by the methods of one evaluation (see :func:`eval_batches`)."""
+    ``cache``: a dict shared by the methods of one evaluation (see :func:`eval_batches`).
+    ``extra(cfg, model, mask, image_size, n_steps) -> dict``: more metrics of a trained method,
+    kept under ``predictors`` (the closed-loop predictors, exaug.evaluation.predictors)."""
     device = torch.device(cfg["device"])
     mask = None
     if method.get("kind") == "random":
@@ -171,8 +173,8 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
            "goal_error_m": mean("err"), "terms": {k: mean(k) for k in ("pose", "geo", "diff", "trav")},
            "pcf_source": "mesh" if truth is not None and all(truth.available(i) for i in range(len(cfg["shards"])))
            else "cloud", "per_sample": per_sample}
-    if model is not None and cfg.get("predictors", True):
-        res["predictors"] = closed_loop_predictors(cfg, model, mask, tcfg["image_size"], tcfg["n_steps"])
+    if model is not None and extra is not None and cfg.get("predictors", True):
+        res["predictors"] = extra(cfg, model, mask, tcfg["image_size"], tcfg["n_steps"])
     return res
 
 
@@ -180,7 +182,8 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
 INTERVAL_METRICS = ("pga", "pcf", "pta", "j", "j_dagger")
 
 
-def evaluate_seeds(cfg: dict, method: dict, truth: TruthScenes | None, cache: dict | None = None) -> tuple[dict, dict]:
+def evaluate_seeds(cfg: dict, method: dict, truth: TruthScenes | None, cache: dict | None = None,
+                   extra=None) -> tuple[dict, dict]:
     """A method trained with several seeds ({label, runs: [run, ...]}; {label, run} or {label, kind}
     is one): (row, scores).  The row's metrics are means over every seed's samples (each seed is
     scored on the same evaluation samples), ``ci`` their 95 % two-level bootstrap intervals
@@ -193,7 +196,7 @@ def evaluate_seeds(cfg: dict, method: dict, truth: TruthScenes | None, cache: di
     for run in runs:
         m = dict(method, run=run) if run else dict(method)
         m.pop("runs", None)
-        rows.append(evaluate_method(cfg, m, truth, cache=cache))
+        rows.append(evaluate_method(cfg, m, truth, cache=cache, extra=extra))
     scores = {k: [r["per_sample"][k] for r in rows] for k in INTERVAL_METRICS if k in rows[0]["per_sample"]}
     row = dict(rows[0])
     row.pop("per_sample")

@@ -127,7 +127,7 @@ def _table_a_rows(rows: list[dict]) -> list[str]:
 
 
 def _predictor_rows(rows: list[dict]) -> list[str]:
-    """The closed-loop predictors of Table I[a]'s trained methods (trainer/predictors.py)."""
+    """The closed-loop predictors of Table I[a]'s trained methods (evaluation/predictors.py)."""
     rows = [r for r in rows if r.get("predictors")]
     if not rows:
         return []

@@ -25,8 +25,9 @@ dt (as PGA):
   ``t1_free`` the share of the other samples with t_1 > 0.5, over the on-path and off-path
   samples; ``t1_contact_n`` how many samples were in contact.  None without a traversability head.
 
-The ranks these give the methods against the closed loop's are in
-:func:`exaug.stages.closed_loop.predictor_ranks`.
+The offline evaluation (:mod:`exaug.trainer.evaluate`) is handed :func:`closed_loop_predictors`
+by its callers (the evaluate stage, ``exaug evaluate``): the trainer imports nothing above it.
+How these rank the methods against the closed loop: :class:`exaug.stages.closed_loop.PredictorRanksStage`.
 """
 
 from __future__ import annotations
@@ -37,9 +38,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from exaug.evaluation.metrics import NEAR_CONTACT_M
 from exaug.navigation.navigator import NavSettings, candidate_nodes, nav_step
 from exaug.navigation.topomap import node_indices
-from exaug.sim.metrics import NEAR_CONTACT_M
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 
 #: The map's node period [s] (the paper's 0.5 Hz nodes; navigation.topomap).
@@ -205,7 +206,8 @@ def sample_metrics(cfg: dict, model, mask, image_size, n_steps: int) -> dict:
 
 def closed_loop_predictors(cfg: dict, model, mask, image_size, n_steps: int) -> dict:
     """Every predictor of the module docstring for one loaded policy (``model`` as
-    :func:`exaug.trainer.train.load_policy` gives it; ``mask`` (h, w) uint8 or None)."""
+    :func:`exaug.trainer.loading.load_policy` gives it; ``mask`` (h, w) uint8 or None); ``cfg``
+    the offline evaluation's resolved config (its shards, split, samples, robot, ``localisation``)."""
     nav = NavSettings(localisation=cfg.get("localisation", "confirmed"))
     ds = ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], n_steps=n_steps, length=1, seed=cfg["seed"],
                       split=cfg["split"], holdout=cfg["holdout"], image_size=image_size)
