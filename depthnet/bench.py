@@ -27,6 +27,8 @@ import time
 import numpy as np
 import torch
 
+from exaug.pipeline.devices import resolve_device
+
 
 def _time(fn, repeats: int) -> float:
     fn()  # warm-up (allocations, oneDNN primitive caches)
@@ -63,7 +65,7 @@ def bench(batch: int = 16, repeats: int = 3, train_batch: int = 4, train_steps: 
     from exaug.depthnet.infer import DepthPredictor, _Net
     from exaug.depthnet.resnet import ResnetEncoder, arch_width
 
-    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    dev = str(resolve_device(device))
     out = {"depth_device": dev, "depth_threads": torch.get_num_threads(), "depth_batch": batch,
            "depth_load_avg": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
     rgb = np.random.default_rng(0).integers(0, 255, (batch, 128, 416, 3), dtype=np.uint8)

@@ -50,7 +50,7 @@ class DepthEvaluator:
 
     def __init__(self, min_depth: float = 0.1, max_depth: float = 80.0):
         self.min_depth, self.max_depth = min_depth, max_depth
-        self.rows = {"metric": [], "median": []}
+        self.rows: dict[str, list] = {"metric": [], "median": []}
         self.ratios: list[float] = []
 
     def add(self, gt: np.ndarray, pred: np.ndarray) -> None:

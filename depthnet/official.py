@@ -31,7 +31,7 @@ import torch
 
 from exaug.depthnet.decoder import DepthDecoderLearnedCamera
 from exaug.depthnet.resnet import ResnetEncoder
-from exaug.pipeline.checkpoints import load_torch, save_torch
+from exaug.pipeline.checkpoints import load_torch
 from exaug.pipeline.errors import StageError
 
 ENCODER_FILE = "encoder.pth"
@@ -40,7 +40,6 @@ DEPTH_FILE = "depth.pth"
 ENCODER_META_KEYS = ("height", "width", "use_stereo")
 OFFICIAL_BINS = 16
 OFFICIAL_SCALES = (0, 1, 2, 3)
-OFFICIAL_SIZE = (416, 128)  # width, height
 
 
 class WeightsError(StageError):
@@ -123,13 +122,3 @@ def load_official(weights_dir: str | Path | None = None, encoder: str | Path | N
     dec = load_decoder(depth, enc.num_ch_enc)
     meta = dict(meta, num_bins=dec.num_bins, encoder_file=str(encoder), depth_file=str(depth))
     return enc, dec, meta
-
-
-def save_official_layout(encoder: ResnetEncoder, decoder: DepthDecoderLearnedCamera, folder: str | Path,
-                         height: int = 128, width: int = 416) -> None:
-    """Write a pair of files in the released layout (used by tests and to export our own models)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    enc_state = dict(encoder.state_dict(), height=height, width=width, use_stereo=False)
-    save_torch(enc_state, folder / ENCODER_FILE)
-    save_torch(decoder.state_dict(), folder / DEPTH_FILE)

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -133,7 +134,7 @@ def conditioning_warnings(cond: Conditioning, trained: dict | None, cond_mode: s
     n_s = int(trained["n_steps"])
     stores = [s for s in trained["stores"] if s.get("weight", 1.0) > 0] or trained["stores"]
     w_lo, w_hi = (float(x) for x in trained["w_limit"])
-    checks = [("r_s (radius)", cond.radius, *trained["radius"], "m"),
+    checks: list[tuple[Any, ...]] = [("r_s (radius)", cond.radius, *trained["radius"], "m"),
               ("r_s' (radius_trav)", cond.radius_trav, *trained["radius"], "m"),
               ("ω_l (w_limit)", cond.w_limit, w_lo, w_hi, "rad/s")]
     if cond_mode == "raw":
@@ -219,7 +220,7 @@ def nav_step(n_c: int, n_last: int, outputs: dict, nodes: list[int], settings: N
     else:
         new, streak = localise_confirmed(n_c, ends, settings.n_t, settings.d_l, settings.theta_l, streak or {},
                                          settings.confirm_steps)
-    info = {"n_c": new, "localised": new != n_c, "subgoal": min(new + 1, n_last), "t1": None, "pivot": False,
+    info: dict[str, Any] = {"n_c": new, "localised": new != n_c, "subgoal": min(new + 1, n_last), "t1": None, "pivot": False,
             "done": new >= n_last, "streak": streak}
     if info["done"]:
         return 0.0, 0.0, info
@@ -272,13 +273,3 @@ class Navigator:
 
     def describe(self) -> dict:
         return {"settings": asdict(self.settings), "conditioning": asdict(self.cond)}
-
-
-def integrate(vel: np.ndarray, dt: float) -> np.ndarray:
-    """numpy twin of :func:`exaug.trainer.geometry.integrate_unicycle`: (..., N, 2) -> (..., N, 3)."""
-    vel = np.asarray(vel, np.float64)
-    dyaw = vel[..., 1] * dt
-    yaw = np.cumsum(dyaw, axis=-1)
-    mid = yaw - 0.5 * dyaw
-    step = vel[..., 0] * dt * np.sinc(dyaw / (2 * np.pi))
-    return np.stack([np.cumsum(step * np.cos(mid), -1), np.cumsum(step * np.sin(mid), -1), yaw], -1)

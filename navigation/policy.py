@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from exaug.trainer.loading import load_policy
+from exaug.trainer.loading import load_policy, resize_to_input
 
 
 class TrainedPolicy:
@@ -55,11 +55,7 @@ class TrainedPolicy:
         self.cond_mode = str((getattr(self.model, "config", None) or {}).get("cond", "scales"))
 
     def prepare(self, image: np.ndarray) -> np.ndarray:
-        import cv2
-
-        img = np.asarray(image, np.uint8)
-        if self.input_size is not None and (img.shape[1], img.shape[0]) != self.input_size:
-            img = cv2.resize(img, self.input_size, interpolation=cv2.INTER_AREA)
+        img = resize_to_input(np.asarray(image, np.uint8), self.input_size)
         if self.mask is not None:
             img = img * self.mask[..., None].astype(np.uint8)
         return np.ascontiguousarray(img)

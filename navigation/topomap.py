@@ -97,7 +97,9 @@ class TopoMap:
         for key in ("robot", "camera"):
             if not isinstance(doc.get(key), dict):
                 raise InputError(p, f"expected '{key}': a mapping (the robot and camera the map was recorded with)")
-        imgs, poses, times = [], [], []
+        imgs: list[np.ndarray] = []
+        poses: list = []
+        times: list = []
         for k, n in enumerate(nodes):
             try:
                 index, pose, t = int(n["index"]), [float(x) for x in n["pose"]], float(n["time"])

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from exaug.pipeline.cameras import Camera
+from exaug.pipeline.render_defaults import FLYING_RATIO, FLYING_REL_JUMP
 from exaug.pipeline.schemas import DEFAULT_HEIGHT_BAND
 
 __all__ = [
@@ -50,7 +51,7 @@ COS_MAX_INCIDENCE = float.fromhex("0x1.63a1a7e0b738cp-3")
 SKY_DEPTH = 1.0e4
 
 
-def flying_pixels(depth: torch.Tensor, rel_jump: float = 0.05, ratio: float = 3.0) -> torch.Tensor:
+def flying_pixels(depth: torch.Tensor, rel_jump: float = FLYING_REL_JUMP, ratio: float = FLYING_RATIO) -> torch.Tensor:
     """Flying-pixel mask of z-depth images (..., H, W) -> (..., H, W) bool.
 
     A pixel is flying along an axis when the depth gaps to *both* of its
@@ -141,8 +142,8 @@ def sky_rays(camera: Camera, device=None) -> torch.Tensor:
     return _rays(camera, device)[3]
 
 
-def robot_points(depth, camera: Camera, *, remove_flying: bool = True, rel_jump: float = 0.05,
-                 ratio: float = 3.0) -> tuple[torch.Tensor, torch.Tensor]:
+def robot_points(depth, camera: Camera, *, remove_flying: bool = True, rel_jump: float = FLYING_REL_JUMP,
+                 ratio: float = FLYING_RATIO) -> tuple[torch.Tensor, torch.Tensor]:
     """Back-project z-depth (..., H, W) [m] through ``camera`` into its robot frame.
 
     Returns points (..., H, W, 3) float32 robot frame [m] (NaN where invalid) and

@@ -40,8 +40,9 @@ import torch
 
 from exaug.pipeline import geometry as geo
 from exaug.pipeline.manifests import validate_camera
+from exaug.pipeline.planar import wrap_angle
 
-__all__ = ["Camera", "backproject", "backproject_depth", "learned_profile", "learned_height", "MODELS"]
+__all__ = ["Camera", "backproject", "learned_profile", "learned_height", "MODELS"]
 
 MODELS = (
     "pinhole", "kannala_brandt", "ucm", "eucm", "double_sphere", "equirectangular", "dual_fisheye", "learned",
@@ -89,7 +90,8 @@ def _invert(m: np.ndarray) -> np.ndarray:
 
 
 def _wrap(a: float) -> float:
-    a = (a + math.pi) % (2 * math.pi) - math.pi
+    """A camera constant wrapped to [-pi, pi), a rounding residue of pi - pi snapped to 0."""
+    a = float(wrap_angle(a))
     return 0.0 if abs(a) < 1e-15 else a
 
 
@@ -192,45 +194,6 @@ def learned_height(r: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.T
     return (a * r[..., None] + b).amin(dim=-1).clamp(0.0, 1.0)
 
 
-def backproject_depth(depth: torch.Tensor, params: dict[str, torch.Tensor], ellipse: bool = True):
-    """Differentiable Depth360 back-projection of z-depth through a learned camera.
-
-    Args:
-        depth: (B, H, W) or (B, 1, H, W) z-depth (m).
-        params: network outputs per image: ``slopes`` (B, K) >= 0, ``widths`` (B, K) summing to
-            1, ``sx``, ``sy`` (B,) in (0, 1), ``ox``, ``oy`` (B,) in (-1, 1).  The image
-            normalisation is Depth360's: x = ox + sx (u - cx) / cx with cx = (W - 1) / 2.
-    Returns:
-        points (B, H, W, 3) in the optical frame, P = D (x / h(r), y / h(r), 1);
-        valid (B, H, W) bool: r < 1, h(r) > 0 and inside the image's inscribed ellipse (as
-        ``Camera.from_learned(...).valid_mask()``; ``ellipse=False`` drops that test, for
-        rectangular images); no gradient flows through it.
-    """
-    if depth.dim() == 4:
-        depth = depth[:, 0]
-    B, H, W = depth.shape
-    dt, dev = depth.dtype, depth.device
-    cx, cy = (W - 1) / 2.0, (H - 1) / 2.0
-    u = torch.arange(W, dtype=dt, device=dev)
-    v = torch.arange(H, dtype=dt, device=dev)
-    col = lambda t: t.to(dt).reshape(B, 1, 1)  # noqa: E731
-    x = col(params["ox"]) + col(params["sx"]) * ((u - cx) / cx).reshape(1, 1, W)
-    y = col(params["oy"]) + col(params["sy"]) * ((v - cy) / cy).reshape(1, H, 1)
-    x, y = torch.broadcast_tensors(x, y)
-    r = torch.sqrt(x * x + y * y)
-    a, b = learned_profile(params["slopes"].to(dt), params["widths"].to(dt))
-    h = (a[:, None, None, :] * r[..., None] + b[:, None, None, :]).amin(dim=-1).clamp(0.0, 1.0)
-    # inside the image's inscribed ellipse (Depth360's mask), r < 1 and h > 0
-    nu = ((u - cx) / cx).reshape(1, 1, W)
-    nv = ((v - cy) / cy).reshape(1, H, 1)
-    valid = (r < 1.0) & (h > 0)
-    if ellipse:
-        valid = valid & (nu * nu + nv * nv <= 1.0 + 1e-12)
-    hs = torch.where(valid, h, torch.ones_like(h))
-    pts = torch.stack([x / hs, y / hs, torch.ones_like(x)], dim=-1) * depth[..., None]
-    return pts, valid.detach()
-
-
 # ----------------------------------------------------------------------------
 
 
@@ -326,7 +289,9 @@ class Camera:
         ``drops`` (the height drops dh_k, summing to 1) to build it from the drops instead
         (c_k = dh_k / w_k must not decrease: h must be concave).
         """
-        f = lambda t: t.detach().cpu().double().tolist() if isinstance(t, torch.Tensor) else t  # noqa: E731
+        def f(t) -> Any:  # a tensor as floats (a list, or one float), anything else as it is
+            return t.detach().cpu().double().tolist() if isinstance(t, torch.Tensor) else t
+
         widths = list(f(widths))
         if slopes is None:
             if drops is None:

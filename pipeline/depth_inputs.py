@@ -11,7 +11,8 @@ import numpy as np
 
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
-from exaug.pipeline.stores import DepthStore, EpisodeStore, ReplayStore
+from exaug.pipeline.render_defaults import FLYING_RATIO, FLYING_REL_JUMP
+from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DepthStore, EpisodeStore, ReplayStore
 
 #: Back-projection params shared by the clouds and render stages.
 BACKPROJECT_PARAMS: dict[str, Field] = {
@@ -19,10 +20,10 @@ BACKPROJECT_PARAMS: dict[str, Field] = {
     "depth_scale": Field("float", check=lambda x: None if x > 0 else f"a positive number, got {x!r}"),
     # backproject.flying_pixels: a pixel whose depth jumps by more than rel_jump of its own
     # depth from a neighbour, ratio times more than on its other side, is a flying pixel
-    "flying_rel_jump": Field("float", default=0.05),
-    "flying_ratio": Field("float", default=3.0),
+    "flying_rel_jump": Field("float", default=FLYING_REL_JUMP),
+    "flying_ratio": Field("float", default=FLYING_RATIO),
     # partitioning: frames per partition (= frames per zarr shard of the outputs)
-    "block_frames": Field("int", default=256, check=lambda x: None if x > 0 else "a positive integer"),
+    "block_frames": Field("int", default=DEFAULT_SHARD_FRAMES, check=lambda x: None if x > 0 else "a positive integer"),
 }
 
 

@@ -21,6 +21,8 @@ import math
 import numpy as np
 import torch
 
+from exaug.pipeline.planar import wrap_angle
+
 __all__ = [
     "BODY_FROM_OPTICAL",
     "OPTICAL_FROM_BODY",
@@ -99,12 +101,6 @@ def _swap_last2(x):
 
 # ----------------------------------------------------------------------------
 # Rotations
-
-
-def wrap_angle(a):
-    """Wrap angles (rad) to [-pi, pi)."""
-    a = _as_array(a)
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def _axis_rotation(angle, axis: int):

@@ -188,7 +188,7 @@ class Stage:
     stores inside :meth:`process`, never hold open handles or rely on globals.
     """
 
-    name: ClassVar[str] = "stage"
+    name: str = "stage"  # a class's; a JobOutput names itself per instance
     version: ClassVar[str] = "1"
     PARAMS: ClassVar[dict[str, Field]] = {}
     #: Frames per partition of the frame-range stages (``--partition-frames``; None = the stage's

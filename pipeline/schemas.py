@@ -67,8 +67,11 @@ MIN_V_MAX = 1e-3
 
 
 def pair_window(attrs: dict) -> int | None:
-    """N_p of a store: its ``pair_window`` attribute, else the default of its format (None: unknown)."""
-    pw = attrs.get("pair_window") or DEFAULT_PAIR_WINDOW.get(str(attrs.get("format")))
+    """N_p of a store: its ``pair_window`` attribute, else the default of its format, else of its
+    dataset's name (a shard of GS data in another format; None: unknown).  The one fallback: the
+    clouds stage sizes its clouds with it and the trainer pairs frames with it."""
+    pw = (attrs.get("pair_window") or DEFAULT_PAIR_WINDOW.get(str(attrs.get("format")))
+          or DEFAULT_PAIR_WINDOW.get(str(attrs.get("dataset"))))
     return int(pw) if pw else None
 
 

@@ -24,9 +24,8 @@ def shard_attrs(stage: Stage, es, ds, cs, camera: dict, camera_name: str | None,
     """The attributes of an ``exaug.shard/1`` store written by ``stage`` from episode store ``es``,
     depth store ``ds`` and clouds store ``cs`` for target ``camera``; ``extra`` adds or overrides keys
     (the render stage's splatting ``method``, the truth-render stage's ``views``)."""
-    truth = truth_folder(es)
-    if truth is not None:  # relative to the shard's folder, as the episode store's is to its own
-        truth = os.path.relpath(truth, stage.out.parent.resolve())
+    folder = truth_folder(es)  # relative to the shard's folder, as the episode store's is to its own
+    truth = None if folder is None else os.path.relpath(folder, stage.out.parent.resolve())
     attrs = {
         "camera": camera,
         "camera_name": camera_name or camera.get("name"),

@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from exaug.pipeline.render_defaults import FLYING_RATIO, FLYING_REL_JUMP
+
 SOURCE = Path(__file__).with_name("splat_kernel.c")
 #: Every flag of every build.  -ffp-contract=off: no fused multiply-add anywhere (the definition's
 #: arithmetic is the written one); no fast-math; -fno-math-errno and -fno-trapping-math change no
@@ -379,7 +381,7 @@ def _cloud_args(depth, rgb, dirs, origin, ray_ok, flying, rel_jump, ratio, sky_d
             float(sky_depth) if sky_depth is not None else 0.0]
 
 
-def cloud_cpu(depth, rgb, dirs, origin, ray_ok, *, flying: bool = True, rel_jump: float = 0.05, ratio: float = 3.0,
+def cloud_cpu(depth, rgb, dirs, origin, ray_ok, *, flying: bool = True, rel_jump: float = FLYING_REL_JUMP, ratio: float = FLYING_RATIO,
               sky_depth: float | None = None, variant: str | None = None):
     """``backproject.colored_cloud`` on the kernel: depth (B, H, W) float32 [m], rgb (B, H, W, 3)
     uint8, the source's rays (:func:`rays_cpu`: dirs (H, W, 3), origin (3,), ok (H, W)) -> points
@@ -415,7 +417,7 @@ def lens_keys_cpu(points, ok, lens, variant: str | None = None):
 
 def synth_cpu(depth, rgb, source, lenses, height: int, width: int, paper: bool, fill: bool, max_fill_distance: int,
               fill_min_neighbours: int, visibility_radius: int = 0, visibility_factor: float = 1.0, *,
-              flying: bool = True, rel_jump: float = 0.05, ratio: float = 3.0, sky_depth: float | None = None,
+              flying: bool = True, rel_jump: float = FLYING_REL_JUMP, ratio: float = FLYING_RATIO, sky_depth: float | None = None,
               variant: str | None = None):
     """The render stage's whole synthesis, one frame at a time while it is in cache: the source
     camera's rays (:func:`rays_cpu`), the back-projection, then per target lens its projection,

@@ -213,7 +213,7 @@ class ShardFileReader:
         if lay is None or lay[1] != 1:
             return None
         per, _chunk, dtype, sep, blosc = lay
-        return cls(store, name, array, per, dtype, sep, blosc is not None, files)
+        return cls(Path(store), name, array, per, dtype, sep, blosc is not None, files)
 
     def _damaged(self, rel: str, what: str) -> StoreError:
         return StoreError(f"{self.store}: damaged store: array {self.name}: chunk file {rel} {what}; "
@@ -440,6 +440,11 @@ class ReplayStore:
     """
 
     SCHEMA: str | None = None
+    # zarr types a group's members as arrays or groups alike: the schema says data[key] and
+    # meta[key] are arrays, and the subclasses' groups (clouds) hold arrays.
+    root: Any
+    data: Any
+    meta: Any
 
     def __init__(self, path: str | Path, require_finished: bool = True):
         self.path = Path(path)
@@ -456,7 +461,7 @@ class ReplayStore:
                 self.root = zarr.open_group(str(self.path), mode="r", use_consolidated=True)
         except Exception as e:  # noqa: BLE001 - zarr raises several kinds here
             raise StoreError(f"{self.path}: cannot open the store: {e}") from None
-        self.attrs = dict(self.root.attrs)
+        self.attrs: dict[str, Any] = dict(self.root.attrs)
         schema = self.attrs.get("schema")
         if self.SCHEMA is not None and schema != self.SCHEMA:
             raise StoreError(f"{self.path}: store schema is {schema!r}, expected {self.SCHEMA!r}")
@@ -506,7 +511,7 @@ def shard_layout(arr: zarr.Array, folder: Path):
     ``sharding_indexed`` codec over the first axis, ``bytes`` then optionally ``blosc``, the index at
     the end with its crc32c, a local folder); None for any other."""
     try:
-        meta = arr.metadata.to_dict()
+        meta: Any = arr.metadata.to_dict()  # zarr.json's mapping (JSON values, read by key below)
         (codec,) = meta["codecs"]
         cfg = codec["configuration"]
         inner = tuple(cfg["chunk_shape"])

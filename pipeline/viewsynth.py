@@ -19,6 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.render_defaults import (
+    FILL_MIN_NEIGHBOURS,
+    FLYING_RATIO,
+    FLYING_REL_JUMP,
+    MAX_FILL_DISTANCE,
+    VISIBILITY_RADIUS,
+    VISIBILITY_TOL,
+)
+
 
 def target_lenses(camera):
     """[(lens camera, (H, W) bool tensor mask of the pixels it owns)] of a target camera.
@@ -64,8 +73,8 @@ def lens_keys(points, ok, lens):
 
 
 def render_frames(points, colors, valid, camera, method: str = "paper", fill_holes: bool = True,
-                  max_fill_distance: int = 8, fill_min_neighbours: int = 2, lenses=None,
-                  visibility_radius: int = 3, visibility_tol: float = 0.2):
+                  max_fill_distance: int = MAX_FILL_DISTANCE, fill_min_neighbours: int = FILL_MIN_NEIGHBOURS, lenses=None,
+                  visibility_radius: int = VISIBILITY_RADIUS, visibility_tol: float = VISIBILITY_TOL):
     """Render robot-frame clouds into a target camera.
 
     Args:
@@ -108,9 +117,9 @@ def render_frames(points, colors, valid, camera, method: str = "paper", fill_hol
 
 
 def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bool = True,
-               max_fill_distance: int = 8, fill_min_neighbours: int = 2, lenses=None, visibility_radius: int = 3,
-               visibility_tol: float = 0.2, *, sky_depth: float | None = None, remove_flying: bool = True,
-               rel_jump: float = 0.05, ratio: float = 3.0, backend: str = "auto"):
+               max_fill_distance: int = MAX_FILL_DISTANCE, fill_min_neighbours: int = FILL_MIN_NEIGHBOURS, lenses=None, visibility_radius: int = VISIBILITY_RADIUS,
+               visibility_tol: float = VISIBILITY_TOL, *, sky_depth: float | None = None, remove_flying: bool = True,
+               rel_jump: float = FLYING_REL_JUMP, ratio: float = FLYING_RATIO, backend: str = "auto"):
     """The render stage's per-frame work: source depth and image -> target images.
 
     ``backproject.colored_cloud`` (flying-pixel mask, ``sky_depth``) through the ``source`` camera,
@@ -216,8 +225,8 @@ def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
 
 
 def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, method: str = "paper",
-                 max_fill_distance: int = 8, fill_min_neighbours: int = 2, visibility_radius: int = 3,
-                 visibility_tol: float = 0.2, sky: bool = True, rel_jump: float = 0.05, ratio: float = 3.0,
+                 max_fill_distance: int = MAX_FILL_DISTANCE, fill_min_neighbours: int = FILL_MIN_NEIGHBOURS, visibility_radius: int = VISIBILITY_RADIUS,
+                 visibility_tol: float = VISIBILITY_TOL, sky: bool = True, rel_jump: float = FLYING_REL_JUMP, ratio: float = FLYING_RATIO,
                  batch: int = 16, device: str = "cpu", offsets: np.ndarray | None = None):
     """Frames [a, b) of episode store ``es`` rendered into ``target`` from depth store ``ds``
     (metres = stored value * ``scale``): the render stage's work on a partition.

@@ -24,19 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from exaug.pipeline.planar import integrate_unicycle
 from exaug.sim.robot import SimRobot
 from exaug.sim.world import SimWorld
 
 
 def unicycle(x: float, y: float, yaw: float, v: float, w: float, dt: float) -> tuple[float, float, float]:
-    """Exact arc integration of (v, ω) for ``dt`` s from (x, y, yaw)."""
-    if abs(w) > 1e-9:
-        x2 = x + v / w * (math.sin(yaw + w * dt) - math.sin(yaw))
-        y2 = y - v / w * (math.cos(yaw + w * dt) - math.cos(yaw))
-    else:
-        x2 = x + v * dt * math.cos(yaw)
-        y2 = y + v * dt * math.sin(yaw)
-    return x2, y2, yaw + w * dt
+    """Exact arc integration of (v, ω) for ``dt`` s from (x, y, yaw) (pipeline.planar)."""
+    x2, y2, yaw2 = integrate_unicycle(np.array([[v, w]], np.float64), dt, start=(x, y, yaw))[0]
+    return float(x2), float(y2), float(yaw2)
 
 
 @dataclass

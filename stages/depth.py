@@ -366,21 +366,15 @@ def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, f
         if kitti_root is not None:
             params["kitti_root"] = str(kitti_root)
         stage = depth_stage(episodes, out, estimator, ck, scale, params)
-        stage.device = _device(device)
+        from exaug.pipeline.devices import resolve_device  # torch: only once the command runs
+
+        stage.device = str(resolve_device(device))
         outcome = run_stage(stage, make_executor(workers), on_error=on_error, overwrite=overwrite)
         click.echo(summary_table([outcome]))
         d = outcome.report.get("depth", {})
         click.echo(f"metric: {d.get('metric')}  scale: {d.get('scale_source')}")
 
     run()
-
-
-def _device(name: str) -> str:
-    if name == "auto":
-        import torch
-
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
 
 
 def bench(run_out: str | Path = "out/demo", **kw) -> dict:

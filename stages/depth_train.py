@@ -28,6 +28,7 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
     import torch
 
     from exaug.depthnet.train import CHECKPOINT, TrainConfig, Trainer
+    from exaug.pipeline.devices import resolve_device
     from exaug.pipeline.errors import StageError
     from exaug.pipeline.runner import JobOutput, claim_output
     from exaug.pipeline.stores import EpisodeStore
@@ -41,7 +42,7 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
     h, w = first.data["rgb"].shape[1:3]
     cfg = TrainConfig(episodes=[str(Path(p).resolve()) for p in episodes], width=int(w), height=int(h),
                       **{k: v for k, v in options.items() if v is not None})
-    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    dev = str(resolve_device(device))
     import time
 
     # What the caller asked for must match a resumed checkpoint (a stale preset run is refused).

@@ -90,7 +90,7 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
             samples.append((worlds[e], poses[i]))
         for cname, cam in cams:
             lenses = target_lenses(cam)
-            acc = {m: [] for m in methods}
+            acc: dict[str, list] = {m: [] for m in methods}
             for world, pose in samples:
                 res = synthesise(world, src_cam, cam, pose, methods, lenses)
                 true_rgb, true_valid = res["true"]

@@ -331,13 +331,13 @@ class IngestStage(Stage):
                            "camera_steps": used[0][1].extra.get("ops") if used else None},
         }
         # zarr only here (the parent's finalize): workers that only decode need not import it
-        from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter
+        from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, EPISODES_SCHEMA, StoreWriter
 
         w = StoreWriter(final, EPISODES_SCHEMA, attrs)
         rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True)
         depth = w.appender("data/depth_true", (n_total, H, W), np.float16, per_frame=True) if has_truth else None
         cols = {name: [] for name in SERIES}
-        block = 256
+        block = DEFAULT_SHARD_FRAMES  # frames copied at a time: one zarr shard
         for k, r in used:
             part = parts[k]
             rows_all = np.load(part / RGB_FILE, mmap_mode="r")

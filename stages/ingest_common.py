@@ -29,6 +29,7 @@ import numpy as np
 
 from exaug.pipeline.errors import InputError
 from exaug.pipeline.manifests import MAX_CAMERA_PIXELS
+from exaug.pipeline.planar import wrap_angle
 
 JPEG_SOI = b"\xff\xd8"
 JPEG_EOI = b"\xff\xd9"
@@ -443,11 +444,6 @@ def check_projection(p: np.ndarray, path: Path, key: str, frames: int) -> None:
 
 # ----------------------------------------------------------------------------
 # Planar motion
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def step_motion(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

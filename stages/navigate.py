@@ -428,7 +428,7 @@ def bench() -> dict:
     sim = Simulator(sw, robot, image_size=(128, 128), dt=st.dt)
     nav = Navigator(pol, topomap, Conditioning.of_robot(robot.to_json(), 0.5))
     sim.reset(tuple(topomap.node_pose[0]))
-    times = {"render": [], "policy_nav": [], "sim_step": []}
+    times: dict[str, list[float]] = {"render": [], "policy_nav": [], "sim_step": []}
     for _ in range(30):
         a = time.perf_counter()
         img = sim.observe()

@@ -45,6 +45,12 @@ from exaug.pipeline.depth_inputs import (
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.layout import SHARDS_DIR
 from exaug.pipeline.manifests import Field
+from exaug.pipeline.render_defaults import (
+    FILL_MIN_NEIGHBOURS,
+    MAX_FILL_DISTANCE,
+    VISIBILITY_RADIUS,
+    VISIBILITY_TOL,
+)
 from exaug.pipeline.runner import PartResult, Stage
 from exaug.pipeline.shard_writer import shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore
@@ -56,11 +62,11 @@ from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lense
 RENDER_PARAMS: dict[str, Field] = {
     "method": Field("choice", default="paper", choices=("paper", "nearest")),
     # hole fill (pipeline.splat.fill_holes): reach in px, and how many directions must agree
-    "max_fill_distance": Field("int", default=8),
-    "fill_min_neighbours": Field("int", default=2),
+    "max_fill_distance": Field("int", default=MAX_FILL_DISTANCE),
+    "fill_min_neighbours": Field("int", default=FILL_MIN_NEIGHBOURS),
     # the paper variant's see-through test (pipeline.splat step 2b); radius 0 = off
-    "visibility_radius": Field("int", default=3, check=lambda x: None if x >= 0 else "an integer >= 0"),
-    "visibility_tol": Field("float", default=0.2, check=lambda x: None if x >= 0 else "a number >= 0"),
+    "visibility_radius": Field("int", default=VISIBILITY_RADIUS, check=lambda x: None if x >= 0 else "an integer >= 0"),
+    "visibility_tol": Field("float", default=VISIBILITY_TOL, check=lambda x: None if x >= 0 else "a number >= 0"),
     # rays that hit nothing (NaN depth inside the lens: the sky of ground-truth depth)
     # are splatted at backproject.SKY_DEPTH behind everything
     "sky": Field("bool", default=True),

@@ -25,10 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
-from exaug.pipeline.depth_inputs import episode_segments, frame_partitions, open_inputs, partition_range
+from exaug.pipeline.depth_inputs import (
+    BACKPROJECT_PARAMS,
+    episode_segments,
+    frame_partitions,
+    open_inputs,
+    partition_range,
+)
 from exaug.pipeline.errors import StageError, StoreError
-from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import PartResult, Stage
+from exaug.pipeline.schemas import pair_window
 from exaug.pipeline.shard_writer import shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore, store_height_band
 from exaug.pipeline.truth import GROUND_Z, episode_truth
@@ -71,7 +77,7 @@ class TruthViewStage(Stage):
 
     name = "truth-render"
     version = "1"
-    PARAMS = {"block_frames": Field("int", default=256, check=lambda x: None if x > 0 else "a positive integer")}
+    PARAMS = {"block_frames": BACKPROJECT_PARAMS["block_frames"]}  # render's partitioning
 
     def _camera(self):
         from exaug.pipeline.cameras import Camera
@@ -128,7 +134,7 @@ class TruthViewStage(Stage):
         radii = [float(r) for r in self.config.get("radii") or []]
         if not radii:
             return {}
-        window = int(es.attrs.get("pair_window") or 1)
+        window = pair_window(es.attrs) or 1  # N_p of the store, else of its format
         band = store_height_band(cs)  # the band its clouds were cut to
         heights = tuple(float(h) for h in np.linspace(float(band[0]), float(band[1]), 3))
         frames = np.zeros(len(radii))

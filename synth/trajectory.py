@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from exaug.pipeline.planar import wrap_angle
+
 
 @dataclass
 class Route:
@@ -135,10 +137,6 @@ class Drive:
     accel: np.ndarray  # (T,) forward acceleration m/s^2 (from the measured speed)
 
 
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def drive(route: Route, frames: int, rate: float, v_nom: float, v_max: float, w_max: float,
           rng: np.random.Generator, lookahead: float, weave: float, a_max: float = 0.8,
           a_lat: float = 1.0, tau_v: float = 0.25, tau_w: float = 0.15, dt: float = 0.01) -> Drive:
@@ -182,7 +180,7 @@ def drive(route: Route, frames: int, rate: float, v_nom: float, v_max: float, w_
                 v_want = min(v_want, math.sqrt(a_lat / kmax), 0.85 * w_max / kmax)
             v_want = min(v_want, v_max)
             v_cmd = float(np.clip(v_want, v_cmd - a_max * cmd_period, v_cmd + a_max * cmd_period))
-            alpha = _wrap(math.atan2(ty_ - y, tx_ - x) - th)
+            alpha = wrap_angle(math.atan2(ty_ - y, tx_ - x) - th)
             ld = math.hypot(tx_ - x, ty_ - y)
             w_cmd = float(np.clip(2.0 * max(v, 0.05) * math.sin(alpha) / max(ld, 1e-3), -w_max, w_max))
         poses[k] = (x, y, th)
@@ -212,6 +210,6 @@ def drive(route: Route, frames: int, rate: float, v_nom: float, v_max: float, w_
         vel[i, 1] = (P[b, 2] - P[a, 2]) / span
     accel = np.gradient(vel[:, 0], dtf) if frames > 1 else np.zeros(frames)
     pose = P[:frames].copy()
-    pose[:, 2] = _wrap(pose[:, 2])
+    pose[:, 2] = wrap_angle(pose[:, 2])
     dense = poses[: ks[frames - 1] + 1]
     return Drive(times[:frames], pose, vel, C[:frames].copy(), dense, accel)

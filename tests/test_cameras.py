@@ -10,7 +10,7 @@ import torch
 import yaml
 
 from exaug.pipeline import geometry as geo
-from exaug.pipeline.cameras import Camera, backproject, backproject_depth
+from exaug.pipeline.cameras import Camera, backproject
 from exaug.pipeline.manifests import ManifestError, load_camera
 
 MANIFESTS = Path(__file__).resolve().parents[1] / "manifests" / "cameras"
@@ -374,36 +374,6 @@ def _learned_params(B=2):
         "sx": torch.tensor([0.8, 0.6], dtype=torch.float64), "sy": torch.tensor([0.5, 0.7], dtype=torch.float64),
         "ox": torch.tensor([0.02, -0.05], dtype=torch.float64), "oy": torch.tensor([-0.01, 0.03], dtype=torch.float64),
     }
-
-
-def test_learned_backproject_depth_matches_camera_and_is_differentiable():
-    params = _learned_params()
-    for v in params.values():
-        v.requires_grad_(True)
-    depth = torch.rand(2, 1, 24, 40, dtype=torch.float64) * 5 + 1
-    pts, valid = backproject_depth(depth, params)
-    assert pts.shape == (2, 24, 40, 3)
-    pts[valid].sum().backward()
-    assert all(torch.isfinite(v.grad).all() and v.grad.abs().sum() > 0 for v in params.values())
-    for i in range(2):
-        c = Camera.from_learned(params["slopes"][i], params["widths"][i], params["sx"][i], params["sy"][i],
-                                params["ox"][i], params["oy"][i], width=40, height=24)
-        rays, ok = c.unproject(c.pixel_grid())
-        m = valid[i] & ok
-        assert m.float().mean() > 0.5
-        ref = rays / rays[..., 2:] * depth[i, 0, ..., None]
-        assert torch.allclose(pts[i].detach()[m], ref[m], atol=1e-9)
-        # the same camera from the height drops (the other parameterisation of the head)
-        a, b = c._lines
-        knots = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(params["widths"][i].detach(), 0)])
-        h = (a[None] * knots[:, None] + b[None]).amin(-1).clamp(0, 1)
-        c2 = Camera.from_learned(None, params["widths"][i], params["sx"][i], params["sy"][i], params["ox"][i],
-                                 params["oy"][i], width=40, height=24, drops=h[:-1] - h[1:])
-        r2, ok2 = c2.unproject(c2.pixel_grid())
-        assert torch.equal(ok2, ok) and torch.allclose(r2[ok], rays[ok], atol=1e-9)
-        # forward projection (closed form) inverts the back-projection
-        uv, okp = c.project(pts[i].detach(), in_image=False)
-        assert (uv - c.pixel_grid())[m & okp].norm(dim=-1).max() < 1e-6 and okp[m].all()
 
 
 # ---------------------------------------------------------------------------- dtypes and devices

@@ -19,8 +19,9 @@ from exaug.depthnet.camera import (
 from exaug.depthnet.decoder import DepthDecoderLearnedCamera, disp_to_depth
 from exaug.depthnet.losses import SSIM, min_reprojection_loss
 from exaug.depthnet.metrics import DepthEvaluator, compute_errors, depth_quality, run_pairs
-from exaug.depthnet.official import WeightsError, load_official, save_official_layout
+from exaug.depthnet.official import DEPTH_FILE, ENCODER_FILE, WeightsError, load_official
 from exaug.depthnet.resnet import ResnetEncoder
+from exaug.pipeline.checkpoints import save_torch
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import validate_camera
 from exaug.pipeline.runner import run_stage
@@ -29,6 +30,17 @@ from exaug.pipeline.stores import EPISODES_SCHEMA, DepthStore, StoreWriter
 torch.set_num_threads(1)
 
 W, H = 96, 64  # the smallest sizes whose /32 feature maps can be reflection-padded
+
+
+
+def save_official_layout(encoder: ResnetEncoder, decoder: DepthDecoderLearnedCamera, folder: str | Path,
+                         height: int = 128, width: int = 416) -> None:
+    """Write a pair of files in the released layout (the authors' depth network's two files)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    enc_state = dict(encoder.state_dict(), height=height, width=width, use_stereo=False)
+    save_torch(enc_state, folder / ENCODER_FILE)
+    save_torch(decoder.state_dict(), folder / DEPTH_FILE)
 
 
 def make_episode_store(path: Path, n_eps=2, frames=8, w=W, h=H, truth=True, camera=None, fmt="recon",

@@ -11,7 +11,6 @@ from exaug.navigation.navigator import (
     NavSettings,
     candidate_nodes,
     conditioning_warnings,
-    integrate,
     localise,
     localise_confirmed,
     safety,
@@ -212,10 +211,15 @@ def test_a_damaged_map_folder_is_refused_naming_the_file_and_the_node(tmp_path):
         assert str(folder) in str(e.value)
 
 
-def test_integrate_matches_the_trainer():
+def test_the_one_integrator_is_the_same_in_numpy_and_torch_and_from_a_start_pose():
+    """The policy integrates its commands in torch, the simulator in numpy: the same poses."""
     import torch
 
-    from exaug.trainer.geometry import integrate_unicycle
+    from exaug.pipeline.geometry import se2_compose
+    from exaug.pipeline.planar import integrate_unicycle
 
     vel = np.random.default_rng(1).uniform(-1, 1, (3, 8, 2))
-    np.testing.assert_allclose(integrate(vel, 0.5), integrate_unicycle(torch.tensor(vel), 0.5).numpy(), atol=1e-12)
+    np.testing.assert_array_equal(integrate_unicycle(vel, 0.5), integrate_unicycle(torch.tensor(vel), 0.5).numpy())
+    start = np.array([1.0, -2.0, 0.7])
+    np.testing.assert_allclose(integrate_unicycle(vel[0], 0.5, start=start),
+                               se2_compose(start, integrate_unicycle(vel[0], 0.5)), atol=1e-12)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from exaug.trainer.geometry import integrate_unicycle, points_in_waypoint_frames, relative_pose
+from exaug.trainer.geometry import integrate_unicycle, relative_pose
 from exaug.trainer.objective import j_diff, j_geo, j_imitation, j_pose, j_trav, objective, traversability_gt
 
 T = torch.tensor
@@ -33,16 +33,6 @@ def test_j_pose_yaw_has_no_jump_at_pi():
     goal = T([[0.0, 0.0, math.pi - 0.01], [0.0, 0.0, -(math.pi - 0.01)]])
     v = j_pose(wp, goal, reduction="none")
     assert v[0].item() == pytest.approx(v[1].item()) == pytest.approx(2 - 2 * math.cos(math.pi - 0.01))
-
-
-def test_points_move_into_the_waypoint_frame():
-    # Waypoint at (1, 0) facing +y (yaw pi/2).  The point (1, 0.2) is 0.2 m straight ahead of it:
-    # (0.2, 0) in its frame.  The origin is 1 m along -x of I_c, which is the waypoint's left:
-    # rotate (-1, 0) by -pi/2 -> (0, 1).
-    wp = T([[[1.0, 0.0, math.pi / 2]]])
-    pts = T([[[1.0, 0.2, 0.4], [0.0, 0.0, 0.3]]])
-    q = points_in_waypoint_frames(pts, wp)[0, 0]
-    assert q.tolist() == [pytest.approx([0.2, 0.0, 0.4], abs=1e-6), pytest.approx([0.0, 1.0, 0.3], abs=1e-6)]
 
 
 def _geo_example():

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from splat_reference import splat_reference
 
-from exaug.pipeline.splat import fill_holes, splat, splat_reference
+from exaug.pipeline.splat import fill_holes, splat
 
 
 def grid_uv(h, w, B=1):

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from exaug.pipeline.devices import resolve_device
 from exaug.trainer.dataset import ShardDataset, collate
 from exaug.trainer.synthetic import write_synthetic_shard
 from exaug.trainer.train import build_policy, loss_terms, resolve_config
@@ -66,7 +67,7 @@ def bench(shards=None, workers: int = 2, batch_size: int = 32, device: str | Non
     """Named figures: ``reader_samples_per_s`` (``workers`` workers, uncached per-frame reads),
     ``reader_cached_samples_per_s`` (images held in the worker cache), ``train_steps_per_s`` at
     128x128 and batch 32 on ``device`` (default cuda if available), and the settings used."""
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    device = str(resolve_device(device))
     with tempfile.TemporaryDirectory() as tmp:
         if shards is None:
             shards = [write_synthetic_shard(Path(tmp) / "bench.zarr", episodes=4, frames=150, size=(128, 128),

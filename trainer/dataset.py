@@ -43,7 +43,7 @@ from torch.utils.data import Dataset
 
 from exaug.pipeline.errors import InputError, StoreError
 from exaug.pipeline.stores import (
-    DEFAULT_PAIR_WINDOW,
+    DEFAULT_SHARD_FRAMES,
     ShardFileReader,
     ShardStore,
     jgeo_reach,
@@ -52,9 +52,8 @@ from exaug.pipeline.stores import (
     trainer_v_max,
 )
 from exaug.trainer.geometry import relative_pose
+from exaug.trainer.loading import resize_to_input
 
-#: Frames per cached block when a store's image array is not sharded (the writers' shard size).
-DEFAULT_BLOCK_FRAMES = 256
 REQUIRED_KEYS = ("data/image", "data/time", "data/pose", "data/vel", "clouds/points", "clouds/weights",
                  "clouds/offsets")
 
@@ -145,7 +144,7 @@ class _SourceIndex:
         self.rate = float(store.attrs.get("rate") or 0)
         if not self.rate > 0:
             raise InputError(src.path, "a positive 'rate' attribute (Hz) in the shard store")
-        pw = src.pair_window or pair_window(store.attrs) or DEFAULT_PAIR_WINDOW.get(self.dataset)
+        pw = src.pair_window or pair_window(store.attrs)
         if not pw or int(pw) < 1:
             raise InputError(src.path, f"a pair window (N_p) for dataset {self.dataset!r}: set 'pair_window'")
         self.pair_window = int(pw)
@@ -157,7 +156,7 @@ class _SourceIndex:
         self.episode_ends = store.episode_ends
         self.image_shape = tuple(store.data["image"].shape[1:])
         shards = getattr(store.data["image"], "shards", None)
-        self.block = int(shards[0]) if shards else DEFAULT_BLOCK_FRAMES
+        self.block = int(shards[0]) if shards else DEFAULT_SHARD_FRAMES  # the writers' shard size
         n = store.n_frames
         if len(self.pose) != n or len(self.time) != n or len(store.cloud_offsets) != n + 1:
             raise InputError(src.path, f"per-frame arrays of {n} frames (episode_ends) and {n + 1} cloud offsets")
@@ -260,9 +259,10 @@ class ShardDataset(Dataset):
         h, wd = self.index[0].image_shape[:2]
         if isinstance(image_size, (int, np.integer)) and not isinstance(image_size, bool):
             hh = int(image_size)
-            self.image_size = (max(8, int(round(hh * wd / h / 8)) * 8), hh)
+            self.image_size: tuple[int, int] = (max(8, int(round(hh * wd / h / 8)) * 8), hh)
         else:
-            self.image_size = tuple(int(x) for x in image_size) if image_size else (wd, h)
+            iw, ih = (int(x) for x in image_size) if image_size else (wd, h)
+            self.image_size = (iw, ih)
         self.radius_range, self.w_limit_range = tuple(radius_range), tuple(w_limit_range)
         self.radius, self.w_limit = radius, w_limit
         largest = float(radius) if radius is not None else float(self.radius_range[1])
@@ -284,7 +284,7 @@ class ShardDataset(Dataset):
         # Whole-block reads pay off only when every block stays cached; otherwise random
         # access would decode a block of frames to use one.
         self._block_reads = sum(len(ix.pose) * int(np.prod(ix.image_shape)) for ix in self.index) <= self.cache_bytes
-        self._worker_state = None
+        self._worker_state: dict | None = None
 
     # -- per-process lazy state (zarr handles are never pickled) -----------------------------
     def __getstate__(self):
@@ -330,9 +330,7 @@ class ShardDataset(Dataset):
         return self._resize(block[frame - b * ix.block])
 
     def _resize(self, img: np.ndarray) -> np.ndarray:
-        if img.shape[:2] != (self.image_size[1], self.image_size[0]):
-            img = cv2.resize(img, self.image_size, interpolation=cv2.INTER_AREA)
-        return img
+        return resize_to_input(img, self.image_size)
 
     def __len__(self) -> int:
         return self.length
@@ -361,7 +359,8 @@ class ShardDataset(Dataset):
         if self.radius_trav_extra is not None:
             lo, hi = self.radius_trav_extra
             rt = max(r, min(r + lo + e * (hi - lo), ix.cover))
-        off = bool(u < self.offpath) and abs(float(ix.offpath[c, 1])) + max(r, rt) <= ix.cover + 1e-9
+        off = (bool(u < self.offpath) and ix.offpath is not None
+               and abs(float(ix.offpath[c, 1])) + max(r, rt) <= ix.cover + 1e-9)
         return off, (rt if self.radius_trav_extra is not None else None)
 
     def _offpath_image(self, s: int, frame: int) -> np.ndarray:
@@ -412,7 +411,7 @@ class ShardDataset(Dataset):
         pts, wts, off = st["clouds"][s]
         p, q = int(off[c]), int(off[c + 1])
         cp, cw = pts[p:q], wts[p:q]
-        o = ix.offpath[c] if use_off else np.zeros(3)
+        o = ix.offpath[c] if use_off and ix.offpath is not None else np.zeros(3)
         if use_off:
             goal, cp = relabel_offpath(o, goal, cp)
         if len(cp) > self.max_points:

@@ -9,7 +9,9 @@ and nothing of training: importing it imports no trainer, optimiser or stage.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -25,7 +27,15 @@ CHECKPOINTS_DIR = "checkpoints"
 LATEST_FILE = "latest.pt"
 
 
-def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
+def resize_to_input(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """An image (H, W, ...) at the policy's input ``size`` (w, h) (None: as it is): cv2 INTER_AREA,
+    the one resize of every policy input, training samples and the navigator's frames alike."""
+    if size is not None and (image.shape[1], image.shape[0]) != tuple(size):
+        image = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
+    return image
+
+
+def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy | DVMPCPolicy, dict]:
     """The trained policy of a run folder (``model.pt``, else the latest checkpoint) and its config."""
     run_dir = Path(run_dir)
     f = run_dir / MODEL_FILE
@@ -37,7 +47,7 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
     if not isinstance(ck, dict):
         raise StageError(f"{f}: not a policy checkpoint (expected a mapping with model and policy_config, "
                          f"got {type(ck).__name__})")
-    state = ck.get("model")
+    state: Any = ck.get("model")  # the checkpoint's, whatever it holds: checked below
     if isinstance(state, dict):
         # a diverged run's weights load and run, and the robot silently stands still: refuse them
         bad = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point()

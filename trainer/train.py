@@ -80,6 +80,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from exaug.pipeline.checkpoints import load_torch, save_torch
+from exaug.pipeline.devices import resolve_device
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate, conditioning_range, coverage_mask
@@ -232,12 +233,6 @@ class _StreamSampler(Sampler):
         return sum(1 for _ in iter(self))
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def learning_key(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k not in NON_LEARNING_KEYS}
 
@@ -363,6 +358,21 @@ def build_policy(cfg: dict) -> Policy:
                   predict_trav=cfg["variant"] != "imitation", cond=str(cfg["model"].get("cond", "scales")))
 
 
+def settle_run(cfg: dict, run_dir: str | Path | None) -> Path:
+    """A resolved config's run folder (``run_dir`` overrides ``out``) and the settings that depend
+    on where and how it runs: ``threads: auto`` becomes the count, ``name`` defaults to the folder's.
+    Shared by every trainer of the project (this one, DVMPC's)."""
+    if cfg["threads"] == "auto":
+        cfg["threads"] = default_threads()
+    if run_dir is not None:
+        cfg["out"] = str(Path(run_dir).resolve())
+    if not cfg["out"]:
+        raise ManifestError(None, "out", "expected the run folder (config 'out' or run_dir=)")
+    out = Path(cfg["out"])
+    cfg["name"] = cfg["name"] or out.name
+    return out
+
+
 def is_run_folder(out: Path) -> bool:
     """True when ``out`` holds a run of this trainer (to resume or to find finished): its
     ``config.json``, written before anything else of the run, is a train config."""
@@ -386,14 +396,7 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     from exaug.pipeline.runner import JobOutput, claim_output
 
     cfg = resolve_config(config, base)
-    if cfg["threads"] == "auto":
-        cfg["threads"] = default_threads()
-    if run_dir is not None:
-        cfg["out"] = str(Path(run_dir).resolve())
-    if not cfg["out"]:
-        raise ManifestError(None, "out", "expected the run folder (config 'out' or run_dir=)")
-    out = Path(cfg["out"])
-    cfg["name"] = cfg["name"] or out.name
+    out = settle_run(cfg, run_dir)
     claim_output(JobOutput("train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
                            owns=is_run_folder), overwrite)
     out.mkdir(parents=True, exist_ok=True)
@@ -415,7 +418,7 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     B = cfg["batch_size"]
     if B % dd.world:
         raise StageError(f"{out}: batch_size {B} does not split over {dd.world} processes; use a multiple")
-    device = _device(dev_name)
+    device = resolve_device(dev_name)
     # A fixed thread count (``threads``), not the machine's: results depend on it.  Loader workers
     # take cores too; an oversubscribed OpenMP pool spins and runs several times slower than one
     # thread (measured: 1.9 s vs 0.1 s a step on 2 cores), hence the default of one.

@@ -64,9 +64,10 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 
 from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.devices import resolve_device
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.image_quality import psnr, ssim
-from exaug.pipeline.manifests import Field, ManifestError, validate
+from exaug.pipeline.manifests import Field, validate
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.dvmpc.data import SequenceDataset, free_ahead
 from exaug.trainer.dvmpc.losses import mpc_objective, predictor_loss, traversability_loss
@@ -78,11 +79,11 @@ from exaug.trainer.train import (
     _positive,
     _threads,
     compat_key,
-    default_threads,
     deterministic_run,
     loader_generator,
     resolve_paths,
     seed_worker,
+    settle_run,
     trim_metrics,
 )
 
@@ -162,12 +163,6 @@ class _Stream(Sampler):
 
     def __len__(self):
         return self.stop - self.start
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def _dataset(cfg: dict, cls, length: int, seed: int, split: str = "train"):
@@ -289,20 +284,13 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
                 progress: bool = True) -> Path:
     """Train DVMPC's three networks; returns the run folder (see the module docstring)."""
     cfg = resolve_config(config, base)
-    if cfg["threads"] == "auto":
-        cfg["threads"] = default_threads()
-    if run_dir is not None:
-        cfg["out"] = str(Path(run_dir).resolve())
-    if not cfg["out"]:
-        raise ManifestError(None, "out", "expected the run folder (config 'out' or run_dir=)")
-    out = Path(cfg["out"])
-    cfg["name"] = cfg["name"] or out.name
+    out = settle_run(cfg, run_dir)
     (out / CHECKPOINTS_DIR).mkdir(parents=True, exist_ok=True)
     summary = out / "train.json"
     if summary.is_file() and compat_key(json.loads(summary.read_text()).get("learning_key"),
                                         ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
         return out
-    device = _device(cfg["device"])
+    device = resolve_device(cfg["device"])
     # Fixed threads, deterministic kernels, seeded generators; restored when the run ends.
     with deterministic_run(cfg["seed"], cfg["threads"], device) as determinism:
         return _fit(cfg, out, device, determinism, progress)
@@ -353,8 +341,8 @@ def fidelity(model: DVMPCPolicy, cfg: dict, out: Path, device) -> dict:
         return {"samples": 0, "note": f"no held-out sequences: {e}"}
     loader = DataLoader(ds, batch_size=16, shuffle=False, collate_fn=default_collate, num_workers=0)
     n = cfg["n_steps"]
-    scores = {k: [[] for _ in range(n)] for k in ("psnr", "ssim", "psnr_copy", "ssim_copy")}
-    rows = []
+    scores: dict[str, list[list[float]]] = {k: [[] for _ in range(n)] for k in ("psnr", "ssim", "psnr_copy", "ssim_copy")}
+    rows: list = []
     with torch.inference_mode():
         for batch in loader:
             pred = model.predictor(batch["image_c"].to(device), batch["vel"].to(device), batch["dt"].to(device)).cpu()
