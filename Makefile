@@ -13,7 +13,7 @@ RUN ?= manifests/runs/demo.yaml
 CAMERA ?=
 WORKERS ?= 2
 
-.PHONY: paper setup test demo closed-loop bench scale gpu-check lint shards depth-train clean
+.PHONY: paper setup test demo closed-loop bench scale gpu-check lint typing-tree shards depth-train clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[dev,ray]'  # ray: --executor ray (18 s, ~250 MB in the venv)
+	@$(MAKE) --no-print-directory typing-tree
 	@touch $(STAMP)
 
 test: setup
@@ -85,8 +86,18 @@ scale: setup
 gpu-check: setup
 	$(BIN)/python -m exaug.gpu_check --out gpu_check.json
 
-lint: setup
+# The type check reads the package by its installed names through a tree of links (the folders
+# at the root are exaug.<name>: pyproject.toml [tool.setuptools.package-dir]), laid anew each time.
+TYPING := $(VENV)/typing
+
+typing-tree:
+	@rm -rf $(TYPING) && mkdir -p $(TYPING)/exaug
+	@for f in exaug/*.py; do ln -s ../../../$$f $(TYPING)/exaug/; done
+	@for d in $$(sed -n 's/^"exaug\.[a-z_]*" = "\([a-z_]*\)"$$/\1/p' pyproject.toml); do ln -s ../../../$$d $(TYPING)/exaug/$$d; done
+
+lint: setup typing-tree
 	$(BIN)/ruff check exaug pipeline stages trainer synth depthnet sim navigation evaluation manifests tests
+	$(BIN)/mypy
 
 clean:
 	rm -rf out bench.json gpu_check.json
