@@ -257,6 +257,10 @@ def body_clearance(sw: SimWorld, x: float, y: float, robot: SimRobot) -> float:
 
 # ----------------------------------------------------------------------------- controllers
 
+#: The controllers a closed loop runs without a trained policy (the baselines beside the
+#: navigator): the one list the closed-loop stages and their manifests name them from.
+BUILTIN_CONTROLLERS = ("replay", "random")
+
 
 class NavigatorController:
     """The navigator (Algorithm 1) around a policy: needs the camera image each step."""

@@ -32,11 +32,12 @@ from pathlib import Path
 import click
 import numpy as np
 
+from exaug.evaluation.trials import BUILTIN_CONTROLLERS
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.runner import Input, PartResult, Stage
 
-BUILTIN = ("replay", "random")
+BUILTIN = BUILTIN_CONTROLLERS  # replay, random: the harness's (evaluation.trials)
 
 
 def _settings(d: dict):

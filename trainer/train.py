@@ -87,8 +87,7 @@ from exaug.trainer.dataset import ShardDataset, ShardSource, collate, conditioni
 from exaug.trainer.loading import CHECKPOINTS_DIR, LATEST_FILE, MODEL_FILE
 from exaug.trainer.objective import DEFAULT_WEIGHTS, j_imitation, objective
 from exaug.trainer.policy import Policy, policy_inputs
-
-VARIANTS = ("full", "no-geo", "no-aug", "imitation")
+from exaug.trainer.variants import VARIANTS
 
 
 def _positive(x):
