@@ -365,6 +365,88 @@ def test_depth_train_refuses_its_input_store_and_a_folder_with_a_users_model(rec
         assert (tree(episodes), tree(mine)) == before
 
 
+def _plant_summary(path: Path, kind: str, victim: Path) -> None:
+    import os
+
+    if kind == "not-json":
+        path.write_text("garbage{")
+    elif kind == "json-list":
+        path.write_text("[1, 2]")
+    elif kind == "another-tools-json":
+        path.write_text('{"tool": "other", "epochs": 3}')
+    elif kind == "link":
+        path.symlink_to(victim)
+    elif kind == "fifo":
+        os.mkfifo(path)
+
+
+SUMMARIES = ["not-json", "json-list", "another-tools-json", "link", "fifo"]
+
+
+def config_for(trainer: str, train_config) -> Path:
+    """``train_config``'s config for ``trainer`` (DVMPC's steps are per phase)."""
+    config, shard = train_config
+    if trainer == "train":
+        return config
+    cfg = {"shards": [str(shard)], "steps": {"predictor": 1, "traversability": 1, "policy": 1}, "batch_size": 2,
+           "image_size": [16, 16], "n_steps": 2, "workers": 0, "threads": 1,
+           "model": {"width": 0.25, "levels": 1, "hidden": 8}}
+    path = config.with_name("dvmpc.yaml")
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.mark.parametrize("trainer", ["train", "dvmpc-train"])
+@pytest.mark.parametrize("kind", SUMMARIES)
+def test_a_foreign_train_json_in_a_trainers_run_folder_is_refused_naming_it_and_kept(train_config, tmp_path,
+                                                                                     trainer, kind):
+    """A run folder of the trainer (its config.json) whose train.json is not the trainer's summary
+    (damaged, another tool's, a link, a FIFO): one line naming the file, exit 1; the folder, the
+    file and a link's target unchanged (no hang on a FIFO)."""
+    import json
+
+    _config, shard = train_config
+    out = tmp_path / "run"
+    out.mkdir()
+    own = ({"variant": "full", "shards": [str(shard)], "steps": 1, "seed": 0} if trainer == "train" else
+           {"shards": [str(shard)], "steps": {"predictor": 1, "traversability": 1, "policy": 1}, "seed": 0,
+            "n_steps": 2, "trav_radius": 0.35})
+    (out / "config.json").write_text(json.dumps(own))
+    victim = tmp_path / "victim.json"
+    victim.write_text('{"mine": true}')
+    _plant_summary(out / "train.json", kind, victim)
+    before = tree(out), victim.read_bytes()
+    res = CliRunner().invoke(main, [trainer, str(config_for(trainer, train_config)), "--out", str(out)])
+    refused(res, 1, str(out / "train.json"), "move it away")
+    assert (tree(out), victim.read_bytes()) == before
+
+
+@pytest.mark.parametrize("kind", ["not-json", "another-tools-json"])
+def test_a_folder_holding_only_a_foreign_train_json_is_not_a_trainers_to_replace(train_config, tmp_path, kind):
+    out = tmp_path / "run"
+    out.mkdir()
+    _plant_summary(out / "train.json", kind, tmp_path)
+    before = tree(out)
+    for trainer in ("train", "dvmpc-train"):
+        res = CliRunner().invoke(main, [trainer, str(config_for(trainer, train_config)), "--out", str(out)])
+        refused(res, 2, str(out), "not an exaug output", "--overwrite")
+        assert tree(out) == before
+
+
+def test_dvmpc_train_refuses_its_input_shard_and_a_foreign_folder_and_keeps_them(train_config, tmp_path):
+    config, shard = config_for("dvmpc-train", train_config), train_config[1]
+    dataset = tmp_path / "dataset"
+    dataset.mkdir()
+    (dataset / "config.json").write_text('{"robot": "jackal"}')  # a source dataset's own config.json
+    for out, code, words in ((shard, 2, ("is the input", "destroy that input")),
+                             (shard / "run", 2, ("lies inside the input",)),
+                             (dataset, 2, ("not an exaug output", "--overwrite"))):
+        before = tree(shard), tree(dataset)
+        res = CliRunner().invoke(main, ["dvmpc-train", str(config), "--out", str(out)])
+        refused(res, code, str(out), *words)
+        assert (tree(shard), tree(dataset)) == before
+
+
 # ----------------------------------------------------------------------------
 # Hangs: a frame file that is a FIFO or a link to /dev/zero is refused by name, never read
 

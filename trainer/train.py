@@ -397,6 +397,42 @@ def is_run_folder(out: Path) -> bool:
     return isinstance(cfg, dict) and {"variant", "shards", "steps", "seed"} <= set(cfg)
 
 
+def read_summary(path: Path, what: str = "train summary") -> dict | None:
+    """The finished run's ``train.json`` at ``path``, or None where nothing is there.
+
+    A folder of a run of this trainer may still hold a file of another tool or a damaged one at
+    that name: anything that is not a regular file holding a JSON mapping with a ``learning_key``
+    is a :class:`StageError` naming the file and what it holds (the run neither resumes over it
+    nor replaces it, and never writes through a link or into a FIFO planted there)."""
+    import stat
+
+    path = Path(path)
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise StageError(f"{path}: cannot read the {what} ({e.strerror})") from None
+    fix = "move it away or choose another --out"
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a symbolic link" if stat.S_ISLNK(st.st_mode) else "a folder" if stat.S_ISDIR(st.st_mode)
+                else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device or socket")
+        raise StageError(f"{path}: expected this trainer's {what} (a JSON file), got {kind}; {fix}")
+    if st.st_size > 64 << 20:
+        raise StageError(f"{path}: expected this trainer's {what}, got a file of {st.st_size} bytes; {fix}")
+    try:
+        done = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError):
+        raise StageError(f"{path}: not a {what} (not JSON); {fix}") from None
+    except OSError as e:
+        raise StageError(f"{path}: cannot read the {what} ({e.strerror})") from None
+    if not isinstance(done, dict) or not isinstance(done.get("learning_key"), dict):
+        got = "a JSON mapping without learning_key" if isinstance(done, dict) else f"JSON {type(done).__name__}"
+        raise StageError(f"{path}: not a {what} of this trainer (got {got}; expected a JSON mapping with "
+                         f"learning_key); {fix}")
+    return done
+
+
 def train(config: dict, run_dir: str | Path | None = None, base: Path | None = None, progress: bool = True,
           overwrite: bool = False) -> Path:
     """Train a policy; returns the run folder (see the module docstring for its contents).
@@ -421,14 +457,8 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     claim_output(JobOutput("train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
                            owns=is_run_folder), overwrite)
     out.mkdir(parents=True, exist_ok=True)
-    summary = out / "train.json"
-    if summary.is_file():
-        try:
-            done = json.loads(summary.read_text())
-        except ValueError:
-            done = None
-        if not isinstance(done, dict):
-            raise StageError(f"{summary}: not a train summary (a JSON mapping); delete it to resume the run")
+    done = read_summary(out / "train.json")
+    if done is not None:
         if (compat_key(done.get("learning_key"), ADDED_LEARNING_DEFAULTS) == learning_key(cfg)
                 and done.get("steps") == cfg["steps"]):
             return out

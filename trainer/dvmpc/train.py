@@ -63,7 +63,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler, default_collate
 
 from exaug.pipeline.checkpoints import load_torch, save_torch
-from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.cliutil import handle_errors, overwrite_option
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
@@ -79,6 +79,7 @@ from exaug.trainer.train import (
     default_threads,
     deterministic_run,
     loader_generator,
+    read_summary,
     resolve_paths,
     seed_worker,
     trim_metrics,
@@ -283,9 +284,26 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
     net.eval()
 
 
+def is_run_folder(out: Path) -> bool:
+    """True when ``out`` holds a DVMPC run (to resume or to find finished): its ``config.json``,
+    written before any checkpoint, is a DVMPC train config."""
+    try:
+        cfg = json.loads((Path(out) / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (isinstance(cfg, dict) and {"shards", "steps", "seed", "n_steps", "trav_radius"} <= set(cfg)
+            and isinstance(cfg["steps"], dict) and set(cfg["steps"]) == set(PHASES))
+
+
 def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | None = None,
-                progress: bool = True) -> Path:
-    """Train DVMPC's three networks; returns the run folder (see the module docstring)."""
+                progress: bool = True, overwrite: bool = False) -> Path:
+    """Train DVMPC's three networks; returns the run folder (see the module docstring).
+
+    The run folder gets the runner's output checks, as the ExAug trainer's: never a shard it reads
+    or a folder holding one, never a folder that is not a DVMPC run unless ``overwrite`` (which
+    replaces it)."""
+    from exaug.pipeline.runner import JobOutput, claim_output
+
     cfg = resolve_config(config, base)
     if cfg["threads"] == "auto":
         cfg["threads"] = default_threads()
@@ -295,10 +313,11 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
         raise ManifestError(None, "out", "expected the run folder (config 'out' or run_dir=)")
     out = Path(cfg["out"])
     cfg["name"] = cfg["name"] or out.name
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    summary = out / "train.json"
-    if summary.is_file() and compat_key(json.loads(summary.read_text()).get("learning_key"),
-                                        ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
+    claim_output(JobOutput("dvmpc-train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
+                           owns=is_run_folder), overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    done = read_summary(out / "train.json", "DVMPC train summary")
+    if done is not None and compat_key(done["learning_key"], ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
         return out
     device = _device(cfg["device"])
     # Fixed threads, deterministic kernels, seeded generators; restored when the run ends.
@@ -312,7 +331,8 @@ def _fit(cfg: dict, out: Path, device: torch.device, determinism: dict, progress
     probe = _dataset(cfg, ShardDataset, 1, cfg["seed"])
     input_size = list(probe.image_size)
     model = build_networks(cfg, training_w_max(probe)).to(device)
-    (out / "config.json").write_text(json.dumps(cfg, indent=2))
+    (out / "config.json").write_text(json.dumps(cfg, indent=2))  # first: the folder is now this run's
+    (out / "checkpoints").mkdir(exist_ok=True)
     t0 = time.perf_counter()
     for k, phase in enumerate(PHASES):
         _train_phase(phase, k, model, cfg, out, device, progress)
@@ -417,14 +437,15 @@ def load_config(path: str | Path) -> dict:
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None, help="Run folder (overrides 'out').")
 @click.option("--workers", type=int, default=None, help="DataLoader workers (overrides 'workers').")
 @click.option("--device", default=None, help="auto | cpu | cuda (overrides 'device').")
+@overwrite_option
 @handle_errors
-def dvmpc_train_cmd(config, out, workers, device):
+def dvmpc_train_cmd(config, out, workers, device, overwrite):
     """Train the DVMPC baseline (predictor, traversability estimator, PoliNet) on shard stores."""
     cfg = load_config(config)
     for k, v in (("workers", workers), ("device", device)):
         if v is not None:
             cfg[k] = v
-    run = train_dvmpc(cfg, run_dir=out)
+    run = train_dvmpc(cfg, run_dir=out, overwrite=overwrite)
     s = json.loads((run / "train.json").read_text())
     f = s["fidelity"]
     click.echo(f"{run}: {s['steps']} steps, {s['steps_per_s']:.2f} steps/s; predictor PSNR "
