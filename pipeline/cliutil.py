@@ -15,7 +15,7 @@ import traceback
 
 import click
 
-from exaug.pipeline.errors import InputError, OutputError, StageError
+from exaug.pipeline.errors import InputError, OutputError, StageError, named_os_error
 from exaug.pipeline.manifests import ManifestError
 
 
@@ -53,31 +53,17 @@ def handle_errors(fn):
     return wrapper
 
 
-#: Local names under which the failing write's path is found in the innermost frames.
-_PATH_LOCALS = ("path", "tmp", "dest", "file", "filename", "out", "self")
-
-
 def os_error_line(e: OSError) -> str:
     """One line for an OSError: the path (from the error, else from the frame that failed) and why."""
+    e = named_os_error(e)
     path = e.filename
-    if path is None:
-        tb, frames = e.__traceback__, []
-        while tb is not None:
-            frames.append(tb.tb_frame)
-            tb = tb.tb_next
-        for frame in reversed(frames):  # innermost first: Path.write_text's self, open()'s file
-            for name in _PATH_LOCALS:
-                v = frame.f_locals.get(name)
-                if isinstance(v, (str, os.PathLike)) and (name != "self" or isinstance(v, os.PathLike)):
-                    path = os.fspath(v)
-                    break
-            if path is not None:
-                break
     where = f"{path}: " if path is not None else ""
     why = e.strerror or str(e) or type(e).__name__
     hint = ""
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
         hint = " (the disk is full: free space and run again; the unfinished output was not published)"
+    elif e.errno == errno.EFBIG:
+        hint = " (over the file size limit, ulimit -f; the unfinished output was not published)"
     elif e.errno == errno.EROFS:
         hint = " (a read-only file system: choose another --out)"
     return f"{where}{why}{hint}"

@@ -16,6 +16,7 @@ import sys
 import threading
 import time
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Iterator
 
 
@@ -95,14 +96,59 @@ class LocalExecutor(Executor):
         with ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(threads, os.getpid())) as pool:
             pending = {pool.submit(fn, stage, k) for k in keys}
+            workers = list(getattr(pool, "_processes", {}).values())  # to name how one died
             try:
                 while pending:
                     done, pending = wait(pending, return_when=FIRST_EXCEPTION)
                     for f in done:
-                        yield f.result()  # re-raises a worker's error here
+                        try:
+                            yield f.result()  # re-raises a worker's error here
+                        except BrokenProcessPool:
+                            raise worker_died(stage, workers) from None
             finally:
                 for f in pending:
                     f.cancel()
+
+
+def worker_died(stage, workers: list) -> "StageError":
+    """The error for a pool whose worker ended without raising (a signal: SIGBUS from a memory map
+    on a full disk, SIGKILL from the out-of-memory killer, a crash in native code): one line naming
+    the stage's output, how the worker ended and the output's free space, instead of
+    BrokenProcessPool's traceback.  Nothing of the stage is published; finished partitions stay for
+    a rerun."""
+    import shutil
+
+    from exaug.pipeline.errors import StageError
+
+    how = "ended abruptly"
+    for _ in range(20):  # the dead worker's exit code is set once the pool has reaped it
+        codes = [p.exitcode for p in workers if p.exitcode not in (None, 0, -signal.SIGTERM)]
+        if codes:
+            code = codes[0]
+            if code < 0:
+                try:
+                    how = f"was killed by {signal.Signals(-code).name}"
+                except ValueError:
+                    how = f"was killed by signal {-code}"
+            else:
+                how = f"exited with code {code}"
+            break
+        time.sleep(0.05)
+    out = stage.out
+    where = out.parent if out.parent.exists() else out
+    try:
+        free = shutil.disk_usage(where).free
+        space = f"{free / 2**20:.1f} MiB free on {where}"
+    except OSError:
+        free, space = None, f"free space of {where} unknown"
+    cause = {"SIGBUS": "a memory-mapped file could not be stored, as on a full disk",
+             "SIGKILL": "often the out-of-memory killer",
+             "SIGSEGV": "a crash in native code"}.get(how.rsplit(" ", 1)[-1])
+    hint = f" ({cause})" if cause else ""
+    if free is not None and free < 2**20:
+        hint = " (the disk is full: free space and run again)"
+    return StageError(f"{stage.label}: a worker process {how}{hint} while writing {out}; {space}; "
+                      "nothing was published (finished partitions are kept for a rerun)")
 
 
 class RayExecutor(Executor):

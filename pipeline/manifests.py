@@ -63,6 +63,9 @@ class ManifestError(Exception):
         where = f"{self.file}: " + (f"key '{key}': " if key else "")
         super().__init__(where + expected)
 
+    def __reduce__(self):  # picklable across worker processes (a pool cannot rebuild it from args)
+        return (ManifestError, (self.file, self.key, self.expected))
+
 
 # ----------------------------------------------------------------------------
 # A small typed-schema validator.  Each kind of manifest is a dict of Field.

@@ -61,7 +61,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, ClassVar
 
-from exaug.pipeline.errors import InputError, OutputError, StageError
+from exaug.pipeline.errors import InputError, OutputError, StageError, named_os_error
 from exaug.pipeline.integrity import FILES_MANIFEST, intact, write_manifest
 from exaug.pipeline.manifests import Field, ManifestError, validate
 
@@ -288,6 +288,15 @@ def _run_partition(stage: Stage, key: str) -> tuple[str, dict]:
             raise
         # The whole partition is unusable; say so, with the frames it cost.
         result = PartResult(counts={"frames_in": e.frames, "frames_out": 0}, skipped=[e.as_skip()])
+    except OSError as e:
+        # The path is found in the failing frames, which stay in this process, and a short write's
+        # cause in the disk's state before its file goes: name both on the error, so that a
+        # worker's full disk reaches the user as one line with its path.
+        named = named_os_error(e)
+        shutil.rmtree(work, ignore_errors=True)
+        if named is e:
+            raise
+        raise named from e
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise

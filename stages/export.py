@@ -155,7 +155,7 @@ class ExportStage(Stage):
         series = {k: np.asarray(d[k][a:b]) for k in WDS_SERIES}
         source_frame = np.asarray(d["source_frame"][a:b])
         name = f"{dataset}-{camera}-{block:06d}.tar"
-        with open(work / name, "wb") as fh, fmt.TarSink(fh) as sink:
+        with open(work / name, "wb") as fh, fmt.TarSink(fh, work / name) as sink:
             for i in range(a, b):
                 e = int(episodes[i - a])
                 start, _ = store.episode_bounds(e)

@@ -14,6 +14,7 @@ Each format is the layout its client reads with its own code and configuration:
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -172,8 +173,9 @@ class TarSink:
     together (fields sorted), mtime 0 and fixed owner so the same shard gives the same bytes.
     (webdataset's own TarWriter does the same but imports torch, 4 s in every worker.)"""
 
-    def __init__(self, fileobj):
+    def __init__(self, fileobj, path=None):
         self.tar = tarfile.open(fileobj=fileobj, mode="w|")
+        self.path = path  # named on a failed write (tarfile's stream names no file)
 
     def write(self, sample: dict) -> None:
         key = sample["__key__"]
@@ -181,10 +183,21 @@ class TarSink:
             data = sample[field]
             ti = tarfile.TarInfo(f"{key}.{field}")
             ti.size, ti.mtime, ti.mode, ti.uname, ti.gname = len(data), 0, 0o444, "exaug", "exaug"
-            self.tar.addfile(ti, io.BytesIO(data))
+            with self._named():
+                self.tar.addfile(ti, io.BytesIO(data))
 
     def close(self) -> None:
-        self.tar.close()
+        with self._named():
+            self.tar.close()
+
+    @contextlib.contextmanager
+    def _named(self):
+        try:
+            yield
+        except OSError as e:
+            if e.filename is not None or self.path is None:
+                raise
+            raise OSError(e.errno, e.strerror or str(e), str(self.path)) from None
 
     def abandon(self) -> None:
         """Drop the stream without writing its end: after a failed write (a full disk) closing would

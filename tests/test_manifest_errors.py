@@ -306,3 +306,132 @@ def test_a_webdataset_tar_on_a_full_disk_fails_once_without_a_finaliser_tracebac
     del sink
     gc.collect()
     assert unraisable == []
+
+
+def _two_source_ingest(tmp_path: Path, out: Path, workers: int = 2) -> list[str]:
+    """Ingest arguments for two RECON files (two partitions: ``--workers 2`` runs a process pool)."""
+    src = tmp_path / "src"
+    for k in range(2):
+        write_recon(src, name=f"jackal_2019-08-02-16-23-30_0_r0{k}", frames=N, seed=k)
+    robot = tmp_path / "robot.yaml"
+    robot.write_text(yaml.safe_dump(ROBOT))
+    return _ingest_args(tmp_path, src, robot, out) + ["--workers", str(workers)]
+
+
+def _exaug(args: list[str], **kw):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "exaug", *args], capture_output=True, text=True, timeout=300, **kw)
+
+
+def _one_line(proc, code: int) -> str:
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == code, out
+    assert "Traceback" not in out and "BrokenProcessPool" not in out, out
+    lines = [ln for ln in out.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, out
+    return lines[0]
+
+
+@pytest.mark.parametrize("disk", ["tmpfs", "file-size-limit"])
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ingest_on_a_full_disk_is_one_line_naming_the_file_with_one_or_two_workers(tmp_path, small_disk, disk, workers):
+    """The memory maps are reserved where they are written (with ``--workers 2``, in the workers):
+    ENOSPC (a real 1 MB tmpfs; or the kernel's file size limit, which needs no root) comes back
+    naming the file, never a Bus error or a BrokenProcessPool traceback; nothing is published."""
+    from conftest import file_size_limit
+
+    if disk == "tmpfs":
+        root, kw, why = small_disk("1m"), {}, "disk is full"
+    else:
+        root, kw, why = tmp_path / "limited", {"preexec_fn": file_size_limit(512 << 10)}, "file size limit"
+        root.mkdir()
+    out = root / "r.zarr"
+    line = _one_line(_exaug(_two_source_ingest(tmp_path, out, workers), **kw), 1)
+    assert str(root) in line and "rgb.npy" in line and why in line, line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("disk", ["tmpfs", "file-size-limit"])
+def test_a_workers_full_disk_names_the_file_it_was_writing(tmp_path, small_disk, monkeypatch, disk):
+    """numpy's writer reports a full disk as a short write ('65536 requested and 32240 written': no
+    errno, no file) and zarr's raise ENOSPC without a file; the path is in the worker's frames, which
+    do not cross the process boundary: the worker names the file and the cause on the error."""
+    import subprocess
+    import sys
+
+    from conftest import file_size_limit
+    from toy_stage import ToyStage
+
+    from exaug.pipeline.executors import LocalExecutor
+    from exaug.pipeline.runner import run_stage
+
+    monkeypatch.setenv("EXAUG_TOY_ROWS", str(64 << 10))  # 512 KB a partition
+    if disk == "tmpfs":
+        root = small_disk("256k")
+        with pytest.raises(OSError) as ei:
+            run_stage(ToyStage(root / "a.zarr", params={"n_parts": 2}), LocalExecutor(2), progress=False)
+        code, path = ei.value.errno, str(ei.value.filename)
+    else:  # toy_stage.py ROOT 2: the chain on a pool of two, its error as Python prints it
+        root = tmp_path
+        r = subprocess.run([sys.executable, str(Path(__file__).with_name("toy_stage.py")), str(root), "2"],
+                           preexec_fn=file_size_limit(256 << 10), capture_output=True, text=True, timeout=300)
+        last = r.stderr.strip().splitlines()[-1]
+        assert r.returncode == 1 and last.startswith("OSError: [Errno 27] File too large"), r.stderr
+        code, path = errno.EFBIG, last.rsplit(": ", 1)[1].strip("'")
+    assert code == (errno.ENOSPC if disk == "tmpfs" else errno.EFBIG)
+    assert path.startswith(str(root)) and path.endswith("rows.npy"), path
+    assert not (root / "a.zarr").exists()
+
+
+def test_a_worker_killed_by_a_signal_is_one_line_naming_the_stage_and_the_signal(tmp_path, monkeypatch):
+    """A worker the kernel kills (SIGBUS from a memory map whose pages could not be stored, the
+    out-of-memory killer's SIGKILL) raises nothing; the pool's BrokenProcessPool becomes one
+    StageError naming the stage, its output, the signal and the output's free space; nothing is
+    published.  The SIGBUS is real: a page of a map past its file's end."""
+    from toy_stage import ToyStage
+
+    from exaug.pipeline.errors import StageError
+    from exaug.pipeline.executors import LocalExecutor
+    from exaug.pipeline.runner import run_stage
+
+    monkeypatch.setenv("EXAUG_TOY_SIGBUS", "part-001")
+    out = tmp_path / "a.zarr"
+    with pytest.raises(StageError) as ei:
+        run_stage(ToyStage(out, params={"n_parts": 4}), LocalExecutor(2), progress=False)
+    msg = str(ei.value)
+    assert "\n" not in msg and "toy:a.zarr" in msg and str(out) in msg, msg
+    assert "killed by SIGBUS" in msg and "MiB free on" in msg and "nothing was published" in msg, msg
+    assert not out.exists()
+    monkeypatch.delenv("EXAUG_TOY_SIGBUS")  # the rerun resumes from the partitions that finished
+    run_stage(ToyStage(out, params={"n_parts": 4}), LocalExecutor(2), progress=False)
+    assert (out / "_stage.json").is_file()
+
+
+@pytest.mark.parametrize("command", ["train", "export-webdataset", "export-gnm", "export-zarr2"])
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_full_disk_is_one_line_naming_the_file_for_train_and_every_export(tmp_path, small_disk, command, workers):
+    """On a real full disk (a 64 KB tmpfs) train and each export format, in this process or on a
+    pool of two: one line naming the file being written under the disk, exit 1; no finished run
+    (train.json) or published export."""
+    from exaug.trainer.synthetic import write_synthetic_shard
+
+    shard = write_synthetic_shard(tmp_path / "shards" / "gs.zarr", episodes=2, frames=40, size=(16, 16),
+                                  with_truth=False)
+    disk = small_disk("64k")
+    out = disk / "out"
+    if command == "train":
+        if workers == 2:
+            pytest.skip("train has no process pool of partitions")
+        cfg = {"shards": [str(shard)], "steps": 1, "batch_size": 2, "image_size": [16, 16], "workers": 0,
+               "model": {"width": 0.25, "hidden": 8}, "log_every": 1, "checkpoint_every": 1, "threads": 1}
+        (tmp_path / "train.yaml").write_text(yaml.safe_dump(cfg))
+        args = ["train", str(tmp_path / "train.yaml"), "--out", str(out)]
+    else:
+        args = ["export", "--shard", str(shard), "--format", command.split("-")[1], "--out", str(out),
+                "--workers", str(workers)]
+    line = _one_line_error(CliRunner().invoke(main, args), 1)
+    named = line.split(": ", 2)[1]
+    assert named.startswith(str(disk)) and Path(named) != out and "disk is full" in line, line
+    assert not (out / "train.json").exists() and not (out / "_stage.json").exists()

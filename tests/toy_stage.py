@@ -4,7 +4,9 @@ can kill a run mid-way.  Each partition also returns a small dict whose keys are
 sorted order (like ingest's camera dicts): a resumed partition reads it back from its
 _part.json with sorted keys, so the store's attributes show whether the writer is
 canonical.  ``EXAUG_TOY_PIDS=DIR``: each partition first records its process id there
-(a file named after it)."""
+(a file named after it).  ``EXAUG_TOY_SIGBUS=KEY``: partition KEY touches a memory-mapped page
+past its file's end, as a sparse map on a full disk does, and the kernel kills it with SIGBUS.
+``EXAUG_TOY_ROWS=N``: each partition writes N numbers (default 100), to fill a small disk."""
 
 from __future__ import annotations
 
@@ -37,13 +39,22 @@ class ToyStage(Stage):
             (Path(pids) / str(os.getpid())).touch()
         # Not a param: a slow run must have the same fingerprint as a fast one.
         time.sleep(float(os.environ.get("EXAUG_TOY_DELAY", "0")))
+        if os.environ.get("EXAUG_TOY_SIGBUS") == key:
+            import mmap
+
+            with open(work / "map.bin", "w+b") as f:
+                f.truncate(2 * mmap.PAGESIZE)
+                m = mmap.mmap(f.fileno(), 2 * mmap.PAGESIZE)
+                f.truncate(0)  # the map outlives its file's pages
+                m[mmap.PAGESIZE] = 1  # SIGBUS
         base = 0.0
         src = self.inputs.get("upstream")
         if src is not None:
             base = float((Path(src.path) / "total.txt").read_text())
-        rows = (np.arange(100, dtype=np.float64) + i * 100) * self.params["scale"] + base
+        n = int(os.environ.get("EXAUG_TOY_ROWS", "100"))
+        rows = (np.arange(n, dtype=np.float64) + i * n) * self.params["scale"] + base
         np.save(work / "rows.npy", rows)
-        return PartResult(counts={"frames_in": 100, "frames_out": 100},
+        return PartResult(counts={"frames_in": n, "frames_out": n},
                           extra={"info": {"z_last": i, "a_first": {"y": i, "b": 2 * i}}})
 
     def finalize(self, results, parts, final):
