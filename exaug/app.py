@@ -39,7 +39,7 @@ import click
 from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.manifests import ManifestError, RunManifest, load_run, validate
-from exaug.pipeline.runner import Input, Stage, format_skips, run_stage, summary_table
+from exaug.pipeline.runner import Input, Stage, format_skips, format_warnings, run_stage, summary_table
 from exaug.pipeline.stores import CLOUDS_DIR, DEPTH_DIR, EPISODES_DIR, shard_path
 from exaug.stages.ingest import ingest_options
 
@@ -268,6 +268,9 @@ def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
             skips = format_skips(outcomes)
             if skips:
                 click.echo(skips)
+            warnings = format_warnings(outcomes)
+            if warnings:
+                click.echo(warnings, err=True)
     click.echo(f"\noutputs: {run.out}")
     for (cam, ds), path in plan.shards.items():
         if (path / "_stage.json").is_file():

@@ -630,6 +630,12 @@ def summary_table(outcomes: list[StageOutcome]) -> str:
     return "\n".join(lines)
 
 
+def format_warnings(outcomes: list[StageOutcome]) -> str:
+    """One ``warning: [stage] ...`` line per warning a stage's report records (``warnings``: what
+    ran but deserves a look, e.g. a render whose target camera barely overlaps the source's)."""
+    return "\n".join(f"warning: [{o.stage.label}] {w}" for o in outcomes for w in o.report.get("warnings", []))
+
+
 def format_skips(outcomes: list[StageOutcome], limit: int = 20) -> str:
     lines = []
     for o in outcomes:

@@ -48,7 +48,15 @@ from exaug.pipeline.depth_inputs import (
 )
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
-from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
+from exaug.pipeline.runner import (
+    Input,
+    PartResult,
+    Stage,
+    format_skips,
+    format_warnings,
+    run_stage,
+    summary_table,
+)
 from exaug.pipeline.schemas import SERIES
 from exaug.pipeline.stores import SHARD_SCHEMA, CloudStore, StoreWriter
 from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
@@ -153,6 +161,7 @@ class RenderStage(Stage):
         kernel = self.device == "cpu" and splat_kernel.available()
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
                           extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0,
+                                 "empty_frames": int((~valid.reshape(len(valid), -1).any(axis=1)).sum()),
                                  "render_backend": "kernel" if kernel else "torch",
                                  "render_build": splat_kernel.backend_name() if kernel else "torch"})
 
@@ -165,6 +174,7 @@ class RenderStage(Stage):
         if cs.n_frames != N or len(cs.offsets) != N + 1:
             raise StoreError(f"{cs.path}: clouds store has {cs.n_frames} frames, the episode store {es.path} {N}")
         target = self._camera()
+        notes = coverage_warnings(self, results, N, target)
         attrs = shard_attrs(self, es, ds, cs, self._camera_dict(), self.config.get("camera_name"),
                             {"method": self.params["method"],
                              **({"offpath": dict(self.config["offpath"])} if self.config.get("offpath") else {})})
@@ -175,7 +185,46 @@ class RenderStage(Stage):
         write_shard(final, attrs, es, cs, (target.height, target.width), self.params["block_frames"],
                     (parts[k] / "render.npz" for k in parts))
         vf = [r.extra.get("valid_fraction", 0.0) * r.counts.get("frames_out", 0) for r in results.values()]
-        return {"valid_fraction": (sum(vf) / N) if N else 0.0, "cloud_points": int(cs.offsets[-1])}
+        return {"valid_fraction": (sum(vf) / N) if N else 0.0, "cloud_points": int(cs.offsets[-1]),
+                "empty_frames": sum(int(r.extra.get("empty_frames", 0)) for r in results.values()),
+                "warnings": notes}
+
+
+#: Below this fraction of target pixels synthesised (over every frame) a render warns: the target
+#: barely overlaps the source's view.  Real pairs go as low as 0.04 (KITTI's 1.65 m high camera to
+#: the spherical Theta S at 0.3 m, README "View synthesis against truth").
+MIN_COVERAGE = 0.01
+
+
+def coverage_warnings(stage: "RenderStage", results: dict, n_frames: int, target) -> list[str]:
+    """The render's coverage check, from its partitions' ``valid_fraction`` and ``empty_frames``.
+
+    A target camera that passes validation may still see nothing of the source (a principal point
+    far off the image, a mount looking backwards or up, fx at either end of the allowed range):
+    coverage 0 on every frame is a :class:`StageError` naming the camera (nothing is published;
+    black shards would train on nothing); coverage under :data:`MIN_COVERAGE`, or frames with no
+    pixel, are warnings naming the camera and the coverage (kept in ``_stage.json``)."""
+    name = stage.config.get("camera_name") or stage._camera_dict().get("name") or "the target camera"
+    es, _ = open_inputs(stage)
+    source = (es.attrs.get("camera") or {}).get("name") or "the source camera"
+    frames = sum(r.counts.get("frames_out", 0) for r in results.values())
+    covered = sum(r.extra.get("valid_fraction", 0.0) * r.counts.get("frames_out", 0) for r in results.values())
+    empty = sum(int(r.extra.get("empty_frames", 0)) for r in results.values())
+    coverage = covered / frames if frames else 0.0
+    size = f"{target.width}x{target.height}"
+    if n_frames and empty >= n_frames:
+        raise StageError(f"{stage.label}: target camera {name!r} sees nothing of source camera {source!r}: 0 of "
+                         f"its {size} pixels synthesised on every one of the {n_frames} frames; check its fx/fy, "
+                         "cx/cy and mount against the source's (nothing published)")
+    notes = []
+    if coverage < MIN_COVERAGE:
+        notes.append(f"target camera {name!r}: {100 * coverage:.2g} % of its {size} pixels synthesised over "
+                     f"{n_frames} frames (under {100 * MIN_COVERAGE:g} %): it barely overlaps the view of source "
+                     f"camera {source!r}; check its fx/fy, cx/cy and mount")
+    if empty:
+        notes.append(f"target camera {name!r}: {empty} of {n_frames} frames have no synthesised pixel "
+                     "(black training images)")
+    return notes
 
 
 # ----------------------------------------------------------------------------
@@ -306,6 +355,9 @@ def render_cmd(episodes, depth, camera, out, clouds, method, depth_scale, device
     skips = format_skips(outcomes)
     if skips:
         click.echo(skips)
+    warnings = format_warnings(outcomes)
+    if warnings:
+        click.echo(warnings, err=True)
     click.echo(f"shards: {out}")
 
 

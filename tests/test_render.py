@@ -42,7 +42,7 @@ def scene_depth(n: int) -> np.ndarray:
     return d
 
 
-def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2)):
+def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2), depth=None):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
     ends = np.cumsum(episodes).astype(np.int64)
@@ -67,7 +67,7 @@ def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2)):
     dp = tmp / "depth.zarr"
     w = StoreWriter(dp, DEPTH_SCHEMA, attrs={"estimator": "gt", "metric": metric, "scale_source": "test",
                                              "camera": SRC, "episodes_fingerprint": "x"})
-    w.appender("data/depth", (n, H, W), np.float16).append(scene_depth(n))
+    w.appender("data/depth", (n, H, W), np.float16).append(scene_depth(n) if depth is None else depth)
     w.write("meta/episode_ends", ends)
     w.close()
     _finish(dp)
@@ -193,6 +193,75 @@ def test_render_refuses_non_metric_depth(tmp_path):
     run_stage(cs, progress=False)
     run_stage(rs, progress=False)
     assert ShardStore(rs.out).attrs["depth_scale"] == 2.0
+
+
+# Target cameras that pass validation (tests/test_manifest_errors.py holds the limits) yet see
+# nothing of SRC (90 deg wide, looking ahead): a principal point beyond the image, a mount looking
+# back or up, fx at either end of the allowed range.
+BLIND = {
+    "principal-point-off-the-image": {"cx": 60.0},
+    "looking-back": {"mount": {"xyz": [0.1, 0.0, 0.5], "rpy": [0.0, 0.0, math.pi]}},
+    "looking-up": {"mount": {"xyz": [0.1, 0.0, 0.5], "rpy": [0.0, -math.pi / 2, 0.0]}},
+    "fx-1e-3": {"fx": 1e-3, "fy": 1e-3},
+    "fx-1e6": {"fx": 1e6, "fy": 1e6},
+}
+
+
+@pytest.mark.parametrize("case", BLIND)
+def test_a_target_camera_that_sees_nothing_of_the_source_is_refused_naming_it(tmp_path, case):
+    ep, dp, _ = make_stores(tmp_path)
+    cam = validate_camera(dict(SRC, name="blind", **BLIND[case]))
+    cs, rs = stages(tmp_path, ep, dp, cam)
+    run_stage(cs, progress=False)
+    with pytest.raises(StageError) as ei:
+        run_stage(rs, progress=False)
+    msg = str(ei.value)
+    assert "target camera 'blind' sees nothing of source camera 'src'" in msg, msg
+    assert "0 of its 40x24 pixels synthesised on every one of the 6 frames" in msg and "\n" not in msg, msg
+    assert not rs.out.exists()  # no all-black shard
+
+
+def test_render_cli_refuses_a_blind_camera_and_warns_about_a_barely_overlapping_one(tmp_path):
+    """Coverage 0 on every frame: one line, exit 1, nothing published.  Under 1 % (here one column
+    of 200, 0.5 %): the shard is written, with a warning naming the camera and the coverage on
+    stderr and in _stage.json."""
+    import yaml
+    from click.testing import CliRunner
+
+    from exaug.stages.render import render_cmd
+
+    ep, dp, _ = make_stores(tmp_path)
+    runner = CliRunner()
+    for name, over in (("blind", {"cx": 60.0}), ("sliver", {"width": 200, "cx": 219.0})):
+        cam = tmp_path / f"{name}.yaml"
+        cam.write_text(yaml.safe_dump({**{k: v for k, v in SRC.items() if v is not None}, "name": name, **over}))
+        out = tmp_path / "shards" / f"{name}.zarr"
+        r = runner.invoke(render_cmd, ["--episodes", str(ep), "--depth", str(dp), "--camera", str(cam),
+                                       "--out", str(out)])
+        if name == "blind":
+            errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+            assert r.exit_code == 1 and len(errors) == 1 and "Traceback" not in r.stderr + r.stdout, r.stderr
+            assert "'blind' sees nothing" in errors[0] and not out.exists()
+        else:
+            assert r.exit_code == 0, r.stderr
+            warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+            assert len(warnings) == 1 and "'sliver': 0.5 % of its 200x24 pixels" in warnings[0], r.stderr
+            report = json.loads((out / "_stage.json").read_text())
+            assert report["valid_fraction"] == pytest.approx(0.005) and report["warnings"] == [
+                warnings[0].split("] ", 1)[1]]
+
+
+def test_frames_with_no_synthesised_pixel_are_a_warning(tmp_path):
+    """Two frames whose depth hit nothing (NaN), rendered without the sky: black images; the
+    render says how many, naming the camera, and still writes the shard (the others are good)."""
+    d = scene_depth(6)
+    d[:2] = np.nan
+    ep, dp, _ = make_stores(tmp_path, depth=d)
+    cs, rs = stages(tmp_path, ep, dp, SRC, params={"sky": False})
+    run_stage(cs, progress=False)
+    report = run_stage(rs, progress=False).report
+    assert report["empty_frames"] == 2
+    assert report["warnings"] == ["target camera 'src': 2 of 6 frames have no synthesised pixel (black training images)"]
 
 
 def test_new_camera_reuses_depth_and_clouds(tmp_path):
