@@ -43,7 +43,7 @@ from exaug.pipeline.layout import (
     true_views_path,
 )
 from exaug.pipeline.manifests import ManifestError, RunManifest, load_run, validate
-from exaug.pipeline.runner import Input, Stage, format_skips, run_stage, summary_table
+from exaug.pipeline.runner import Input, Stage, format_skips, format_warnings, run_stage, summary_table
 from exaug.stages.ingest import ingest_options
 
 
@@ -281,6 +281,9 @@ def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
             skips = format_skips(outcomes)
             if skips:
                 click.echo(skips)
+            warnings = format_warnings(outcomes)
+            if warnings:
+                click.echo(warnings, err=True)
     click.echo(f"\noutputs: {run.out}")
     for (cam, ds), path in plan.shards.items():
         if (path / "_stage.json").is_file():

@@ -26,7 +26,7 @@ from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_opt
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.layout import shard_path, train_path
 from exaug.pipeline.manifests import ManifestError, load_camera, load_run, read_yaml
-from exaug.pipeline.runner import Input, format_skips, run_stage, summary_table
+from exaug.pipeline.runner import Input, format_skips, format_warnings, run_stage, summary_table
 from exaug.stages.clouds import CloudStage
 from exaug.stages.render import RenderStage
 from exaug.trainer.evaluate import evaluate, load_eval_config
@@ -114,6 +114,9 @@ def render_cmd(episodes, depth, camera, out, clouds, method, depth_scale, device
     skips = format_skips(outcomes)
     if skips:
         click.echo(skips)
+    warnings = format_warnings(outcomes)
+    if warnings:
+        click.echo(warnings, err=True)
     click.echo(f"shards: {out}")
 
 

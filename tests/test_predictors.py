@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from exaug.evaluation.predictors import closed_loop_predictors, true_node
 from exaug.pipeline.stores import ShardStore
 from exaug.stages.closed_loop import spearman
 from exaug.trainer.dataset import relabel_offpath
 from exaug.trainer.evaluate import resolve_eval_config
 from exaug.trainer.geometry import relative_pose
-from exaug.evaluation.predictors import closed_loop_predictors, true_node
 from exaug.trainer.synthetic import write_synthetic_shard
 
 N_S = 4
