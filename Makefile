@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml
 	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,ray]'  # ray: --executor ray (18 s, ~250 MB in the venv)
+	$(BIN)/pip install -q -e '.[dev,ray,lerobot]'  # ray: --executor ray (18 s, ~250 MB in the venv); lerobot: pyarrow
 	@touch $(STAMP)
 
 test: setup

@@ -1,4 +1,4 @@
-"""Export shards for external trainers: GNM/ViNT folders, webdataset tars, a Zarr format 2 copy.
+"""Export shards for external trainers: GNM/ViNT folders, webdataset tars, a Zarr format 2 copy, LeRobot.
 
 ``exaug export --shard SHARD --format webdataset --out DIR``::
 
@@ -40,6 +40,23 @@ that ViNT's 4:3 centre crop keeps every pixel.
     DIR/clouds/{points, weights, offsets}   the shard's ragged clouds (outside data/: they are
                            not per frame)
     DIR/.zattrs            the shard's attributes, with zarr_format 2
+
+``--format lerobot`` (LeRobot v3.0, images in the parquet, no video; stages/export_lerobot.py)::
+
+    DIR/data/chunk-000/file-000.parquet  a row per frame:
+        observation.image  (h, w, 3) PNG          observation.state (3,) float32 [x, y, yaw]
+        action             (2,) float32 [v, w], the measured velocity (every dataset has one)
+        exaug.cmd          (2,) float32 commanded [v, w], 0 where exaug.cmd_known is false
+        exaug.valid        (h, w) bool            exaug.cloud (P, 4) float32 and exaug.cloud_n,
+                           padded as the webdataset export's
+        exaug.collision, exaug.source_frame
+        timestamp          float32 s since the episode's first frame (the shard's times)
+        frame_index, episode_index, index, task_index
+    DIR/meta/info.json     fps = the rate rounded (refused where far from an integer); the camera
+                           with its mount in features.observation.image.info, the robot in
+                           features.action.info, the true rate in features.timestamp.info
+    DIR/meta/stats.json, tasks.parquet, episodes/chunk-000/file-000.parquet
+    DIR/meta/exaug.json    the shard's attributes, as info.json above
 """
 
 from __future__ import annotations
@@ -59,8 +76,9 @@ from exaug.pipeline.manifests import Field, ManifestError, stored_name
 from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
 from exaug.pipeline.stores import ShardStore
 from exaug.stages import export_formats as fmt
+from exaug.stages import export_lerobot as lr
 
-FORMATS = ("webdataset", "gnm", "zarr2")
+FORMATS = ("webdataset", "gnm", "zarr2", "lerobot")
 #: The per-frame series every format carries (webdataset: one .npy each), in order.
 WDS_SERIES = ("time", "pose", "vel", "cmd", "collision")
 #: Image-like arrays of the zarr2 export, written by partitions; the rest is written by finalize.
@@ -70,7 +88,8 @@ ZARR2_BLOCK_FRAMES = 256
 
 
 class ExportStage(Stage):
-    """Shard store -> webdataset tars, GNM trajectory folders or a Zarr format 2 copy (module docstring)."""
+    """Shard store -> webdataset tars, GNM trajectory folders, a Zarr format 2 copy or a LeRobot dataset
+    (module docstring)."""
 
     name = "export"
     version = "2"
@@ -80,7 +99,7 @@ class ExportStage(Stage):
         "jpeg_quality": Field("int", default=95),
         "crop": Field("str", default=""),  # gnm: "W:H" centre crop
         "pad": Field("str", default=""),  # gnm: "W:H" centre pad
-        "cloud_points": Field("int", default=0),  # webdataset: 0 = the shard's largest cloud
+        "cloud_points": Field("int", default=0),  # webdataset, lerobot: 0 = the shard's largest cloud
         "dataset_name": Field("str", default=""),  # gnm: ViNT's dataset name (default <dataset>_<camera>)
     }
 
@@ -130,6 +149,11 @@ class ExportStage(Stage):
         self._tag(store)  # and so is a shard whose names would leave --out or break a config line
         if self.params["format"] == "gnm":
             return [f"episode-{e:05d}" for e in range(store.n_episodes)]
+        if self.params["format"] == "lerobot":
+            lr.need_pyarrow()
+            self._lerobot_fps(store)  # a rate far from an integer is refused before any work
+            # the key holds the file's episodes: a worker does not recompute the grouping
+            return [f"file-{i:06d}-episodes-{e0:06d}-{e1:06d}" for i, (e0, e1) in enumerate(self._lerobot_groups(store))]
         n = store.n_frames
         step = self._frames_per_tar(store) if self.params["format"] == "webdataset" else self._zarr2_block(store)
         return [f"block-{i:06d}" for i in range((n + step - 1) // step)]
@@ -142,6 +166,9 @@ class ExportStage(Stage):
             return self._process_gnm(store, index, work, dataset, camera)
         if self.params["format"] == "zarr2":
             return self._process_zarr2(store, index, work)
+        if self.params["format"] == "lerobot":
+            e0, e1 = (int(x) for x in key.split("-")[3:5])
+            return self._process_lerobot(store, index, e0, e1, work)
         return self._process_wds(store, index, work, dataset, camera)
 
     # ------------------------------------------------------------------ webdataset
@@ -240,6 +267,129 @@ class ExportStage(Stage):
         root.attrs.update(json.loads(json.dumps({**store.attrs, "zarr_format": 2}, sort_keys=True)))
         return len(keys)
 
+    # ------------------------------------------------------------------ lerobot
+
+    def _episode_lengths(self, store: ShardStore) -> np.ndarray:
+        return np.diff(np.concatenate([[0], np.asarray(store.episode_ends, np.int64)]))
+
+    def _lerobot_fps(self, store: ShardStore) -> int:
+        lengths = self._episode_lengths(store)
+        return lr.lerobot_fps(store.attrs.get("rate"), store.path, int(lengths.max()) if len(lengths) else 1)
+
+    def _lerobot_groups(self, store: ShardStore) -> list[tuple[int, int]]:
+        """Episodes [e0, e1) of each data file (one partition each)."""
+        h, w = store.data["image"].shape[1:3]
+        return lr.file_groups(self._episode_lengths(store), lr.frame_bytes(h, w, self._cloud_size(store)))
+
+    def _lerobot_features(self, store: ShardStore) -> dict:
+        _dataset, camera = self._tag(store)
+        h, w = store.data["image"].shape[1:3]
+        return lr.features(h, w, self._cloud_size(store), store.attrs.get("camera"), camera,
+                           store.attrs.get("robot") or {}, float(store.attrs["rate"]))
+
+    def _lerobot_series(self, store: ShardStore, a: int, b: int) -> dict:
+        """Every per-frame feature of frames [a, b) but the image, the mask and the cloud, as stored."""
+        d = store.data
+        cmd = np.asarray(d["cmd"][a:b], np.float64)
+        known = np.isfinite(cmd).all(axis=1)
+        time = np.asarray(d["time"][a:b], np.float64)
+        episode = np.asarray(store.episode_of(np.arange(a, b)), np.int64)
+        starts = np.concatenate([[0], np.asarray(store.episode_ends, np.int64)])[episode]
+        t0 = np.asarray(d["time"][:], np.float64)[starts] if b > a else time
+        counts = np.diff(store.cloud_offsets[a:b + 1])
+        return {
+            "observation.state": np.asarray(d["pose"][a:b]).astype(np.float32),
+            "action": np.asarray(d["vel"][a:b]).astype(np.float32),
+            "exaug.cmd": np.where(known[:, None], cmd, 0.0).astype(np.float32),
+            "exaug.cmd_known": known,
+            "exaug.cloud_n": np.minimum(counts, self._cloud_size(store)).astype(np.int64),
+            "exaug.collision": np.asarray(d["collision"][a:b], bool),
+            "exaug.source_frame": np.asarray(d["source_frame"][a:b], np.int64),
+            "timestamp": (time - t0).astype(np.float32),
+            "frame_index": np.arange(a, b, dtype=np.int64) - starts,
+            "episode_index": episode,
+            "index": np.arange(a, b, dtype=np.int64),
+            "task_index": np.zeros(b - a, np.int64),
+        }
+
+    def _process_lerobot(self, store, number, e0, e1, work):
+        feats = self._lerobot_features(store)
+        sch = lr.schema(feats)
+        size = self._cloud_size(store)
+        path = work / lr.file_path(lr.DATA_PATH, number)
+        path.parent.mkdir(parents=True)
+        hists, frames = [], 0
+        with lr.parquet_writer(path, sch) as writer:
+            for e in range(e0, e1):
+                a, b = store.episode_bounds(e)
+                images = np.asarray(store.data["image"][a:b])
+                cloud = np.zeros((b - a, size, 4), np.float32)
+                for i in range(a, b):
+                    pts, w = store.cloud(i)
+                    cloud[i - a] = fmt.padded_cloud(pts, w, size)[0]
+                cols = {lr.IMAGE: [fmt.encode_png(img) for img in images],
+                        "exaug.valid": np.asarray(store.data["valid"][a:b], bool), "exaug.cloud": cloud,
+                        **self._lerobot_series(store, a, b)}
+                writer.write_table(lr.episode_table(sch, feats, cols), row_group_size=max(b - a, 1))
+                hists.append(lr.channel_histograms(images).tolist())
+                frames += b - a
+        return PartResult(counts={"frames_in": frames, "frames_out": frames},
+                          extra={"file": number, "episodes": [e0, e1], "histograms": hists})
+
+    def _finalize_lerobot(self, store: ShardStore, results, parts, final: Path) -> int:
+        for part in parts.values():
+            for f in sorted((part / "data").rglob("*.parquet")):
+                dst = final / f.relative_to(part)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(f), dst)
+        dataset, camera = self._tag(store)
+        feats = self._lerobot_features(store)
+        fps = self._lerobot_fps(store)
+        task = lr.task_text(dataset, camera)
+        series = self._lerobot_series(store, 0, store.n_frames)
+        stat_keys = [k for k in feats if k not in lr.NO_STATS]
+        hist_of, file_of = {}, {}
+        for r in results.values():
+            e0, e1 = r.extra["episodes"]
+            for e, h in zip(range(e0, e1), r.extra["histograms"]):
+                hist_of[e], file_of[e] = np.asarray(h, np.int64), int(r.extra["file"])
+
+        def stats(a, b, hist):
+            return {k: lr.image_stats(hist, b - a) if k == lr.IMAGE else lr.vector_stats(series[k][a:b])
+                    for k in stat_keys}
+
+        rows = []
+        for e in range(store.n_episodes):
+            a, b = store.episode_bounds(e)
+            n = file_of[e]
+            row = {"episode_index": e, "tasks": [task], "length": b - a,
+                   "data/chunk_index": n // lr.CHUNKS_SIZE, "data/file_index": n % lr.CHUNKS_SIZE,
+                   "dataset_from_index": a, "dataset_to_index": b}
+            for key, st in lr.stats_json(stats(a, b, hist_of[e])).items():
+                row.update({f"stats/{key}/{s}": v for s, v in st.items()})
+            row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+            rows.append(row)
+        episodes = final / lr.file_path(lr.EPISODES_PATH, 0)
+        episodes.parent.mkdir(parents=True)
+        lr.write_episodes(episodes, rows)
+        lr.write_tasks(final / "meta" / "tasks.parquet", [task])
+        total = stats(0, store.n_frames, sum(hist_of.values()))
+        (final / "meta" / "stats.json").write_text(json.dumps(lr.stats_json(total), indent=4) + "\n")
+        robot = store.attrs.get("robot") or {}
+        info = {"codebase_version": lr.CODEBASE_VERSION, "fps": fps, "features": feats,
+                "total_episodes": store.n_episodes, "total_frames": store.n_frames, "total_tasks": 1,
+                "chunks_size": lr.CHUNKS_SIZE, "data_files_size_in_mb": lr.DATA_FILE_MB,
+                "video_files_size_in_mb": lr.VIDEO_FILE_MB,
+                "data_path": lr.DATA_PATH, "video_path": None,
+                "robot_type": robot.get("name"), "splits": {"train": f"0:{store.n_episodes}"}}
+        (final / "meta" / "info.json").write_text(json.dumps(info, indent=4, default=_jsonable) + "\n")
+        exaug_info = self._info(store, lerobot={"fps": fps, "rate": store.attrs.get("rate"), "task": task,
+                                                "cloud_points": self._cloud_size(store),
+                                                "files": sorted(set(file_of.values()))})
+        (final / "meta" / "exaug.json").write_text(
+            json.dumps(exaug_info, sort_keys=True, indent=1, default=_jsonable) + "\n")
+        return len(results)
+
     # ------------------------------------------------------------------ finalize
 
     def _info(self, store: ShardStore, **extra) -> dict:
@@ -252,6 +402,8 @@ class ExportStage(Stage):
         store = self._store()
         if self.params["format"] == "zarr2":
             return {"arrays": self._finalize_zarr2(store, parts, final)}
+        if self.params["format"] == "lerobot":
+            return {"files": self._finalize_lerobot(store, results, parts, final)}
         names = []
         for d in parts.values():
             for p in sorted(d.iterdir()):
@@ -304,12 +456,14 @@ def _jsonable(o):
 @click.option("--shard", "shard", required=True, type=click.Path(exists=True, file_okay=False),
               help="A shard store (exaug.shard/1).")
 @click.option("--format", "out_format", type=click.Choice(FORMATS), default="webdataset", show_default=True,
-              help="webdataset tars, GNM/ViNT trajectory folders, or diffusion_policy's zarr 2 ReplayBuffer.")
+              help="webdataset tars, GNM/ViNT trajectory folders, diffusion_policy's zarr 2 ReplayBuffer, "
+                   "or a LeRobot v3.0 dataset (needs pyarrow: exaug[lerobot]).")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @click.option("--frames-per-tar", type=int, default=0, show_default=True,
               help="webdataset: frames per tar (0: min(1000, ceil(frames / 8)), so several workers get data).")
 @click.option("--cloud-points", type=int, default=0, show_default=True,
-              help="webdataset: rows of every cloud.npy (0: the shard's largest cloud; larger clouds are thinned).")
+              help="webdataset, lerobot: rows of every padded cloud (0: the shard's largest cloud; larger clouds "
+                   "are thinned).")
 @click.option("--crop", default="", metavar="W:H", help="gnm: centre-crop the images to W:H (ViNT crops to 4:3).")
 @click.option("--pad", default="", metavar="W:H",
               help="gnm: pad the images with black to W:H, so ViNT's 4:3 centre crop keeps every pixel.")
@@ -328,9 +482,17 @@ def export_cmd(shard, out_format, out, frames_per_tar, cloud_points, crop, pad, 
                         params={"format": out_format, "frames_per_tar": frames_per_tar, "crop": crop, "pad": pad,
                                 "cloud_points": cloud_points, "dataset_name": dataset_name})
     stage._tag(store)  # ... and names that would leave --out, before the output's lock and partial folder
+    if out_format == "lerobot":
+        lr.need_pyarrow()
+        stage._lerobot_fps(store)  # ... and a rate LeRobot cannot take
     outcome = run_stage(stage, make_executor(workers), overwrite=overwrite)
     click.echo(summary_table([outcome]))
     click.echo(f"exported {store.n_frames} frames as {out_format} to {os.fspath(out)}")
+    if out_format == "lerobot":
+        dataset, camera = stage._tag(store)
+        click.echo(f"\nLeRobot (v3.0: lerobot 0.4 and later), offline:\n"
+                   f"  from lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
+                   f"  ds = LeRobotDataset(\"local/{dataset}_{camera}\", root=\"{os.path.abspath(out)}\")")
     if out_format == "gnm":
         out_dir = Path(out)
         name = stage.vint_name(store)

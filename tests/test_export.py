@@ -14,7 +14,7 @@ from exaug.pipeline.stores import SHARD_SCHEMA, StoreWriter
 from exaug.stages.export_formats import decode_png
 
 
-def make_shard(path, episode_lengths=(5, 3), h=16, w=16, sources=None):
+def make_shard(path, episode_lengths=(5, 3), h=16, w=16, sources=None, rate=4.0):
     """A shard in the documented layout (ShardStore): random images and masks, poses along x at
     0.25 m a frame, NaN commands but one, clouds of 0 to 4 points."""
     n = sum(episode_lengths)
@@ -24,7 +24,7 @@ def make_shard(path, episode_lengths=(5, 3), h=16, w=16, sources=None):
                 for s, k in zip(sources, episode_lengths)]
     camera = {"model": "pinhole", "width": w, "height": h, "fx": 10.0, "fy": 10.0, "cx": (w - 1) / 2,
               "cy": (h - 1) / 2, "mount": {"xyz": [0.2, 0.0, 0.3], "rpy": [0.0, 0.0, 0.0]}}
-    attrs = {"dataset": "toy", "camera_name": "cam", "rate": 4.0, "camera": camera, "episodes": episodes,
+    attrs = {"dataset": "toy", "camera_name": "cam", "rate": rate, "camera": camera, "episodes": episodes,
              "robot": {"radius": 0.3, "v_max": 1.0, "w_max": 1.0}, "provenance": {"stage": "render"}}
     wr = StoreWriter(path, SHARD_SCHEMA, attrs=attrs)
     wr.appender("data/image", (n, h, w, 3), np.uint8).append(rng.integers(0, 255, (n, h, w, 3), dtype=np.uint8))
@@ -225,3 +225,154 @@ def test_export_refuses_a_store_that_is_not_a_shard(tmp_path):
     (tmp_path / "x").mkdir()
     res = CliRunner().invoke(main, ["export", "--shard", str(tmp_path / "x"), "--out", str(tmp_path / "o")])
     assert res.exit_code == 1 and "not a store" in res.output
+
+
+# ---------------------------------------------------------------------------- LeRobot v3.0 (pyarrow only)
+
+
+def _lerobot_rows(out):
+    """The data parquet files' rows (pyarrow only), in file order, with each file's row groups."""
+    import pyarrow.parquet as pq
+
+    info = json.loads((out / "meta" / "info.json").read_text())
+    files = sorted((out / "data").rglob("*.parquet"))
+    rows, groups = [], []
+    for f in files:
+        pf = pq.ParquetFile(f)
+        groups.append([pf.metadata.row_group(g).num_rows for g in range(pf.num_row_groups)])
+        rows += pf.read().to_pylist()
+    return info, files, rows, groups
+
+
+def test_lerobot_export_is_the_v3_layout_and_equals_the_shard(tmp_path):
+    """The layout lerobot 0.7.1's LeRobotDataset reads (docs/check_lerobot.py loads it there), checked
+    with pyarrow alone: info.json, the data rows against the shard, tasks, episodes and stats."""
+    import pyarrow.parquet as pq
+
+    from exaug.pipeline.stores import ShardStore
+
+    n, counts = make_shard(tmp_path / "s.zarr", episode_lengths=(5, 3), h=12, w=16)
+    out, printed = export(tmp_path, "--format", "lerobot")
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
+        "_files.json", "_stage.json", "data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet",
+        "meta/exaug.json", "meta/info.json", "meta/stats.json", "meta/tasks.parquet"]
+    assert 'LeRobotDataset("local/toy_cam", root=' in printed
+    info, _files, rows, groups = _lerobot_rows(out)
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 4 and info["video_path"] is None
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (2, 8, 1)
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["splits"] == {"train": "0:2"} and info["chunks_size"] == 1000
+    ft = info["features"]
+    assert ft["observation.image"]["shape"] == [12, 16, 3] and ft["observation.image"]["dtype"] == "image"
+    assert ft["observation.image"]["names"] == ["height", "width", "channel"]  # lerobot transposes to CHW
+    assert ft["observation.image"]["info"]["camera"]["mount"]["xyz"] == [0.2, 0.0, 0.3]
+    assert ft["action"]["info"]["robot"] == {"radius": 0.3, "v_max": 1.0, "w_max": 1.0}
+    assert ft["timestamp"]["info"]["rate_hz"] == 4.0
+    assert ft["exaug.valid"] == {"dtype": "bool", "shape": [12, 16], "names": ["height", "width"],
+                                 "info": ft["exaug.valid"]["info"]}
+    assert ft["exaug.cloud"]["shape"] == [int(counts.max()), 4]
+    # lerobot policies take every observation.* key as an input: only the image and the state are
+    assert sorted(k for k in ft if k.startswith("observation.")) == ["observation.image", "observation.state"]
+    # one row group per episode, every column of the schema lerobot's reader casts to
+    assert groups == [[5, 3]]
+    schema = pq.read_schema(out / "data" / "chunk-000" / "file-000.parquet")
+    assert schema.names == list(ft)
+    hf = json.loads(schema.metadata[b"huggingface"])["info"]["features"]
+    assert hf["observation.image"] == {"_type": "Image"} and hf["exaug.valid"]["_type"] == "Array2D"
+    s = ShardStore(tmp_path / "s.zarr")
+    assert len(rows) == n
+    for i, r in enumerate(rows):
+        e = int(s.episode_of(i))
+        a, _b = s.episode_bounds(e)
+        img = cv2.imdecode(np.frombuffer(r["observation.image"]["bytes"], np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        assert np.array_equal(img, s.image(i)) and np.array_equal(np.array(r["exaug.valid"]), s.valid(i))
+        assert np.array_equal(np.float32(r["observation.state"]), np.float32(s.data["pose"][i]))
+        assert np.array_equal(np.float32(r["action"]), np.float32(s.data["vel"][i]))
+        cmd = s.data["cmd"][i]
+        assert r["exaug.cmd_known"] == bool(np.isfinite(cmd).all()) == (i == 1)  # one known command
+        assert np.array_equal(np.float32(r["exaug.cmd"]), np.float32(cmd) if i == 1 else np.zeros(2, np.float32))
+        pts, w = s.cloud(i)
+        cloud = np.array(r["exaug.cloud"], np.float32)
+        k = r["exaug.cloud_n"]
+        assert k == counts[i] and np.array_equal(cloud[:k], np.c_[pts, w]) and not cloud[k:].any()
+        assert r["exaug.collision"] == bool(s.data["collision"][i]) and r["exaug.source_frame"] == i + 7
+        assert r["timestamp"] == np.float32(s.data["time"][i] - s.data["time"][a])
+        assert (r["frame_index"], r["episode_index"], r["index"], r["task_index"]) == (i - a, e, i, 0)
+    tasks = pq.read_table(out / "meta" / "tasks.parquet")
+    assert tasks.to_pylist() == [{"task_index": 0, "task": "navigate: toy dataset seen by the cam camera"}]
+    # pandas reads the task strings as the index, where lerobot looks them up
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    eps = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert [(x["episode_index"], x["length"], x["dataset_from_index"], x["dataset_to_index"], x["tasks"])
+            for x in eps] == [(0, 5, 0, 5, [tasks[1][0].as_py()]), (1, 3, 5, 8, [tasks[1][0].as_py()])]
+    assert all(x["data/chunk_index"] == 0 and x["data/file_index"] == 0 for x in eps)
+
+    # stats: what lerobot normalises with, computed here from the shard with numpy
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    assert "exaug.valid" not in stats and "exaug.cloud" not in stats
+    qs = (0.01, 0.10, 0.50, 0.90, 0.99)
+    images = s.data["image"][:].reshape(-1, 3) / 255.0
+    img = stats["observation.image"]
+    assert np.array(img["mean"]).shape == (3, 1, 1) and img["count"] == [n]
+    for key, fn in (("mean", np.mean), ("std", np.std), ("min", np.min), ("max", np.max)):
+        assert np.allclose(np.array(img[key]).ravel(), fn(images, axis=0), rtol=0, atol=1e-12), key
+    for q, key in zip(qs, ("q01", "q10", "q50", "q90", "q99")):
+        assert np.allclose(np.array(img[key]).ravel(), np.quantile(images, q, axis=0), atol=1e-12), key
+    pose32 = s.data["pose"][:].astype(np.float32).astype(np.float64)
+    st = stats["observation.state"]
+    assert np.allclose(st["mean"], pose32.mean(axis=0)) and np.allclose(st["std"], pose32.std(axis=0))
+    assert np.allclose(st["q50"], np.median(pose32, axis=0)) and st["count"] == [n]
+    assert np.allclose(stats["action"]["max"], s.data["vel"][:].max(axis=0)) and stats["index"]["max"] == [n - 1]
+    assert stats["timestamp"]["min"] == [0.0] and stats["exaug.cmd_known"]["mean"] == [1 / n]
+    # per episode, as lerobot's writer keeps them in the episodes table
+    ep1 = eps[1]
+    assert np.allclose(ep1["stats/observation.state/mean"], pose32[5:].mean(axis=0))
+    assert ep1["stats/observation.image/count"] == [3] and np.array(ep1["stats/observation.image/mean"]).shape == (3, 1, 1)
+    assert np.allclose(np.array(ep1["stats/observation.image/mean"]).ravel(),
+                       s.data["image"][5:].reshape(-1, 3).mean(axis=0) / 255.0)
+    exaug_info = json.loads((out / "meta" / "exaug.json").read_text())
+    assert exaug_info["shard"]["provenance"] == {"stage": "render"} and exaug_info["episode_ends"] == [5, 8]
+
+
+def test_lerobot_export_is_reproducible_and_splits_files_at_episodes(tmp_path, monkeypatch):
+    from exaug.stages import export_lerobot
+
+    make_shard(tmp_path / "s.zarr", episode_lengths=(6, 4, 5), h=40, w=40)
+    a, _ = export(tmp_path, "--format", "lerobot", out="a")
+    b, _ = export(tmp_path, "--format", "lerobot", "--workers", "2", out="b")
+    for f in sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.suffix in (".parquet", ".json")
+                    and not p.name.startswith("_")):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    # 40x40 frames: 6.7 kB each as counted (frame_bytes); a 0.07 MB limit holds the first two episodes, not the third
+    monkeypatch.setattr(export_lerobot, "DATA_FILE_MB", 0.07)
+    c, printed = export(tmp_path, "--format", "lerobot", "--workers", "2", out="c")
+    info, files, rows, groups = _lerobot_rows(c)
+    assert [f.name for f in files] == ["file-000.parquet", "file-001.parquet"] and groups == [[6, 4], [5]]
+    assert [r["index"] for r in rows] == list(range(15)) and " 2/2 " in printed
+    import pyarrow.parquet as pq
+
+    eps = pq.read_table(c / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert [x["data/file_index"] for x in eps] == [0, 0, 1]
+    assert json.loads((c / "meta" / "stats.json").read_text()) == json.loads((a / "meta" / "stats.json").read_text())
+
+
+def test_lerobot_fps_is_the_rate_rounded_and_a_rate_far_from_an_integer_is_refused(tmp_path):
+    make_shard(tmp_path / "s.zarr", rate=9.999999999999991)  # KITTI's, from its timestamps
+    out, _ = export(tmp_path, "--format", "lerobot")
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["fps"] == 10 and info["features"]["timestamp"]["info"]["rate_hz"] == 9.999999999999991
+    make_shard(tmp_path / "t.zarr", rate=3.3)
+    res = CliRunner().invoke(main, ["export", "--shard", str(tmp_path / "t.zarr"), "--format", "lerobot",
+                                    "--out", str(tmp_path / "o2")])
+    assert res.exit_code == 1 and str(tmp_path / "t.zarr") in res.output and "3.3 Hz" in res.output, res.output
+    assert "integer" in res.output and not (tmp_path / "o2").exists()
+
+
+def test_lerobot_export_without_pyarrow_says_what_to_install(tmp_path, monkeypatch):
+    import sys
+
+    make_shard(tmp_path / "s.zarr")
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # import pyarrow raises ImportError
+    res = CliRunner().invoke(main, ["export", "--shard", str(tmp_path / "s.zarr"), "--format", "lerobot",
+                                    "--out", str(tmp_path / "o")])
+    assert res.exit_code == 1 and "exaug[lerobot]" in res.output and not (tmp_path / "o").exists()

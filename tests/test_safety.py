@@ -83,7 +83,8 @@ def test_ingest_refuses_an_out_whose_name_is_not_a_plain_name(recon, tmp_path):
 
 @pytest.mark.parametrize("fmt,attr,value", [("webdataset", "dataset", "../../escaped"),
                                             ("gnm", "dataset", "gs\ninjected: 1"),
-                                            ("webdataset", "camera_name", "../cam")])
+                                            ("webdataset", "camera_name", "../cam"),
+                                            ("lerobot", "camera_name", "../cam")])
 def test_export_refuses_a_shard_whose_stored_name_would_leave_out_or_break_a_config(tmp_path, fmt, attr, value):
     """A shard's attributes are untrusted: one written elsewhere, or by an exaug that did not check
     --name, must not make the export write outside --out or inject a line into data_config.yaml."""
