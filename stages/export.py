@@ -323,10 +323,14 @@ class ExportStage(Stage):
             for e in range(e0, e1):
                 a, b = store.episode_bounds(e)
                 images = np.asarray(store.data["image"][a:b])
+                # the episode's clouds in one read (a read per frame cost 60 ms of zarr's machinery)
+                off = store.cloud_offsets[a:b + 1]
+                pts = np.asarray(store.clouds["points"][off[0]:off[-1]])
+                wts = np.asarray(store.clouds["weights"][off[0]:off[-1]])
                 cloud = np.zeros((b - a, size, 4), np.float32)
-                for i in range(a, b):
-                    pts, w = store.cloud(i)
-                    cloud[i - a] = fmt.padded_cloud(pts, w, size)[0]
+                for i in range(b - a):
+                    lo, hi = off[i] - off[0], off[i + 1] - off[0]
+                    cloud[i] = fmt.padded_cloud(pts[lo:hi], wts[lo:hi], size)[0]
                 cols = {lr.IMAGE: [fmt.encode_png(img) for img in images],
                         "exaug.valid": np.asarray(store.data["valid"][a:b], bool), "exaug.cloud": cloud,
                         **self._lerobot_series(store, a, b)}
