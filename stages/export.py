@@ -71,6 +71,7 @@ import click
 import numpy as np
 
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
+from exaug.pipeline.errors import StoreError
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.manifests import Field, ManifestError, stored_name
 from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
@@ -274,6 +275,8 @@ class ExportStage(Stage):
 
     def _lerobot_fps(self, store: ShardStore) -> int:
         lengths = self._episode_lengths(store)
+        if not store.n_frames:
+            raise StoreError(f"{store.path}: no frames: a LeRobot dataset needs at least one episode")
         return lr.lerobot_fps(store.attrs.get("rate"), store.path, int(lengths.max()) if len(lengths) else 1)
 
     def _lerobot_groups(self, store: ShardStore) -> list[tuple[int, int]]:
@@ -295,7 +298,8 @@ class ExportStage(Stage):
         time = np.asarray(d["time"][a:b], np.float64)
         episode = np.asarray(store.episode_of(np.arange(a, b)), np.int64)
         starts = np.concatenate([[0], np.asarray(store.episode_ends, np.int64)])[episode]
-        t0 = np.asarray(d["time"][:], np.float64)[starts] if b > a else time
+        assert len(starts) == 0 or starts[0] == a, "frames [a, b) start an episode"
+        t0 = time[starts - a]
         counts = np.diff(store.cloud_offsets[a:b + 1])
         return {
             "observation.state": np.asarray(d["pose"][a:b]).astype(np.float32),
