@@ -305,10 +305,11 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
     out = settle_run(cfg, run_dir)
     claim_output(JobOutput("dvmpc-train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
                            owns=is_run_folder), overwrite)
-    (out / CHECKPOINTS_DIR).mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     done = read_summary(out / "train.json", "DVMPC train summary")
     if done is not None and compat_key(done["learning_key"], ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
         return out
+    (out / CHECKPOINTS_DIR).mkdir(exist_ok=True)
     device = resolve_device(cfg["device"])
     # Fixed threads, deterministic kernels, seeded generators; restored when the run ends.
     with deterministic_run(cfg["seed"], cfg["threads"], device) as determinism:
