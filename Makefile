@@ -2,6 +2,7 @@
 #   make demo   the whole pipeline on the embedded synthetic worlds
 #   make closed-loop  the paper's closed-loop tables (manifests/runs/closed_loop.yaml)
 #   make scale  the scale table (data stages per worker count, extrapolated; out/scale/scale.md)
+#   make bench  every measured figure: bench.json and the generated docs/figures.md
 #   make test   the test suite (what CI runs)
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -70,8 +71,13 @@ depth-train: setup
 	  $$( [ -f out/depth-train/checkpoint.pt ] && echo --resume )  # a killed run continues
 	mkdir -p models && cp out/depth-train/model.pt models/depth_demo.pt
 
+# Every measured figure: bench.json (each part's bench() next to its code), then docs/figures.md
+# generated from it (exaug/figures.py: the CPU, the load, the figures), also when a part failed.
+# About 3 min on a quiet 2-core machine; the shard, fidelity and depth-quality parts need a finished
+# make demo (else they are listed as skipped).
 bench: setup
-	$(BIN)/python -m exaug.bench --out bench.json
+	$(BIN)/python -m exaug.bench --out bench.json; rc=$$?; \
+	  $(BIN)/python -m exaug.figures bench.json --out docs/figures.md && exit $$rc
 
 # The scale table (README, Scaling out): the data stages of manifests/runs/scale.yaml (2240
 # frames, 3 cameras) on local Ray with 1 and then 2 workers, per-stage cost and bytes per frame,

@@ -1,9 +1,11 @@
-"""``make bench``: every measured figure of the README, in one table and bench.json.
+"""``make bench``: every measured figure, in one table and bench.json.
 
 Each part of the data flow owns a ``bench()`` function next to its code that
 returns a flat dict ``{figure_name: number}`` (medians over repeats, ratios against
 a reference measured in the same run) and optionally ``"tables": {name: markdown}``.
-This module only runs them, writes ``bench.json`` and prints the figures.
+This module only runs them, writes ``bench.json`` (with the machine: CPU model and
+instruction sets, cores, the load average before and after) and prints the figures;
+``exaug.figures`` turns that file into docs/figures.md (``make bench`` runs both).
 
     python -m exaug.bench --out bench.json [--only splat,ingest]
 """
@@ -12,12 +14,15 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import platform
 import sys
 import time
 import traceback
 
 import click
+
+from exaug.figures import cpu_model
 
 #: part -> "module:function"; the order is the data flow's.
 BENCHES = {
@@ -36,19 +41,32 @@ BENCHES = {
 }
 
 
+def _commit() -> str | None:
+    import subprocess
+
+    try:
+        res = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+    except OSError:
+        return None
+    return (res.stdout.strip() or None) if res.returncode == 0 else None
+
+
 def machine() -> dict:
-    import os
+    import torch  # deferred: a second of start-up, only for the version and CUDA
 
-    import torch
-
+    model, flags = cpu_model()
     return {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
-            "cuda": torch.cuda.is_available(), "platform": platform.platform()}
+            "cpu": model, "cpu_flags": flags, "cuda": torch.cuda.is_available(),
+            "platform": platform.platform(), "commit": _commit(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load_average_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
 @click.command()
 @click.option("--out", default="bench.json", show_default=True)
 @click.option("--only", default="", help="Comma-separated parts to run (default: all).")
 def main(out, only):
+    started = time.perf_counter()
     parts = [p for p in BENCHES if not only or p in only.split(",")]
     results: dict = {"machine": machine(), "figures": {}, "tables": {}, "errors": {}}
     for part in parts:
@@ -67,6 +85,8 @@ def main(out, only):
         for k, v in tables.items():
             results["tables"][f"{part}.{k}"] = v
         results["figures"][f"{part}.bench_seconds"] = round(time.perf_counter() - t0, 1)
+    results["machine"]["wall_s"] = round(time.perf_counter() - started, 1)
+    results["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     with open(out, "w") as fh:
         json.dump(results, fh, indent=2, sort_keys=True)
     width = max((len(k) for k in results["figures"]), default=10)
