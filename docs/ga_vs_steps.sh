@@ -1,11 +1,11 @@
 #!/bin/bash
-# Closed-loop GA against training steps: the README's "GA against steps and data" figures.
+# Closed-loop GA against training steps: the "GA against steps and data" figures of docs/evidence.md.
 #
 # Usage: docs/ga_vs_steps.sh TRAIN_CONFIG OUT [exaug navigate options...]
 #   TRAIN_CONFIG  an `exaug train` config (e.g. a finished run's train/<policy>/config.json with
 #                 its `out` removed and `steps`, `checkpoint_every` set to the curve's range)
 #   OUT           a scratch folder: OUT/train (the run), OUT/s<step>/{policy,nav,log} per checkpoint
-# The README's figures: a full-ExAug config on theta_s_spherical GS shards (16 x 60 or 3 x 40
+# The figures of docs/evidence.md: a full-ExAug config on theta_s_spherical GS shards (16 x 60 or 3 x 40
 # frames), steps 2000-3000, checkpoint_every 500, then
 #   --worlds gs --envs 2 --trials 3 --route-m 6    (and --seed 7 --envs 4 for other worlds)
 # Prints one line per checkpoint: step, then GA / CF / TC over all trials and the no-obstacle ones.

@@ -37,7 +37,7 @@ from exaug.pipeline.cliutil import handle_errors
 
 #: Stages the table measures, in data-flow order (synth runs first where a dataset is synthetic).
 MEASURED = ("ingest", "depth", "clouds", "render")
-#: The corpus the README extrapolates to: frames per dataset.
+#: The corpus `make scale` extrapolates to: frames per dataset.
 DEFAULT_FRAMES = {"recon": 430_000, "gs": 200_000, "kitti": 23_200}
 
 

@@ -45,7 +45,7 @@ experiments:
     camera: ../cameras/vizbot_spherical.yaml
     policies: [imitation, dvmpc, full, offpath]
     # the closed loop's own policies: Table I[a]'s rows trained again on the indoor data it drives
-    # in, for as many steps as it needs (README, The closed loop: GA against steps and data)
+    # in, for as many steps as it needs (docs/evidence.md, GA against steps and data)
     train: {steps: 1000, datasets: [gs]}
     baselines: [replay, random]
     settings: {kinds: [gs], envs_per_kind: 2, trials: 3, route_m: {gs: 6.0}}

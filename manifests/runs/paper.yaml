@@ -63,7 +63,7 @@ experiments:
       baselines: [random]
       settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
       # the learned rows trained again for the closed loop, on the world kinds it drives in (Table I[a]'s
-      # 500-step mixture with KITTI does not drive indoors: README, closed loop)
+      # 500-step mixture with KITTI does not drive indoors: docs/evidence.md, GA against steps and data)
       train: {steps: 1000, datasets: [gs, recon]}
       pairs:
         - {label: spherical, camera: ../cameras/vizbot_spherical.yaml,
