@@ -126,7 +126,7 @@ def localisation_metrics(ds: ShardDataset, model, mask, robot: dict, nav: NavSet
 
     false_loc, n_pairs = share(pairs)
     loc_hit, n_hits = share(hits)
-    leads = []
+    leads: list[int] = []
     for s, a, b, nodes in eps:
         if len(leads) >= MAX_REPLAY_STEPS:
             break
@@ -134,7 +134,8 @@ def localisation_metrics(ds: ShardDataset, model, mask, robot: dict, nav: NavSet
         period = float(np.median(np.diff(ix.time[a:b]))) if b - a > 1 else ix.dt
         stride = max(1, int(round(ix.dt / max(period, 1e-9))))
         goals = {int(k): _image(ds, s, int(f)) for k, f in enumerate(nodes)}
-        n_c, n_last, streak = 0, len(nodes) - 1, {}
+        n_c, n_last = 0, len(nodes) - 1
+        streak: dict[int, int] = {}
         for f in range(a, b, stride):
             if n_c >= n_last or len(leads) >= MAX_REPLAY_STEPS:
                 break

@@ -65,7 +65,7 @@ def cpu_model() -> tuple[str, list[str]]:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return platform.processor() or platform.machine() or "unknown", []
-    model, flags = "", set()
+    model, flags = "", set[str]()
     for line in text.splitlines():
         key, _, val = line.partition(":")
         key = key.strip()

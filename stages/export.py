@@ -294,7 +294,7 @@ class ExportStage(Stage):
         """Every per-frame feature of frames [a, b) but the image, the mask and the cloud, as stored."""
         d = store.data
         cmd = np.asarray(d["cmd"][a:b], np.float64)
-        known = np.isfinite(cmd).all(axis=1)
+        known: np.ndarray = np.asarray(np.isfinite(cmd).all(axis=1))
         time = np.asarray(d["time"][a:b], np.float64)
         episode = np.asarray(store.episode_of(np.arange(a, b)), np.int64)
         starts = np.concatenate([[0], np.asarray(store.episode_ends, np.int64)])[episode]

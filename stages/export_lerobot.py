@@ -234,7 +234,7 @@ def write_episodes(path, rows: list[dict]) -> None:
     pa = need_pyarrow()
     import pyarrow.parquet as pq
 
-    cols = {}
+    cols: dict[str, list] = {}
     for r in rows:
         for k in r:
             cols.setdefault(k, [])
@@ -326,7 +326,7 @@ def image_stats(hist: np.ndarray, n_frames: int) -> dict:
     values in [0, 1] (uint8 / 255), over every pixel of every frame (lerobot's writer samples
     frames and downsamples large images); count [frames]."""
     vals = np.arange(256, dtype=np.float64)
-    out = {k: [] for k in ("min", "max", "mean", "std", *_quantile_keys())}
+    out: dict[str, list] = {k: [] for k in ("min", "max", "mean", "std", *_quantile_keys())}
     for c in range(3):
         h = hist[c]
         n = h.sum()

@@ -117,7 +117,7 @@ class TruthViewStage(Stage):
         valid = np.broadcast_to(mask, (b - a, *mask.shape)).copy()
         off = self.config.get("offpath")
         offsets = offpath_offsets(range(a, b), off["lateral"], off["yaw"], off.get("seed", 0)) if off else None
-        oimages = np.zeros_like(images) if off else None
+        oimages = np.zeros_like(images) if off else images[:0]  # filled only with offpath
         cache: dict = {}
         for e, s, t in episode_segments(es, a, b):
             world = episode_world(es, e, cache)
@@ -125,7 +125,7 @@ class TruthViewStage(Stage):
                 pose = frame_pose(es, e, i, cache)
                 rgb, _z = world.render(cam, pose)
                 images[i - a] = rgb
-                if off:
+                if offsets is not None:
                     oimages[i - a], _z = world.render(cam, offset_pose(pose, offsets[i - a]))
         extra = {"offpath_image": oimages, "offpath_valid": valid, "offpath": offsets} if off else {}
         np.savez(work / "render.npz", image=images, valid=valid, **extra)
