@@ -22,11 +22,17 @@ current device (CPU threads as configured; ``torch.set_num_threads`` before call
 from __future__ import annotations
 
 import os
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from exaug.depthnet.decoder import DepthDecoderLearnedCamera
+from exaug.depthnet.infer import DepthPredictor, _Net
+from exaug.depthnet.resnet import ResnetEncoder, arch_width
+from exaug.depthnet.train import PRESETS, TrainConfig, Trainer
 from exaug.pipeline.devices import resolve_device
 
 
@@ -61,10 +67,6 @@ def conv_gmacs(module: torch.nn.Module, example: torch.Tensor) -> float:
 
 def bench(batch: int = 16, repeats: int = 3, train_batch: int = 4, train_steps: int = 2,
           device: str | None = None, compile: bool = False, train_full: bool = False) -> dict:
-    from exaug.depthnet.decoder import DepthDecoderLearnedCamera
-    from exaug.depthnet.infer import DepthPredictor, _Net
-    from exaug.depthnet.resnet import ResnetEncoder, arch_width
-
     dev = str(resolve_device(device))
     out = {"depth_device": dev, "depth_threads": torch.get_num_threads(), "depth_batch": batch,
            "depth_load_avg": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
@@ -87,7 +89,6 @@ def bench(batch: int = 16, repeats: int = 3, train_batch: int = 4, train_steps: 
                 out["depth_compile_s"] = None if p.compile_s is None else round(p.compile_s, 1)
                 out["depth_compile_error"] = p.compile_error
             out[f"depth_infer_fps{tag}{suffix}"] = round(fps, 2)
-    from exaug.depthnet.train import PRESETS
 
     demo = {k: v for k, v in PRESETS["demo"].items()
             if k in ("arch", "photo_res", "camera_mode", "pose_source", "pose_weight", "init_depth", "target_baseline")}
@@ -99,11 +100,7 @@ def bench(batch: int = 16, repeats: int = 3, train_batch: int = 4, train_steps: 
 
 def _train_bench(batch: int, steps: int, dev: str, name: str, options: dict) -> dict:
     """Frames/s of full training steps on a synthetic in-memory store at 416x128."""
-    import tempfile
-    from pathlib import Path
-
-    from exaug.depthnet.train import TrainConfig, Trainer
-    from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter
+    from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter  # lazy: loads numcodecs, zarr
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.zarr"

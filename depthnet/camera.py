@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from exaug.pipeline import geometry as geo
+from exaug.pipeline.cameras import Camera
 
 EPS = 1e-7
 
@@ -111,8 +112,6 @@ class FixedCamera:
             rays = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], 0)
             self.valid_pixels = torch.ones(self.height, self.width, dtype=torch.bool, device=device)
         else:
-            from exaug.pipeline.cameras import Camera  # the shared camera models
-
             self._cam = Camera.from_manifest(m)
             u, v = pixel_grid(self.height, self.width, device, torch.float64)
             uv = torch.stack([u.reshape(-1), v.reshape(-1)], 1)

@@ -21,6 +21,9 @@ and their state dicts are untouched.  ``optimize`` picks the path:
 
 from __future__ import annotations
 
+import copy
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +31,9 @@ import torch
 import torch.nn.functional as F
 
 from exaug.depthnet.decoder import DepthDecoderLearnedCamera, disp_to_depth
-from exaug.depthnet.resnet import ResnetEncoder, arch_width
+from exaug.depthnet.official import load_official
+from exaug.depthnet.resnet import ResNet18, ResnetEncoder, arch_width
+from exaug.depthnet.train import load_checkpoint
 
 OPTIMIZE = ("eager", "fused", "jit", "compile")
 
@@ -72,8 +77,6 @@ class DepthPredictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device="cpu", **kw) -> "DepthPredictor":
-        from exaug.depthnet.train import load_checkpoint
-
         ck = load_checkpoint(path)
         cfg = ck["config"]
         wm = arch_width(cfg.get("arch", "resnet18"))
@@ -88,8 +91,6 @@ class DepthPredictor:
 
     @classmethod
     def from_official(cls, weights_dir: str | Path, device="cpu", **kw) -> "DepthPredictor":
-        from exaug.depthnet.official import load_official
-
         enc, dec, meta = load_official(weights_dir)
         p = cls(enc, dec, (meta["width"], meta["height"]), 0.1, 100.0, device=device, **kw)
         p.meta = meta
@@ -103,8 +104,6 @@ class DepthPredictor:
         if self.optimize == "jit":
             return _freeze(fused, x.contiguous(memory_format=torch.channels_last))
         if self.optimize == "compile":
-            import time
-
             try:
                 comp = torch.compile(fused, dynamic=False)
                 t0 = time.perf_counter()
@@ -176,10 +175,6 @@ def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
 
     Uses the running statistics, so it equals ``net.eval()``; the original is not modified.
     """
-    import copy
-
-    from exaug.depthnet.resnet import ResNet18
-
     net = copy.deepcopy(net).eval()
     ident = torch.nn.Identity
     for m in net.modules():
@@ -197,8 +192,6 @@ def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
 
 
 def _freeze(net: torch.nn.Module, example: torch.Tensor):
-    import warnings
-
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about the fixed input size
         traced = torch.jit.trace(net.eval(), example, strict=False, check_trace=False)

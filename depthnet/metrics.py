@@ -11,6 +11,8 @@ median(truth)/median(prediction) (how monocular methods without scale are judged
 
 from __future__ import annotations
 
+import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -127,7 +129,7 @@ def depth_quality(pairs: dict[str, tuple], min_depth: float = 0.1, max_depth: fl
     those of episodes whose ``split`` attribute is not "train" (all frames when no
     episode is marked).  Returns {"results": {label: result}, "markdown": table}.
     """
-    from exaug.pipeline.stores import DepthStore, EpisodeStore
+    from exaug.pipeline.stores import DepthStore, EpisodeStore  # lazy: loads numcodecs, zarr
 
     results = {}
     for label, (dpath, epath) in pairs.items():
@@ -141,7 +143,7 @@ def run_pairs(run_out: str | Path, estimators: tuple[str, ...] = ("selfsup", "ex
     """``{"DATASET/ESTIMATOR": (depth store, episode store)}`` of a run folder (``exaug run``'s
     ``OUT/depth/<dataset>/<estimator>.zarr`` beside ``OUT/episodes/<dataset>.zarr``), for the
     finished depth stores of estimated depth whose episodes carry true depth."""
-    from exaug.pipeline.stores import EpisodeStore
+    from exaug.pipeline.stores import EpisodeStore  # lazy: loads numcodecs, zarr
 
     run_out = Path(run_out)
     pairs = {}
@@ -178,9 +180,6 @@ def held_out_frames(store) -> np.ndarray:
 
 def main(argv=None) -> int:  # pragma: no cover - thin CLI
     """``python -m exaug.depthnet.metrics LABEL=DEPTH_STORE:EPISODE_STORE ...`` prints the table."""
-    import argparse
-    import json
-
     ap = argparse.ArgumentParser(description="Depth quality against data/depth_true (held-out episodes).")
     ap.add_argument("pairs", nargs="*", help="LABEL=DEPTH_STORE:EPISODE_STORE")
     ap.add_argument("--run", help="a run folder (out/demo): every estimated-depth store in it with truth")

@@ -52,6 +52,7 @@ from exaug.depthnet.losses import identity_error, min_reprojection_loss, pose_lo
 from exaug.depthnet.metrics import DepthEvaluator, episode_splits
 from exaug.depthnet.posenet import PoseNet
 from exaug.depthnet.resnet import ARCHS, ResnetEncoder, arch_width
+from exaug.pipeline.cameras import Camera
 from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.errors import StageError
 
@@ -134,7 +135,7 @@ class EpisodeFrames:
     """
 
     def __init__(self, path: str | Path, cfg: TrainConfig):
-        from exaug.pipeline.stores import EpisodeStore
+        from exaug.pipeline.stores import EpisodeStore  # lazy: loads numcodecs, zarr
 
         self.store = EpisodeStore(path)
         self.path = Path(path)
@@ -167,8 +168,6 @@ class EpisodeFrames:
             self.fixed = FixedCamera(self.camera, h, w)
             self.fixed_at[0] = self.fixed
             if cfg.photo_res == "native":
-                from exaug.pipeline.cameras import Camera
-
                 for s_ in cfg.scales:
                     if s_:
                         sw, sh = w // 2 ** s_, h // 2 ** s_

@@ -24,6 +24,7 @@ import numpy as np
 
 from exaug.evaluation.metrics import trial_metrics
 from exaug.navigation.topomap import TopoMap, from_recording
+from exaug.sim import gapworld
 from exaug.sim.robot import SimRobot
 from exaug.sim.simulator import Simulator
 from exaug.sim.world import NOVEL_MATERIALS, SimWorld, obstacle_footprint_radius
@@ -89,8 +90,6 @@ class EnvSpec:
 
 def environments(settings: Settings, robot: SimRobot) -> list[EnvSpec]:
     """The evaluation environments; the world's generator clearance is at least the robot's radius."""
-    from exaug.sim import gapworld
-
     out = []
     for kind in settings.kinds:
         d = gapworld.DEFAULTS if kind == gapworld.KIND else KIND_DEFAULTS[kind]
@@ -105,8 +104,6 @@ def environments(settings: Settings, robot: SimRobot) -> list[EnvSpec]:
 
 def build_env(env: EnvSpec):
     """(SimWorld without novel obstacles, the generator's route)."""
-    from exaug.sim import gapworld
-
     if env.kind == gapworld.KIND:  # the Fig. 5 world: one fixed layout, whatever the seed
         params = gapworld.params(env.frames)
         world, route = gapworld.build_gap_world(params)

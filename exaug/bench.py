@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import platform
 import sys
 import time
@@ -37,9 +38,7 @@ BENCHES = {
 
 
 def machine() -> dict:
-    import os
-
-    import torch
+    import torch  # lazy: loads torch
 
     return {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
             "cuda": torch.cuda.is_available(), "platform": platform.platform()}

@@ -25,11 +25,14 @@ from pathlib import Path
 import click
 import numpy as np
 
+from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
+from exaug.pipeline.viewsynth import render_frames, target_lenses
+
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _timed(fn, repeats: int = 5) -> float:
-    import torch
+    import torch  # lazy: loads torch
 
     fn()
     torch.cuda.synchronize()
@@ -43,9 +46,9 @@ def _timed(fn, repeats: int = 5) -> float:
 
 
 def check_splat(out: dict) -> list[str]:
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.splat import _bench_inputs, splat
+    from exaug.pipeline.splat import _bench_inputs, splat  # lazy: loads torch
 
     fails = []
     uv, d, c = _bench_inputs(8)
@@ -63,10 +66,9 @@ def check_splat(out: dict) -> list[str]:
 
 
 def check_cameras(out: dict) -> list[str]:
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.manifests import load_camera
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
     fails = []
     worst = 0.0
@@ -90,9 +92,9 @@ def check_cameras(out: dict) -> list[str]:
 
 
 def check_depth(out: dict) -> list[str]:
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.depthnet.infer import DepthPredictor
+    from exaug.depthnet.infer import DepthPredictor  # lazy: loads torch
 
     ckpt = REPO / "models" / "depth_demo.pt"
     if not ckpt.is_file():
@@ -119,12 +121,10 @@ def check_depth(out: dict) -> list[str]:
 
 
 def check_viewsynth(out: dict) -> list[str]:
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
-    from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
-    from exaug.pipeline.viewsynth import render_frames, target_lenses
+    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud  # lazy: loads torch
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
     src = Camera.from_manifest({"model": "kannala_brandt", "width": 416, "height": 128, "fx": 130.0, "fy": 40.0,
                                 "cx": 207.5, "cy": 63.5, "max_theta": 1.65,
@@ -151,7 +151,7 @@ CHECKS = {"splat": check_splat, "cameras": check_cameras, "depth": check_depth, 
 @click.command()
 @click.option("--out", default="gpu_check.json", show_default=True)
 def main(out):
-    import torch
+    import torch  # lazy: loads torch
 
     if not torch.cuda.is_available():
         click.echo("gpu-check: no CUDA device here (torch.cuda.is_available() is False): nothing checked")

@@ -26,6 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
+from exaug.pipeline.viewsynth import synthesize
+
 REPO = Path(__file__).resolve().parents[1]
 CAPABILITIES = ("unset", "avx2", "default")
 
@@ -49,13 +52,11 @@ def _worker(out: Path, render_depth: Path | None) -> None:
 
     The render uses ``render_depth`` (an earlier run's ``out``) where given, else this run's depth.
     """
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.depthnet.infer import DepthPredictor
-    from exaug.pipeline.backproject import SKY_DEPTH
-    from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
-    from exaug.pipeline.viewsynth import synthesize
+    from exaug.depthnet.infer import DepthPredictor  # lazy: loads torch
+    from exaug.pipeline.backproject import SKY_DEPTH  # lazy: loads torch
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
     torch.set_num_threads(1)
     rgb = _frames()

@@ -17,6 +17,7 @@ took when it ran), so a resumed or partly cached run still reports what its outp
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -24,7 +25,9 @@ from pathlib import Path
 
 import click
 
+from exaug.app import build_plan
 from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.errors import InputError
 from exaug.pipeline.layout import (
     CLOSED_LOOP_DIR,
     CLOSED_LOOP_TABLES_DIR,
@@ -34,6 +37,7 @@ from exaug.pipeline.layout import (
     eval_dir,
     pictures_dir,
 )
+from exaug.pipeline.manifests import load_run
 
 
 def _git(args: list[str], cwd: Path) -> str | None:
@@ -53,7 +57,6 @@ def cpu_name() -> str:
                 break
     except OSError:
         pass
-    import os
 
     return f"{name}, {os.cpu_count()} cores"
 
@@ -82,8 +85,6 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
     provenance.  ``commit``: the code the run ran (default: HEAD now; `make paper` passes the
     commit it started from, since the tree may move on while a long run works).  Returns
     provenance.json's content."""
-    from exaug.pipeline.errors import InputError
-
     tables = eval_dir(out) / TABLES_MD
     if not tables.is_file():
         raise InputError(tables, "expected the evaluate stage's tables (run the manifest first)")
@@ -107,7 +108,7 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
     by_kind: dict[str, float] = {}
     for r in times:
         by_kind[r["stage"]] = by_kind.get(r["stage"], 0.0) + r["seconds"]
-    import torch
+    import torch  # lazy: loads torch
 
     prov = {
         "command": command, "manifest": str(manifest), "commit": commit or _git(["rev-parse", "HEAD"], repo),
@@ -150,9 +151,6 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
 @handle_errors
 def results_cmd(run_manifest, dest, command, wall_s, commit):
     """Publish a finished run's tables, plots and provenance into DEST (e.g. results/paper)."""
-    from exaug.app import build_plan
-    from exaug.pipeline.manifests import load_run
-
     run = load_run(run_manifest)
     outputs = {Path(st.out).resolve() for st in build_plan(run).stages}
     prov = publish(run.out, Path(dest), Path(run_manifest), command or f"exaug run {run_manifest}", wall_s, commit,

@@ -33,7 +33,12 @@ from pathlib import Path
 
 import click
 
+from exaug.app import build_plan
 from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.executors import make_executor
+from exaug.pipeline.manifests import load_run
+from exaug.pipeline.runner import run_stage
+from exaug.results import cpu_name
 
 #: Stages the table measures, in data-flow order (synth runs first where a dataset is synthetic).
 MEASURED = ("ingest", "depth", "clouds", "render")
@@ -61,11 +66,6 @@ def measure(run_manifest: Path, out: Path, workers: int, executor: str = "proces
             partition_frames: int | None = None, device: str = "cpu", progress: bool = True) -> list[dict]:
     """Run the data stages of ``run_manifest`` with ``workers`` workers into ``out`` (its own folder,
     not the manifest's ``out``); the :func:`stage_row` of each measured stage."""
-    from exaug.app import build_plan
-    from exaug.pipeline.executors import make_executor
-    from exaug.pipeline.manifests import load_run
-    from exaug.pipeline.runner import run_stage
-
     run = dataclasses.replace(load_run(run_manifest), out=Path(out).resolve(), experiments=None)
     plan = build_plan(run, device=device)
     ex = make_executor(workers, kind=executor, address=address, partition_frames=partition_frames)
@@ -79,7 +79,7 @@ def measure(run_manifest: Path, out: Path, workers: int, executor: str = "proces
                 rows.append(stage_row(st.report()))
     finally:
         if executor == "ray" and address is None:
-            import ray
+            import ray  # lazy: loads ray
 
             ray.shutdown()  # the next worker count starts its own local Ray with its CPUs
     return rows
@@ -181,8 +181,6 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
 @handle_errors
 def scale_cmd(run_manifest, out, workers, executor, address, partition_frames, device, corpus, machines):
     """Measure the data stages of RUN_MANIFEST per worker count and extrapolate to a RECON-size run."""
-    from exaug.results import cpu_name
-
     if address and executor != "ray":
         raise click.UsageError("--address is the Ray cluster to join: it needs --executor ray")
     frames = dict(DEFAULT_FRAMES)

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.errors import InputError
+
 MAP_VERSION = 1
 
 
@@ -62,7 +64,7 @@ class TopoMap:
     # ------------------------------------------------------------------ artefact
 
     def save(self, folder: str | Path) -> Path:
-        import cv2
+        import cv2  # lazy: loads cv2
 
         folder = Path(folder)
         (folder / "images").mkdir(parents=True, exist_ok=True)
@@ -79,9 +81,7 @@ class TopoMap:
 
     @classmethod
     def load(cls, folder: str | Path) -> "TopoMap":
-        import cv2
-
-        from exaug.pipeline.errors import InputError
+        import cv2  # lazy: loads cv2
 
         folder = Path(folder)
         p = folder / "map.json"
@@ -148,7 +148,7 @@ def from_recording(images_at, time, pose, cmd, robot: dict, camera: dict, node_p
 def from_episode_store(store_path: str | Path, episode: int = 0, node_period: float = 2.0) -> TopoMap:
     """A map from one episode of an episode store (``exaug ingest``'s output, any dataset):
     its source camera's frames at the working size, its odometry and commands."""
-    from exaug.pipeline.stores import EpisodeStore
+    from exaug.pipeline.stores import EpisodeStore  # lazy: loads numcodecs, zarr
 
     st = EpisodeStore(store_path)
     a, b = st.episode_bounds(int(episode))

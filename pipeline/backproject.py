@@ -25,6 +25,7 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
+from exaug.pipeline import splat_kernel
 from exaug.pipeline.cameras import Camera
 from exaug.pipeline.render_defaults import FLYING_RATIO, FLYING_REL_JUMP
 from exaug.pipeline.schemas import DEFAULT_HEIGHT_BAND
@@ -101,7 +102,6 @@ def _rays(camera: Camera, device=None) -> tuple:
         if hit is not None:
             _RAYS.move_to_end(key)
             return hit
-    from exaug.pipeline import splat_kernel
 
     if splat_kernel.available():
         # the render kernel's rays are the definition (the same bits on every CPU); CUDA gets them too

@@ -33,13 +33,14 @@ does not check image bounds.  ``valid_mask()`` is ``unproject`` of every pixel.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
 import torch
 
 from exaug.pipeline import geometry as geo
-from exaug.pipeline.manifests import validate_camera
+from exaug.pipeline.manifests import load_camera, shipped_manifest, validate_camera
 from exaug.pipeline.planar import wrap_angle
 
 __all__ = ["Camera", "backproject", "learned_profile", "learned_height", "MODELS"]
@@ -964,10 +965,6 @@ def backproject(depth, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
 
 def bench() -> dict:
     """Figures for ``make bench``: ray-grid and projection speed of the project's cameras (CPU)."""
-    import time
-
-    from exaug.pipeline.manifests import load_camera, shipped_manifest
-
     def root_yaml(name):
         return shipped_manifest("cameras", name)
 

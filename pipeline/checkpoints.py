@@ -33,7 +33,7 @@ def _torch_reason(e: BaseException) -> str:
 
 def load_torch(path: str | Path, map_location="cpu", what: str = "checkpoint", error: type = StageError):
     """``torch.load(path, weights_only=True)``; any failure raises ``error`` (a StageError) in one line."""
-    import torch
+    import torch  # lazy: loads torch
 
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
@@ -55,7 +55,7 @@ def save_torch(obj, path: str | Path) -> None:
     inline_container.cc] unexpected pos``; written this way it is the OSError (ENOSPC) that every
     command reports in one line naming ``path``.  Checkpoints are tens of MB: memory is not the
     limit."""
-    import torch
+    import torch  # lazy: loads torch
 
     buf = io.BytesIO()
     torch.save(obj, buf)

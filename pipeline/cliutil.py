@@ -16,6 +16,7 @@ import traceback
 import click
 
 from exaug.pipeline.errors import InputError, OutputError, StageError
+from exaug.pipeline.executors import configure
 from exaug.pipeline.manifests import ManifestError
 
 
@@ -96,8 +97,6 @@ def workers_option(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, executor, address, partition_frames, **kwargs):
-        from exaug.pipeline.executors import configure
-
         if address and executor != "ray":
             raise click.UsageError("--address is the Ray cluster to join: it needs --executor ray")
         configure(executor, address, partition_frames)

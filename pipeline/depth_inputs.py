@@ -86,7 +86,7 @@ def read_depth(ds: DepthStore, a: int, b: int, scale: float) -> np.ndarray:
     """(b - a, H, W) float32 metric z-depth of frames [a, b)."""
     d = ds.read_frames("depth", a, b)
     if d.dtype == np.float16 and d.dtype.isnative:  # torch converts with the CPU's F16C, numpy per element
-        import torch
+        import torch  # lazy: loads torch
 
         d = torch.from_numpy(d).to(torch.float32).numpy()
     else:

@@ -9,6 +9,7 @@ through files in the partition's work folder.
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
 import signal
@@ -17,6 +18,8 @@ import threading
 import time
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from typing import Callable, Iterable, Iterator
+
+from exaug.pipeline.errors import OutputError
 
 
 class Executor:
@@ -42,8 +45,6 @@ def _die_with_parent(parent: int) -> None:
     death (PR_SET_PDEATHSIG); elsewhere a daemon thread polls the parent id."""
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             libc = ctypes.CDLL(None, use_errno=True)
             PR_SET_PDEATHSIG = 1
             if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0:
@@ -72,7 +73,7 @@ def _init_worker(threads: int, parent: int | None = None) -> None:
     if "torch" in sys.modules:  # pragma: no cover - only when a start method copies modules
         sys.modules["torch"].set_num_threads(threads)
     try:
-        import cv2
+        import cv2  # lazy: loads cv2
 
         cv2.setNumThreads(threads)
     except ImportError:  # pragma: no cover
@@ -132,10 +133,8 @@ class RayExecutor(Executor):
 
     def _ray(self):
         try:
-            import ray
+            import ray  # lazy: loads ray
         except ImportError:
-            from exaug.pipeline.errors import OutputError
-
             raise OutputError("--executor ray needs Ray: pip install 'exaug[ray]' (make setup installs it)") from None
         # The first failing task's error reaches the user (one line); the other tasks of a stopped
         # map are cancelled, and Ray would print a traceback for each of them as "unhandled".

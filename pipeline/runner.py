@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import glob
 import hashlib
 import json
@@ -62,8 +63,10 @@ from pathlib import Path
 from typing import Any, Callable, ClassVar
 
 from exaug.pipeline.errors import InputError, OutputError, StageError
+from exaug.pipeline.executors import SerialExecutor
 from exaug.pipeline.integrity import FILES_MANIFEST, intact, write_manifest
 from exaug.pipeline.manifests import Field, ManifestError, validate
+from exaug.pipeline.progress import Progress
 
 STAGE_REPORT = "_stage.json"
 PART_REPORT = "_part.json"
@@ -411,8 +414,6 @@ def _wait_for_lock(fd: int, holder: str, out: Path, lock: Path, label: str, stop
     """Wait for the lock on ``fd``; an OutputError when its holder has been stopped (SIGSTOP, a
     debugger) for ``stopped_grace_s``: a stopped writer never finishes, and waiting on it would
     hang this run with no word of why."""
-    import fcntl
-
     stopped_since = None
     while True:
         try:
@@ -442,8 +443,6 @@ def output_lock(out: Path, label: str, stopped_grace_s: float = 10.0):
     must be a regular file with one name: it is truncated, and a link (symbolic or hard)
     planted at its predictable name would truncate its target.
     """
-    import fcntl
-
     out.parent.mkdir(parents=True, exist_ok=True)
     lock = out.parent / f".{out.name}.lock"
     try:
@@ -511,9 +510,6 @@ def run_stage(stage: Stage, executor=None, on_error: str = "fail", progress: boo
 
 
 def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageOutcome:
-    from exaug.pipeline.executors import SerialExecutor
-    from exaug.pipeline.progress import Progress
-
     executor = executor or SerialExecutor()
     fp = stage.fingerprint()
     for name, inp in stage.inputs.items():

@@ -74,11 +74,13 @@ which tests/test_splat.py holds it to.
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 import torch
 
+from exaug.pipeline import splat_kernel
 from exaug.pipeline.render_defaults import (
     FILL_MIN_NEIGHBOURS,
     MAX_FILL_DISTANCE,
@@ -218,8 +220,6 @@ def splat(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, height: i
     if backend not in ("auto", "torch", "kernel"):
         raise ValueError(f"backend must be 'auto', 'torch' or 'kernel', got {backend!r}")
     if backend != "torch" and _use_kernel(uv, depth, colors, C, backend):
-        from exaug.pipeline import splat_kernel
-
         img, valid = splat_kernel.splat_cpu(uv, depth, colors, H, W, method == "paper",
                                             fill_holes, max_fill_distance, fill_min_neighbours,
                                             vis_r, _vis_factor(visibility_tol))
@@ -244,8 +244,6 @@ def splat(uv: torch.Tensor, depth: torch.Tensor, colors: torch.Tensor, height: i
 
 
 def _use_kernel(uv, depth, colors, C, backend) -> bool:
-    from exaug.pipeline import splat_kernel
-
     ok = (uv.device.type == "cpu" and depth.device.type == "cpu" and colors.dtype == torch.float32
           and C <= splat_kernel.MAX_CHANNELS and colors.shape[1] < (1 << 31) - 1)
     if backend == "kernel":
@@ -494,10 +492,6 @@ def bench(batch: int = 64, repeats: int = 5, device: str = "cpu", threads: int |
     also measured on 1 thread (``splat_paper_kernel_1thread_fps``) to show the
     scaling.  ``load_average`` is the 1-minute load when the run started (the
     figures are only comparable on an otherwise idle machine)."""
-    import os
-
-    from exaug.pipeline import splat_kernel
-
     prev_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -168,8 +169,6 @@ def _encode_pool():
     """The threads that compress shard files' chunks (one per core, made once per process)."""
     global _POOL
     if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
         _POOL = ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="exaug-encode")
     return _POOL
 
@@ -582,7 +581,7 @@ class EpisodeStore(ReplayStore):
 
     def camera(self, episode: int | None = None):
         """:meth:`camera_manifest` as a ``Camera``."""
-        from exaug.pipeline.cameras import Camera
+        from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
         return Camera.from_manifest(self.camera_manifest(episode))
 
@@ -598,7 +597,7 @@ class DepthStore(ReplayStore):
         A depth estimator that calibrates its own camera (depth-train's learned lens) records it
         in this store's ``camera`` attribute, which then wins; otherwise the episode's own
         source camera (one per episode where the source has several calibrations)."""
-        from exaug.pipeline.cameras import Camera
+        from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
         cam = self.attrs.get("camera")
         if not cam or (episodes.attrs.get("camera_per_episode") and cam == episodes.attrs.get("camera")):

@@ -14,11 +14,15 @@ compiler, within a tolerance); :func:`render_range` is the stage's work on a par
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest, validate_camera
 from exaug.pipeline.render_defaults import (
     FILL_MIN_NEIGHBOURS,
     FLYING_RATIO,
@@ -36,9 +40,9 @@ def target_lenses(camera):
     coordinates), each owning the valid pixels nearer its own lens centre; any other
     camera is one lens owning its valid pixels.  The masks are the render kernel's
     (``splat_kernel.unit_rays_cpu``, the same on every CPU) when it is built, else torch's."""
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline import splat_kernel
+    from exaug.pipeline import splat_kernel  # lazy: loads torch
 
     def valid(lens):
         if splat_kernel.available():
@@ -56,7 +60,7 @@ def lens_keys(points, ok, lens):
     """(B, N, 3) float32 robot-frame points and (B, N) validity -> target pixels (B, N, 2)
     float32 and splat keys (B, N) float32: the range from the lens's optical centre [m],
     NaN where the point is invalid or the lens does not see it.  On the device of ``points``."""
-    import torch
+    import torch  # lazy: loads torch
 
     T = lens.optical_from_robot.to(device=points.device, dtype=torch.float32)
     px, py, pz = points[..., 0], points[..., 1], points[..., 2]
@@ -90,9 +94,9 @@ def render_frames(points, colors, valid, camera, method: str = "paper", fill_hol
     Returns:
         images (B, h, w, 3) uint8 numpy, valid (B, h, w) bool numpy.
     """
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.splat import splat
+    from exaug.pipeline.splat import splat  # lazy: loads torch
 
     B = points.shape[0]
     pts = points.reshape(B, -1, 3).float()
@@ -135,10 +139,10 @@ def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bo
     Returns:
         images (B, h, w, 3) uint8 numpy, valid (B, h, w) bool numpy.
     """
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline import splat_kernel
-    from exaug.pipeline.splat import _vis_factor
+    from exaug.pipeline import splat_kernel  # lazy: loads torch
+    from exaug.pipeline.splat import _vis_factor  # lazy: loads torch
 
     if backend not in ("auto", "torch", "kernel"):
         raise ValueError(f"backend must be 'auto', 'torch' or 'kernel', got {backend!r}")
@@ -161,7 +165,7 @@ def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bo
                 rel_jump=rel_jump, ratio=ratio, sky_depth=sky_depth)
         if backend == "kernel":
             raise ValueError(f"backend='kernel': {why}")
-    from exaug.pipeline.backproject import colored_cloud
+    from exaug.pipeline.backproject import colored_cloud  # lazy: loads torch
 
     pts, col, ok = colored_cloud(depth, rgb, source, sky_depth=sky_depth, remove_flying=remove_flying,
                                  rel_jump=rel_jump, ratio=ratio)
@@ -171,7 +175,7 @@ def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bo
 
 def _kernel_refusal(depth, rgb, source, lenses) -> str | None:
     """Why ``synthesize`` cannot use the kernel for these inputs (None: it can)."""
-    import torch
+    import torch  # lazy: loads torch
 
     if depth.device.type != "cpu" or rgb.device.type != "cpu":
         return "CPU tensors only"
@@ -204,7 +208,7 @@ def offset_lenses(lenses, offset):
     in the recorded robot frame: each lens mount becomes T(offset) @ mount (the lens masks are
     the same: they depend on the intrinsics only).  Portable sin/cos and a fixed-order product, so
     the mounts, and the rendered bytes, do not depend on the CPU."""
-    from exaug.pipeline.cameras import _compose, _rz
+    from exaug.pipeline.cameras import _compose, _rz  # lazy: loads torch
 
     dx, dy, dyaw = (float(v) for v in offset)
     T = np.eye(4)
@@ -218,7 +222,7 @@ def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
     rgb = es.read_frames("rgb", a, b)
     h, w = size_hw
     if rgb.shape[1:3] != (h, w):
-        import cv2
+        import cv2  # lazy: loads cv2
 
         rgb = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in rgb])
     return rgb
@@ -238,10 +242,10 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
 
     ``offsets`` (b - a, 3) [dx, dy, dyaw]: render frame i from a robot at ``offsets[i]`` in its
     recorded robot frame instead (the off-path views, :func:`offpath_offsets`; one frame a call)."""
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.backproject import SKY_DEPTH
-    from exaug.pipeline.depth_inputs import episode_segments, read_depth
+    from exaug.pipeline.backproject import SKY_DEPTH  # lazy: loads torch
+    from exaug.pipeline.depth_inputs import episode_segments, read_depth  # lazy: loads numcodecs, zarr
 
     lenses = lenses or target_lenses(target)
     images = np.zeros((b - a, target.height, target.width, 3), np.uint8)
@@ -277,9 +281,11 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
 def _bench_stores(root: Path, depth: np.ndarray, rgb: np.ndarray, camera: dict, episodes: tuple[int, ...]):
     """An episode store and a (metric, float16) depth store of these frames, as ingest and the
     depth stage write them (one-frame chunks), for the bench: (episodes path, depth path)."""
-    import json
-
-    from exaug.pipeline.stores import DEPTH_SCHEMA, EPISODES_SCHEMA, StoreWriter
+    from exaug.pipeline.stores import (  # lazy: loads numcodecs, zarr
+        DEPTH_SCHEMA,
+        EPISODES_SCHEMA,
+        StoreWriter,
+    )
 
     n = len(depth)
     ends = np.cumsum(episodes).astype(np.int64)
@@ -331,20 +337,16 @@ def bench(batch: int = 16, repeats: int = 3, threads: int | None = 1, episodes: 
     data).
     ``render_load_average``: the 1-minute load at the start (compare figures only on a quiet
     machine)."""
-    import os
-    import tempfile
+    import torch  # lazy: loads torch
 
-    import torch
-
-    from exaug.pipeline import splat_kernel
-    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
-    from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest, validate_camera
-    from exaug.pipeline.splat import splat
-    from exaug.pipeline.stores import DepthStore, EpisodeStore
+    from exaug.pipeline import splat_kernel  # lazy: loads torch
+    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud  # lazy: loads torch
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
+    from exaug.pipeline.splat import splat  # lazy: loads torch
+    from exaug.pipeline.stores import DepthStore, EpisodeStore  # lazy: loads numcodecs, zarr
 
     if episodes is None:  # the render stage's default partition (one zarr shard), two episodes
-        from exaug.pipeline.depth_inputs import BACKPROJECT_PARAMS
+        from exaug.pipeline.depth_inputs import BACKPROJECT_PARAMS  # lazy: loads numcodecs, zarr
 
         n = int(BACKPROJECT_PARAMS["block_frames"].default)
         episodes = (n // 2, n - n // 2)

@@ -26,7 +26,7 @@ import numpy as np
 
 
 def _o3d():
-    import open3d as o3d
+    import open3d as o3d  # lazy: loads open3d
 
     return o3d
 

@@ -103,7 +103,7 @@ def draw_paths(paths: dict, node_xy=None, px_per_m: float = 50.0) -> "np.ndarray
     partition (grey / red / blue), the map's nodes (small dark blue dots), and each path of
     ``paths`` (label -> (T, 2) xy) in its own colour with a legend; the start of each path
     is a ring, its end a filled dot."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
     lo = np.array([ROOM_X0 - 0.3, ROOM_Y0 - 0.3])
     hi = np.array([ROOM_X1 + 0.3, ROOM_Y1 + 0.3])

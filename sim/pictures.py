@@ -14,7 +14,7 @@ from exaug.sim.collision import clip_to_slab
 
 
 def _cv2():
-    import cv2
+    import cv2  # lazy: loads cv2
 
     return cv2
 

@@ -55,7 +55,7 @@ class SimRobot:
 
     def camera_object(self, size=None):
         """The :class:`exaug.pipeline.cameras.Camera`, resized to ``size`` (w, h) px if given."""
-        from exaug.pipeline.cameras import Camera
+        from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
         cam = Camera.from_manifest(self.camera)
         if size is not None and (cam.width, cam.height) != (int(size[0]), int(size[1])):

@@ -95,9 +95,9 @@ class CloudStage(Stage):
         return frame_partitions(self, self._n_frames(), self.params["block_frames"])
 
     def process(self, key: str, work: Path) -> PartResult:
-        import torch
+        import torch  # lazy: loads torch
 
-        from exaug.pipeline.backproject import jgeo_cloud, robot_points
+        from exaug.pipeline.backproject import jgeo_cloud, robot_points  # lazy: loads torch
 
         es, ds = open_inputs(self)
         scale = depth_scale(self, ds)

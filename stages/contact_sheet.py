@@ -15,7 +15,7 @@ TILE_H = 192
 
 
 def _tile(img: np.ndarray, title: str, h: int = TILE_H) -> np.ndarray:
-    import cv2
+    import cv2  # lazy: loads cv2
 
     img = np.ascontiguousarray(img)
     if img.ndim == 2:
@@ -36,7 +36,7 @@ def _tile(img: np.ndarray, title: str, h: int = TILE_H) -> np.ndarray:
 def depth_colour(depth: np.ndarray) -> np.ndarray:
     """z-depth (H, W) m -> RGB uint8 (log depth, turbo colour map, near = red, stretched
     between its 10th and 95th percentiles; black = no depth)."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
     d = np.asarray(depth, np.float32)
     ok = np.isfinite(d) & (d > 0)
@@ -54,7 +54,7 @@ def depth_colour(depth: np.ndarray) -> np.ndarray:
 def top_view(points: np.ndarray, radius: float, band: tuple[float, float], size: int = 256) -> np.ndarray:
     """J_geo cloud (P, 3) robot frame -> (size, size, 3) RGB bird's-eye view; band (lo, hi) [m] the
     shard's body height band (shades the points by height within it)."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
     img = np.full((size, size, 3), 16, np.uint8)
     extent = max(radius, 1.0) * 1.05
@@ -84,7 +84,7 @@ def top_view(points: np.ndarray, radius: float, band: tuple[float, float], size:
 
 def source_stores(shard):
     """(EpisodeStore, DepthStore) named by the shard's ``inputs`` attribute, or (None, None)."""
-    from exaug.pipeline.stores import DepthStore, EpisodeStore
+    from exaug.pipeline.stores import DepthStore, EpisodeStore  # lazy: loads numcodecs, zarr
 
     ins = shard.attrs.get("inputs") or {}
     try:
@@ -97,8 +97,8 @@ def source_stores(shard):
 
 def contact_sheet(shard_path, frame: int):
     """(sheet RGB uint8, info dict) for frame ``frame`` of a shard store."""
-    from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.stores import ShardStore
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
+    from exaug.pipeline.stores import ShardStore  # lazy: loads numcodecs, zarr
 
     sh = ShardStore(shard_path)
     if not 0 <= frame < sh.n_frames:

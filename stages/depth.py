@@ -31,11 +31,13 @@ from pathlib import Path
 import click
 import numpy as np
 
-from exaug.pipeline.cliutil import overwrite_option, workers_option
+from exaug.depthnet.metrics import depth_quality, run_pairs
+from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
 from exaug.pipeline.depth_inputs import frame_partitions, partition_range
 from exaug.pipeline.errors import InputError, StageError
+from exaug.pipeline.executors import make_executor
 from exaug.pipeline.manifests import Field
-from exaug.pipeline.runner import Input, PartResult, Stage
+from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
 from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DEPTH_SCHEMA, EpisodeStore, StoreWriter
 from exaug.stages.ingest_common import parse_calib
 
@@ -114,8 +116,8 @@ class DepthStage(Stage):
         return EpisodeStore(self.inputs["episodes"].path)
 
     def _predictor(self):
-        from exaug.depthnet.infer import DepthPredictor
-        from exaug.depthnet.official import WeightsError
+        from exaug.depthnet.infer import DepthPredictor  # lazy: loads torch
+        from exaug.depthnet.official import WeightsError  # lazy: loads torch
 
         path = Path(self.inputs["checkpoint"].path)
         key = (self.estimator, str(path.resolve()), self.inputs["checkpoint"].fingerprint(), self.flip,
@@ -151,7 +153,7 @@ class DepthStage(Stage):
                 # The released network was trained on masked fisheye images (GS's Theta S).
                 pred.mask = None
                 if (es.attrs.get("camera") or {}).get("model") == "dual_fisheye":
-                    from exaug.depthnet.infer import ellipse_mask
+                    from exaug.depthnet.infer import ellipse_mask  # lazy: loads torch
 
                     pred.mask = ellipse_mask(pred.height, pred.width).to(pred.device)
             out = np.empty((b - a,) + tuple(es.data["rgb"].shape[1:3]), np.float16)
@@ -217,7 +219,7 @@ class DepthStage(Stage):
                 metric = True
                 src = "ExAug authors' network, trained with a pose loss against GS/RECON/KITTI odometry"
             if use_learned:
-                from exaug.depthnet.camera import learned_camera_manifest
+                from exaug.depthnet.camera import learned_camera_manifest  # lazy: loads torch
 
                 z = [np.load(p / "camera.npz") for p in parts.values()]
                 mean = {k: np.concatenate([x[k] for x in z]).mean(0) for k in ("drops", "widths", "range", "offset")}
@@ -345,13 +347,8 @@ def depth_stage(episodes: Path, out: Path, estimator: str, checkpoint: Path | No
 def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, flip, kitti_root, device,
               workers, on_error, overwrite):
     """Estimate z-depth for every frame of an episode store."""
-    from exaug.pipeline.cliutil import handle_errors
-
     @handle_errors
     def run():
-        from exaug.pipeline.executors import make_executor
-        from exaug.pipeline.runner import run_stage, summary_table
-
         if checkpoint is not None and weights_dir is not None:
             raise StageError("give --checkpoint (selfsup) or --weights-dir (exaug-official), not both")
         ck = checkpoint if estimator == "selfsup" else weights_dir if estimator == "exaug-official" else None
@@ -381,8 +378,7 @@ def bench(run_out: str | Path = "out/demo", **kw) -> dict:
     """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`), and the
     quality table of the run's estimated depth against truth (held-out episodes) when a
     finished ``make demo`` left it estimated-depth stores."""
-    from exaug.depthnet.bench import bench as _bench
-    from exaug.depthnet.metrics import depth_quality, run_pairs
+    from exaug.depthnet.bench import bench as _bench  # lazy: loads torch
 
     out = _bench(**kw)
     pairs = run_pairs(run_out)

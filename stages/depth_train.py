@@ -10,12 +10,15 @@ The checkpoint is what ``exaug depth --estimator selfsup --checkpoint`` reads.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import asdict
 from pathlib import Path
 
 import click
 
-from exaug.pipeline.cliutil import overwrite_option
+from exaug.pipeline.cliutil import handle_errors, overwrite_option
+from exaug.pipeline.errors import StageError
+from exaug.pipeline.runner import JobOutput, claim_output
 
 
 def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: str = "auto", overwrite: bool = False,
@@ -25,13 +28,11 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
     ``out`` gets the runner's output checks (:func:`~exaug.pipeline.runner.claim_output`): never an
     episode store it reads or a folder holding one, never a folder without this trainer's
     ``checkpoint.pt`` unless ``overwrite`` (which replaces it)."""
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.depthnet.train import CHECKPOINT, TrainConfig, Trainer
-    from exaug.pipeline.devices import resolve_device
-    from exaug.pipeline.errors import StageError
-    from exaug.pipeline.runner import JobOutput, claim_output
-    from exaug.pipeline.stores import EpisodeStore
+    from exaug.depthnet.train import CHECKPOINT, TrainConfig, Trainer  # lazy: loads torch
+    from exaug.pipeline.devices import resolve_device  # lazy: loads torch
+    from exaug.pipeline.stores import EpisodeStore  # lazy: loads numcodecs, zarr
 
     if not episodes:
         raise StageError("depth-train needs at least one --episodes store")
@@ -43,7 +44,6 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
     cfg = TrainConfig(episodes=[str(Path(p).resolve()) for p in episodes], width=int(w), height=int(h),
                       **{k: v for k, v in options.items() if v is not None})
     dev = str(resolve_device(device))
-    import time
 
     # What the caller asked for must match a resumed checkpoint (a stale preset run is refused).
     require = {"episodes": cfg.episodes, **{k: v for k, v in options.items() if v is not None}}
@@ -96,15 +96,12 @@ def train_depth(episodes: list[Path], out: Path, resume: bool = False, device: s
 def depth_train_cmd(episodes, preset, arch, photo_res, out, epochs, steps, batch, lr, camera_mode, pose_weight,
                     frame_stride, target_baseline, pose_source, val_every, seed, resume, device, threads, overwrite):
     """Self-supervised depth + pose training with an odometry pose loss (metric depth)."""
-    from exaug.pipeline.cliutil import handle_errors
-
     @handle_errors
     def run():
-        from exaug.depthnet.train import PRESET_EPISODES, PRESETS
-        from exaug.pipeline.errors import StageError
+        from exaug.depthnet.train import PRESET_EPISODES, PRESETS  # lazy: loads torch
 
         if threads:
-            import torch
+            import torch  # lazy: loads torch
 
             torch.set_num_threads(int(threads))
         eps = list(episodes)

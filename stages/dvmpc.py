@@ -44,7 +44,7 @@ class DVMPCStage(TrainStage):
         return cfg
 
     def process(self, key, work):
-        from exaug.trainer.dvmpc.train import train_dvmpc
+        from exaug.trainer.dvmpc.train import train_dvmpc  # lazy: loads cv2, numcodecs, torch, zarr
 
         run = train_dvmpc(self._trainer_config(), run_dir=self.state_dir(key), progress=True)
         for p in sorted(run.iterdir()):

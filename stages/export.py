@@ -55,7 +55,7 @@ import numpy as np
 
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
 from exaug.pipeline.executors import make_executor
-from exaug.pipeline.manifests import Field, ManifestError, stored_name
+from exaug.pipeline.manifests import Field, ManifestError, check_name, stored_name
 from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
 from exaug.pipeline.stores import ShardStore
 from exaug.stages import export_formats as fmt
@@ -273,7 +273,7 @@ class ExportStage(Stage):
             window = self._window(w, h)
             cam = store.attrs.get("camera")
             if cam and window is not None:
-                from exaug.pipeline.cameras import Camera
+                from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
                 cam = Camera.from_manifest(cam).crop(*window).to_manifest()
             info = self._info(store, vint={"dataset_name": name, "metric_waypoint_spacing": spacing,
@@ -321,8 +321,6 @@ def export_cmd(shard, out_format, out, frames_per_tar, cloud_points, crop, pad, 
     """Export a shard store for external trainers (see stages/export.py for each layout)."""
     store = ShardStore(shard)  # refuses unfinished / foreign stores before any work
     if dataset_name:
-        from exaug.pipeline.manifests import check_name
-
         check_name(dataset_name, "exaug export", "--dataset-name")
     stage = ExportStage(Path(out), inputs={"shard": Input.finished_store(shard)},
                         params={"format": out_format, "frames_per_tar": frames_per_tar, "crop": crop, "pad": pad,

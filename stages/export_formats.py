@@ -265,7 +265,7 @@ def zarr2_chunk_frames(frame_bytes: int, n_frames: int) -> int:
 
 def zarr2_compressor(dtype):
     """Blosc-zstd, as the v3 shards: bytes level 1 without shuffling, wider types level 3 shuffled."""
-    import numcodecs
+    import numcodecs  # lazy: loads numcodecs
 
     if np.dtype(dtype).itemsize == 1:
         return numcodecs.Blosc(cname="zstd", clevel=1, shuffle=numcodecs.Blosc.NOSHUFFLE)

@@ -23,18 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
+from exaug.pipeline.errors import StoreError
 from exaug.pipeline.image_quality import psnr, ssim
 from exaug.pipeline.layout import EPISODES_DIR
+from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
 from exaug.pipeline.truth import truth_folder
+from exaug.pipeline.viewsynth import render_frames, target_lenses
 from exaug.synth import load_episode_world
 
 
 def synthesise(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lenses=None) -> dict:
     """One frame: {"true": (rgb, valid), method: (rgb, valid), "source": (rgb, zdepth)}."""
-    import torch
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud
-    from exaug.pipeline.viewsynth import render_frames, target_lenses
+    from exaug.pipeline.backproject import SKY_DEPTH, colored_cloud  # lazy: loads torch
 
     rgb, z = world.render(src_cam, pose)
     true_rgb, _ = world.render(tgt_cam, pose)
@@ -62,11 +64,8 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
         (rows, markdown): rows are dicts {dataset, camera, method, psnr, ssim,
         coverage (fraction of lens pixels synthesised), frames}.
     """
-    from exaug.pipeline.cameras import Camera
-    from exaug.pipeline.errors import StoreError
-    from exaug.pipeline.manifests import PAPER_TARGET_CAMERAS, load_camera, shipped_manifest
-    from exaug.pipeline.stores import EpisodeStore
-    from exaug.pipeline.viewsynth import target_lenses
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
+    from exaug.pipeline.stores import EpisodeStore  # lazy: loads numcodecs, zarr
 
     cams = []
     for c in cameras or [shipped_manifest("cameras", n) for n in PAPER_TARGET_CAMERAS]:

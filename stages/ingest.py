@@ -46,6 +46,7 @@ import numpy as np
 
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
 from exaug.pipeline.errors import InputError, StageError
+from exaug.pipeline.executors import make_executor
 from exaug.pipeline.manifests import (
     DATASET_SCHEMA,
     DEFAULT_SOURCE_CAMERA,
@@ -58,7 +59,7 @@ from exaug.pipeline.manifests import (
     load_robot,
     validate,
 )
-from exaug.pipeline.runner import Input, PartResult, Stage
+from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
 from exaug.pipeline.schemas import SERIES, empty_series
 from exaug.pipeline.truth import TRUE_DEPTH, TRUTH_DIR, TRUTH_INDEX
 from exaug.stages import ingest_gnm, ingest_gs, ingest_kitti, ingest_recon, source_checksums
@@ -331,7 +332,11 @@ class IngestStage(Stage):
                            "camera_steps": used[0][1].extra.get("ops") if used else None},
         }
         # zarr only here (the parent's finalize): workers that only decode need not import it
-        from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, EPISODES_SCHEMA, StoreWriter
+        from exaug.pipeline.stores import (  # lazy: loads numcodecs, zarr
+            DEFAULT_SHARD_FRAMES,
+            EPISODES_SCHEMA,
+            StoreWriter,
+        )
 
         w = StoreWriter(final, EPISODES_SCHEMA, attrs)
         rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True)
@@ -392,7 +397,7 @@ def working_ops(size: tuple[int, int], image_ops: list, W: int, H: int, fit: str
 
 def working_camera(native: dict, ops: list) -> dict:
     """The manifest dict of ``native`` after ``ops``, through the camera library."""
-    from exaug.pipeline.cameras import Camera
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
     return apply_camera_ops(Camera.from_manifest(native), [tuple(o) for o in ops]).to_manifest()
 
@@ -477,9 +482,6 @@ def stage_from_manifest(path: Path, out: Path, params: dict | None = None, produ
 def ingest_cmd(manifest, fmt, src, out, camera, robot, rate, name, sequences, split, split_dir, image_kind,
                 lens, checksums, width, height, min_episode_frames, on_error, workers, overwrite):
     """Ingest a GS / RECON / KITTI / GNM-format dataset into an episode store."""
-    from exaug.pipeline.executors import make_executor
-    from exaug.pipeline.runner import format_skips, run_stage, summary_table
-
     params = {"width": width, "height": height, "min_episode_frames": min_episode_frames}
     if manifest is not None:
         stage = stage_from_manifest(manifest, out, params=params, src=src, checksums=checksums)

@@ -7,14 +7,25 @@ Kept apart from :mod:`exaug.stages.ingest` (the stage and its CLI): nothing here
 from __future__ import annotations
 
 import os
+import pickle
+import resource
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from exaug.pipeline.manifests import default_source_camera, default_source_robot
+from exaug.pipeline.errors import InputError
+from exaug.pipeline.executors import make_executor
+from exaug.pipeline.manifests import (
+    default_source_camera,
+    default_source_robot,
+    validate_camera,
+    validate_robot,
+)
+from exaug.pipeline.runner import run_stage
 from exaug.stages.ingest import stage_from_args
+from exaug.stages.ingest_common import decode_rgb
 
 #: Side [px] of the random blobs the bench textures are upsampled from: smooth like a real
 #: scene, so JPEG and PNG sizes (and decode times) come out like a real frame's.
@@ -25,8 +36,8 @@ GRAIN = 4
 
 def _write_bench_recon(root: Path, files: int, frames: int, size=(640, 480)) -> None:
     """RECON-layout files of ``frames`` textured 640x480 JPEGs (~30 KB each) for timing."""
-    import cv2
-    import h5py
+    import cv2  # lazy: loads cv2
+    import h5py  # lazy: loads h5py
 
     base = _bench_texture(size, 0)  # compresses like a RECON frame (~28 KB at quality 85)
     rel = root / "recon_release"
@@ -48,7 +59,7 @@ def _write_bench_recon(root: Path, files: int, frames: int, size=(640, 480)) -> 
 
 def _bench_texture(size: tuple[int, int], seed: int = 0) -> np.ndarray:
     """Smooth blobs plus mild grain (H, W, 3) uint8: compresses like a real frame."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
     rng = np.random.default_rng(seed)
     base = cv2.resize(rng.integers(0, 256, (size[1] // BLOB_PX, size[0] // BLOB_PX, 3), dtype=np.uint8), size,
@@ -58,9 +69,7 @@ def _bench_texture(size: tuple[int, int], seed: int = 0) -> np.ndarray:
 
 def _write_bench_gs(root: Path, files: int, frames: int) -> None:
     """GNM-layout trajectories of raw Theta S 1280x720 JPEGs (quality 90) for timing."""
-    import pickle
-
-    import cv2
+    import cv2  # lazy: loads cv2
 
     base = _bench_texture((1280, 720), 1)
     for f in range(files):
@@ -76,9 +85,9 @@ def _write_bench_gs(root: Path, files: int, frames: int) -> None:
 
 def _write_bench_kitti(root: Path, files: int, frames: int) -> None:
     """KITTI odometry sequences of 1241x376 PNGs (level 1) for timing."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
-    from exaug.synth.writers import KITTI_00_CALIB
+    from exaug.synth.writers import KITTI_00_CALIB  # lazy: loads cv2
 
     base = _bench_texture((1241, 376), 2)
     for f in range(files):
@@ -97,11 +106,6 @@ def _write_bench_kitti(root: Path, files: int, frames: int) -> None:
 
 def _time_stage(fmt: str, src: Path, out: Path, camera: dict, robot: dict, rate, workers: int):
     """(wall s, CPU s of this process and its finished children, report) of one ingest run."""
-    import resource
-
-    from exaug.pipeline.executors import make_executor
-    from exaug.pipeline.runner import run_stage
-
     def cpu():
         return sum(getattr(resource.getrusage(w), a) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
                    for a in ("ru_utime", "ru_stime"))
@@ -127,7 +131,6 @@ def bench(frames: int = 150, files: int = 4, workers: int = 2) -> dict:
     one-time start-up, not per frame.
     """
     from exaug.pipeline import cameras  # noqa: F401 - warm the one-time import
-    from exaug.pipeline.manifests import validate_camera, validate_robot
 
     camera = {"model": "kannala_brandt", "width": 640, "height": 480, "fx": 270.0, "fy": 270.0, "cx": 320.0,
               "cy": 240.0, "mount": {"xyz": [0.45, 0.0, 0.95], "rpy": [0.0, 0.0, 0.0]}}
@@ -168,10 +171,7 @@ def damage_bench(trials: int = 60, seed: int = 0) -> dict:
     refused (InputError), and of those not refused ``_missed_wrong_px_mean`` / ``_max`` the share
     of pixels more than 8 grey levels off the intact decode (the harm that passes).
     """
-    import cv2
-
-    from exaug.pipeline.errors import InputError
-    from exaug.stages.ingest_common import decode_rgb
+    import cv2  # lazy: loads cv2
 
     img = _bench_texture((1280, 720), 1)
     jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()

@@ -20,6 +20,7 @@ import math
 import os
 import stat
 import sys
+import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,8 +202,6 @@ def _capture_fd() -> int:
         try:
             fd = os.memfd_create("exaug-decoder-messages", os.MFD_CLOEXEC)
         except (AttributeError, OSError):
-            import tempfile
-
             f = tempfile.TemporaryFile()
             fd = os.dup(f.fileno())
             f.close()
@@ -219,7 +218,7 @@ def imdecode_messages(data: bytes, flags: int) -> tuple[np.ndarray | None, str]:
     threads of this process from interleaving; output of other threads written meanwhile is
     passed on, after the call).  Costs a handful of syscalls, some µs, per image.
     """
-    import cv2
+    import cv2  # lazy: loads cv2
 
     buf = np.frombuffer(data, np.uint8)
     with _capture_lock:
@@ -251,7 +250,7 @@ def decode_rgb(data: bytes, codec: str, file: str, frame: int | None,
     decoder warning that the data is damaged (see :data:`DECODER_DAMAGE`), and a decoded size
     other than ``size``.
     """
-    import cv2
+    import cv2  # lazy: loads cv2
 
     check_encoded(data, codec, file, frame)
     check_header(data, codec, file, frame, size)
@@ -358,7 +357,7 @@ def apply_image_ops(img: np.ndarray, ops, nearest: bool = False) -> np.ndarray:
     ``nearest`` (true depth) picks, for each output pixel centre, the source pixel whose centre is
     closest under the pixel-centres-at-integers convention (u_src = (u + 0.5) w / W - 0.5), which
     is the camera library's resize mapping, so depth and intrinsics stay aligned."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
     for op in ops:
         if op[0] == "lens":

@@ -14,6 +14,7 @@ plain containers, so a hostile file cannot run code.
 
 from __future__ import annotations
 
+import importlib
 import io
 import pickle
 from pathlib import Path
@@ -62,8 +63,6 @@ class RefusedGlobal(pickle.UnpicklingError):
 def _numpy_global(module: str, name: str):
     """The numpy object of an allowed (module, name), under whichever of numpy._core / numpy.core
     this numpy has (numpy 2 warns when a numpy-1 pickle's numpy.core.numeric is imported)."""
-    import importlib
-
     if module == "numpy":
         return getattr(np, name)
     sub = module.rsplit(".", 1)[1]

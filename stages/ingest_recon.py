@@ -104,7 +104,7 @@ def _jpeg_list(ds, T: int, path: Path) -> list[bytes]:
 
 
 def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
-    import h5py
+    import h5py  # lazy: loads h5py
 
     path = src / ref.rel
     rate = config.get("rate")

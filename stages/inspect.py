@@ -25,11 +25,11 @@ from exaug.stages.contact_sheet import contact_sheet, source_stores
 
 def export_ply(shard_path, frame: int, path) -> str:
     """Write frame ``frame``'s cloud as PLY via open3d; returns which cloud was written."""
-    import open3d as o3d
-    import torch
+    import open3d as o3d  # lazy: loads open3d
+    import torch  # lazy: loads torch
 
-    from exaug.pipeline.backproject import colored_cloud
-    from exaug.pipeline.stores import ShardStore
+    from exaug.pipeline.backproject import colored_cloud  # lazy: loads torch
+    from exaug.pipeline.stores import ShardStore  # lazy: loads numcodecs, zarr
 
     sh = ShardStore(shard_path)
     es, ds = source_stores(sh)
@@ -40,7 +40,7 @@ def export_ply(shard_path, frame: int, path) -> str:
         depth = np.asarray(ds.data["depth"][frame], np.float32) * float(sh.attrs.get("depth_scale") or 1.0)
         rgb = np.asarray(es.data["rgb"][frame])
         if rgb.shape[:2] != depth.shape:
-            import cv2
+            import cv2  # lazy: loads cv2
 
             rgb = cv2.resize(rgb, depth.shape[::-1], interpolation=cv2.INTER_AREA)
         pts, col, ok = colored_cloud(torch.from_numpy(depth), torch.from_numpy(rgb), cam)
@@ -75,7 +75,7 @@ def _store_around(path: Path) -> Path | None:
 @handle_errors
 def inspect_cmd(shard, frame, out, ply):
     """Contact sheet of one shard frame (source, depth, synthetic and true views, J_geo cloud)."""
-    import cv2
+    import cv2  # lazy: loads cv2
 
     out = Path(out) if out else Path(str(Path(shard)).rstrip("/").removesuffix(".zarr") + f"-frame{frame}.png")
     if out.suffix.lower() != ".png":

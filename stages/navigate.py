@@ -26,29 +26,54 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+import tempfile
 import time
+import warnings
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import click
 import numpy as np
 
-from exaug.evaluation.trials import BUILTIN_CONTROLLERS
+from exaug.evaluation.metrics import NEAR_CONTACT_M, summarise, trav_rates, trav_tracking
+from exaug.evaluation.trials import (
+    BUILTIN_CONTROLLERS,
+    EnvSpec,
+    NavigatorController,
+    RandomController,
+    ReplayController,
+    Settings,
+    build_env,
+    environments,
+    record_map,
+    run_trial,
+    trial_spec,
+)
+from exaug.navigation.navigator import (
+    Conditioning,
+    Navigator,
+    NavSettings,
+    conditioning_warnings,
+    training_conditioning,
+)
+from exaug.navigation.topomap import TopoMap
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import StageError
-from exaug.pipeline.runner import Input, PartResult, Stage
+from exaug.pipeline.executors import make_executor
+from exaug.pipeline.manifests import shipped_manifest
+from exaug.pipeline.runner import Input, PartResult, Stage, run_stage
+from exaug.sim.pictures import birdseye, write_png, write_video
+from exaug.sim.robot import SimRobot
+from exaug.sim.simulator import Simulator
 
 BUILTIN = BUILTIN_CONTROLLERS  # replay, random: the harness's (evaluation.trials)
 
 
 def _settings(d: dict):
-    from exaug.evaluation.trials import Settings
-
     return Settings.from_json(d)
 
 
 def _robot(d: dict):
-    from exaug.sim.robot import SimRobot
-
     return SimRobot.from_json(d)
 
 
@@ -59,16 +84,12 @@ class MapStage(Stage):
     version = "1"
 
     def _envs(self):
-        from exaug.evaluation.trials import environments
-
         return environments(_settings(self.config["settings"]), _robot(self.config["robot"]))
 
     def partitions(self):
         return sorted(e.key for e in self._envs())
 
     def process(self, key, work):
-        from exaug.evaluation.trials import record_map
-
         env = {e.key: e for e in self._envs()}[key]
         m = record_map(env, _robot(self.config["robot"]), _settings(self.config["settings"]))
         m.save(work / key)
@@ -93,8 +114,6 @@ class NavigateStage(Stage):
     version = "1"
 
     def _envs(self):
-        from exaug.evaluation.trials import environments
-
         return environments(_settings(self.config["settings"]), _robot(self.config["robot"]))
 
     def partitions(self):
@@ -102,15 +121,12 @@ class NavigateStage(Stage):
         return sorted(f"{e.key}-t{t}" for e in self._envs() for t in range(n))
 
     def controller(self, topomap, robot, settings, trial_seed: int):
-        from exaug.evaluation.trials import NavigatorController, RandomController, ReplayController
-        from exaug.navigation.navigator import Navigator, NavSettings
-
         kind = self.config["controller"]
         if kind == "replay":
             return ReplayController(topomap), None
         if kind == "random":
             return RandomController(robot, trial_seed), None
-        from exaug.navigation.policy import TrainedPolicy
+        from exaug.navigation.policy import TrainedPolicy  # lazy: loads cv2, torch
 
         src = Path(self.inputs["policy"].path)  # a run folder (a TrainStage's output) or its model.pt
         nav_settings = NavSettings(**(self.config.get("nav") or {}))
@@ -120,11 +136,6 @@ class NavigateStage(Stage):
         return NavigatorController(nav), pol
 
     def process(self, key, work):
-        from exaug.evaluation.trials import build_env, run_trial, trial_spec
-        from exaug.navigation.topomap import TopoMap
-        from exaug.sim.pictures import birdseye, write_png, write_video
-        from exaug.sim.simulator import Simulator
-
         env_key, t = key.rsplit("-t", 1)
         env = {e.key: e for e in self._envs()}[env_key]
         settings = _settings(self.config["settings"])
@@ -151,7 +162,6 @@ class NavigateStage(Stage):
         write_png(d / "birdseye.png", birdseye(world, topomap, res["log"], spec, robot, settings.goal_radius))
         n_frames = write_video(d / "video.mp4", res["frames"], topomap, fps=1.0 / (settings.dt * max(1, settings.video_every)))
         m = res["metrics"]
-        from exaug.evaluation.metrics import trav_tracking
 
         trav = trav_tracking(log["t1"], log["clearance"], robot.radius,
                              ctl.nav.settings.trav_threshold if hasattr(ctl, "nav") else 0.5)
@@ -181,10 +191,6 @@ def policy_conditioning(pol, robot: dict, over: dict | None) -> tuple:
     input is one the policy saw; a run without one gets dt = 0.5 s and the robot's v_max.
     Every input outside the recorded training range gets a warning naming it (logged, and kept
     in trial.json's ``conditioning_warnings``)."""
-    import warnings
-
-    from exaug.navigation.navigator import Conditioning, conditioning_warnings, training_conditioning
-
     c = dict(over or {})
     trained = getattr(pol, "trained", None)
     mode = getattr(pol, "cond_mode", "scales")
@@ -209,8 +215,6 @@ def hash_seed(seed: int, env_key: str, trial: int) -> int:
 
 def summarise_rows(rows: dict) -> dict:
     """Means per world kind, per obstacle condition and overall."""
-    from exaug.evaluation.metrics import summarise, trav_rates
-
     def group(rs: list) -> dict:
         m = summarise(rs)
         if rs and any(r.get("near_steps") is not None for r in rs):
@@ -233,8 +237,6 @@ def summarise_rows(rows: dict) -> dict:
 
 def trav_line(m: dict) -> str:
     """One line on how well t_1 tracked contact over a trial set ("" without a traversability head)."""
-    from exaug.evaluation.metrics import NEAR_CONTACT_M
-
     if m.get("t1_fires_near") is None and m.get("t1_clear_free") is None:
         return ""
 
@@ -268,10 +270,6 @@ def split_nav_settings(settings: dict | None) -> tuple[dict, dict]:
     """A closed-loop manifest's ``settings`` split into (evaluation.trials.Settings fields, NavSettings
     fields): ``localisation``, ``confirm_steps``, ``input_mask``, ``n_t``, ... sit beside the
     world and trial settings in the manifest."""
-    from dataclasses import fields
-
-    from exaug.navigation.navigator import NavSettings
-
     keys = {f.name for f in fields(NavSettings)}
     d = dict(settings or {})
     return {k: v for k, v in d.items() if k not in keys}, {k: v for k, v in d.items() if k in keys}
@@ -280,10 +278,6 @@ def split_nav_settings(settings: dict | None) -> tuple[dict, dict]:
 def resolved_nav(nav: dict) -> dict:
     """Every NavSettings field with its value (defaults filled in): a trial set's config, and
     so its fingerprint, names the navigator that drove it; a bad value is a ValueError."""
-    from dataclasses import asdict
-
-    from exaug.navigation.navigator import NavSettings
-
     return asdict(NavSettings(**nav))
 
 
@@ -300,9 +294,6 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
     ``tag``: the labels' prefix (default ``out_dir``'s name).  Outputs: ``out_dir/maps`` and
     ``out_dir/<name>``.
     """
-    from exaug.evaluation.trials import Settings
-    from exaug.sim.robot import SimRobot
-
     out_dir = Path(out_dir)
     r = SimRobot.from_manifests(robot, camera)
     settings, nav_in = split_nav_settings(settings)
@@ -356,9 +347,6 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
 def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, seed, radius, radius_trav, w_limit,
                  dt, localisation, input_mask, route_m, out, workers):
     """Closed-loop trials: per-trial JSON, bird's-eye PNG and video, and a summary table."""
-    from exaug.pipeline.executors import make_executor
-    from exaug.pipeline.runner import run_stage
-
     if not policies and not controllers:
         raise click.UsageError("give --policy RUN_DIR and/or --controller replay|random")
     kinds = tuple(k.strip() for k in worlds.split(",") if k.strip())
@@ -404,17 +392,10 @@ def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, see
 def bench() -> dict:
     """Closed-loop step rate (render + policy + navigator + simulator step) with an untrained
     policy of the default size at 128x128, and the wall time of one replay trial."""
-    import tempfile
+    import torch  # lazy: loads torch
 
-    import torch
-
-    from exaug.evaluation.trials import EnvSpec, ReplayController, Settings, build_env, record_map, run_trial
-    from exaug.navigation.navigator import Conditioning, Navigator
-    from exaug.navigation.policy import TrainedPolicy
-    from exaug.pipeline.manifests import shipped_manifest
-    from exaug.sim.robot import SimRobot
-    from exaug.sim.simulator import Simulator
-    from exaug.trainer.policy import Policy
+    from exaug.navigation.policy import TrainedPolicy  # lazy: loads cv2, torch
+    from exaug.trainer.policy import Policy  # lazy: loads torch
 
     robot = SimRobot.from_manifests(shipped_manifest("robots", "vizbot.yaml"), shipped_manifest("cameras", "vizbot_cam.yaml"))
     st = Settings(kinds=("gs",), envs_per_kind=1, video_every=0)

@@ -28,7 +28,7 @@ class PicturesStage(Stage):
         return sorted(self.inputs)
 
     def process(self, key, work):
-        from exaug.pipeline.stores import ShardStore
+        from exaug.pipeline.stores import ShardStore  # lazy: loads numcodecs, zarr
 
         shard = ShardStore(self.inputs[key].path)
         a, b = shard.episode_bounds(0)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from exaug.pipeline import splat_kernel
+from exaug.pipeline.cameras import Camera
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
     depth_scale,
@@ -53,7 +54,7 @@ from exaug.pipeline.render_defaults import (
 )
 from exaug.pipeline.runner import PartResult, Stage
 from exaug.pipeline.shard_writer import shard_attrs, write_shard
-from exaug.pipeline.stores import CloudStore
+from exaug.pipeline.stores import CloudStore, EpisodeStore, ShardStore
 from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
 
 #: Params of the render stage (``params.render`` of a run manifest): view synthesis, and the
@@ -113,8 +114,6 @@ class RenderStage(Stage):
         return self
 
     def _camera(self):
-        from exaug.pipeline.cameras import Camera
-
         return Camera.from_manifest(self._camera_dict())
 
     def _camera_dict(self) -> dict:
@@ -125,8 +124,6 @@ class RenderStage(Stage):
         return ds.backprojection_camera(es, 0).to_manifest()
 
     def partitions(self) -> list[str]:
-        from exaug.pipeline.stores import EpisodeStore
-
         n = EpisodeStore(self.inputs["episodes"].path).n_frames
         return frame_partitions(self, n, self.params["block_frames"])
 
@@ -192,8 +189,6 @@ def _dir_bytes(p: Path) -> int:
 def shard_figures(path, reads: int = 200, seed: int = 0) -> dict:
     """Bytes per frame of a shard store (images + masks, clouds) and its random-access
     read rate (frames/s: one image, mask and J_geo cloud per read, fresh store handle)."""
-    from exaug.pipeline.stores import ShardStore
-
     path = Path(path)
     sh = ShardStore(path)
     n = max(1, sh.n_frames)

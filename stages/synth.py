@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import statistics
 import time
 from pathlib import Path
 
@@ -33,6 +34,8 @@ from exaug.pipeline.manifests import (
 )
 from exaug.pipeline.runner import PART_REPORT, PartResult, Stage, run_stage, summary_table
 from exaug.pipeline.truth import TRUTH_DIR, TRUTH_INDEX
+from exaug.synth.world import RayGrid
+from exaug.synth.worlds import KIND_DEFAULTS, generate, world_params
 
 KINDS = ("gs", "recon", "kitti")
 
@@ -90,7 +93,7 @@ class SynthStage(Stage):
         without importing torch (seconds of start-up per process on a small machine).
         """
         if getattr(self, "_camera_grids", None) is None:
-            from exaug.synth.writers import camera_grids
+            from exaug.synth.writers import camera_grids  # lazy: loads cv2
 
             self._camera_grids = camera_grids(self.config["dataset"], self.config["camera"], self.params["stereo"])
         return self._camera_grids
@@ -104,7 +107,7 @@ class SynthStage(Stage):
         self.__dict__.update(d)
 
     def process(self, key: str, work: Path) -> PartResult:
-        from exaug.synth.writers import write_episode
+        from exaug.synth.writers import write_episode  # lazy: loads cv2
 
         episode = int(key.split("-")[1])
         c = self.config
@@ -129,7 +132,7 @@ class SynthStage(Stage):
                           "each pixel along its own lens's axis (front = the camera's optical frame)",
                  "notes": _notes(c["dataset"], self.params)}
         if c["dataset"] == "recon" and self.params["stereo"]:
-            from exaug.synth.writers import _right_camera
+            from exaug.synth.writers import _right_camera  # lazy: loads cv2
 
             truth["camera_right"] = _right_camera(c["camera"])
         (final / TRUTH_DIR).mkdir(exist_ok=True)
@@ -138,8 +141,6 @@ class SynthStage(Stage):
 
 
 def _rate(kind: str) -> float:
-    from exaug.synth.worlds import KIND_DEFAULTS
-
     return KIND_DEFAULTS[kind]["rate"]
 
 
@@ -213,13 +214,9 @@ def synth_cmd(dataset, out, seed, episodes, frames, camera, robot, clutter, no_s
 def bench() -> dict:
     """Ray-cast throughput of the synth worlds (rays/s, median of 3), one full KITTI frame's time, and
     the CPU seconds of one frame of each kind."""
-    import statistics
-
     import numpy as np
 
-    from exaug.pipeline.cameras import Camera
-    from exaug.synth.world import RayGrid
-    from exaug.synth.worlds import generate, world_params
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
     figures = {}
     world, dr = generate("kitti", 0, 0, world_params("kitti", 10))

@@ -36,9 +36,10 @@ from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.runner import PartResult, Stage
 from exaug.pipeline.schemas import pair_window
 from exaug.pipeline.shard_writer import shard_attrs, write_shard
-from exaug.pipeline.stores import CloudStore, store_height_band
+from exaug.pipeline.stores import CloudStore, EpisodeStore, store_height_band
 from exaug.pipeline.truth import GROUND_Z, episode_truth
 from exaug.synth import load_episode_world
+from exaug.synth.worlds import path_obstacle_proximity
 
 #: Views of a true-view shard (its ``views`` attribute); a rendered shard has none.
 TRUE_VIEWS = "true"
@@ -80,15 +81,13 @@ class TruthViewStage(Stage):
     PARAMS = {"block_frames": BACKPROJECT_PARAMS["block_frames"]}  # render's partitioning
 
     def _camera(self):
-        from exaug.pipeline.cameras import Camera
+        from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
         if not self.config.get("camera"):
             raise StageError(f"{self.label}: expected the evaluation camera (config 'camera')")
         return Camera.from_manifest(self.config["camera"])
 
     def partitions(self) -> list[str]:
-        from exaug.pipeline.stores import EpisodeStore
-
         n = EpisodeStore(self.inputs["episodes"].path).n_frames
         return frame_partitions(self, n, self.params["block_frames"])
 
@@ -109,8 +108,6 @@ class TruthViewStage(Stage):
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
 
     def finalize(self, results, parts, final: Path) -> dict:
-        from exaug.synth.worlds import path_obstacle_proximity
-
         es, ds = open_inputs(self)
         if "clouds" not in self.inputs:
             raise StageError(f"{self.label}: missing input 'clouds' (the clouds store of the true depth)")

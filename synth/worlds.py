@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from exaug.pipeline.errors import StageError
 from exaug.synth.mesh import MeshBuilder, grid_rectangles
 from exaug.synth.textures import MATERIALS as M
 from exaug.synth.trajectory import Drive, Route, drive, make_route
@@ -103,7 +104,6 @@ def generate(kind: str, seed: int, episode: int, params: dict, tries: int = 4) -
                     world.info["world_redraw"] = k
                 return world, dr
             weave *= 0.5  # a tighter line, then try again
-    from exaug.pipeline.errors import StageError
 
     raise StageError(f"synth {kind} seed {seed} episode {episode}: no collision-free drive "
                      f"(min clearance {clear.min():.3f} m < robot radius {r} m"
@@ -170,7 +170,7 @@ class _Grid:
         m[max(r0, 0):max(r1, 0), max(c0, 0):max(c1, 0)] = True
 
     def dilate(self, m, dist):
-        import cv2
+        import cv2  # lazy: loads cv2
 
         k = int(math.ceil(dist / self.res))
         if k <= 0:

@@ -116,7 +116,7 @@ def camera_grids(kind: str, camera_dict: dict, stereo: bool = True) -> dict:
     """The :class:`RayGrid` of every camera an episode of ``kind`` renders through, by role
     ("main"; RECON also "right" when ``stereo`` and "thermal").  Needs the camera library
     (torch): built once in the parent process, then handed to the workers as plain numpy."""
-    from exaug.pipeline.cameras import Camera
+    from exaug.pipeline.cameras import Camera  # lazy: loads torch
 
     cam = Camera.from_manifest(camera_dict)
     grids = {"main": RayGrid.of(cam)}
@@ -185,7 +185,7 @@ def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: 
 
 
 def _write_recon(world: World, dr, grids, poses4, gz, depth, path: Path, P, stereo, seed, episode):
-    import h5py
+    import h5py  # lazy: loads h5py
 
     T = len(poses4)
     left, right, thermal, lidar = [], [], np.zeros((T, 32, 32)), np.zeros((T, 360))

@@ -14,6 +14,8 @@ import torch
 from exaug.trainer.dataset import collate
 from exaug.trainer.loading import load_policy
 from exaug.trainer.metrics import eval_dataset
+from exaug.trainer.plots import draw_bev, save_grid, sweep_colors
+from exaug.trainer.stats import interval
 
 #: A sweep "increases" when it never drops by more than this [m or rad] from one setting to the
 #: next (noise of a few samples) ...
@@ -65,9 +67,6 @@ def conditioning(cfg: dict, out_dir: Path) -> dict:
     With several seeds the figures pool the seeds' samples, and ``clearance_gain_ci`` is the 95 %
     interval (bootstrap over seeds and contested samples) of the per-sample clearance gain from
     the smallest r_s to the largest: "clearance grows with r_s beyond the interval" is lo > 0."""
-    from exaug.trainer.plots import draw_bev, save_grid, sweep_colors
-    from exaug.trainer.stats import interval
-
     c = cfg["conditioning"]
     runs = c.get("runs") or [c["run"]]
     radii, wls = [float(x) for x in c["radii"]], [float(x) for x in c["w_limits"]]

@@ -27,6 +27,7 @@ from exaug.trainer.loading import load_policy
 from exaug.trainer.objective import cylinder_mask, objective
 from exaug.trainer.policy import random_policy
 from exaug.trainer.scene import TruthScenes
+from exaug.trainer.stats import interval, paired_difference, unpaired_difference
 
 #: Margin [m] added to the farthest reach of a policy (v_max dt N_s + r_s) when the true
 #: scene around I_c is gathered: a point just outside that circle can never be inside the cylinder.
@@ -183,8 +184,6 @@ def evaluate_seeds(cfg: dict, method: dict, truth: TruthScenes | None, cache: di
     scored on the same evaluation samples), ``ci`` their 95 % two-level bootstrap intervals
     (over seeds and samples, :func:`exaug.trainer.stats.interval`), ``per_seed`` each seed's row.
     ``scores``: metric -> one per-sample array per seed (for paired differences; not serialised)."""
-    from exaug.trainer.stats import interval
-
     runs = method.get("runs") or ([method["run"]] if method.get("run") else [None])
     rows = []
     for run in runs:
@@ -216,8 +215,6 @@ def significance(rows: list[dict], scores: list[dict], reference: str = "ExAug (
     on the same evaluation samples; seed k of one method is paired with seed k of the other, and a
     method without training seeds (Random) is tiled across the reference's seeds, and two methods
     of different seed counts are compared unpaired (:func:`~exaug.trainer.stats.unpaired_difference`)."""
-    from exaug.trainer.stats import paired_difference, unpaired_difference
-
     ref = next((i for i, r in enumerate(rows) if r["label"] == reference), None)
     if ref is None:
         return []

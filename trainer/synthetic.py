@@ -18,6 +18,7 @@ import numpy as np
 from exaug.pipeline.integrity import manifest_digest
 from exaug.pipeline.stores import SHARD_SCHEMA, StoreWriter
 from exaug.pipeline.truth import GROUND_Z, TRUTH_INDEX, WORLD_MESH
+from exaug.pipeline.viewsynth import offpath_offsets
 from exaug.trainer.geometry import relative_pose
 
 #: Boxes beside the path: (fraction of the episode, side offset m (+ left), half size m, height m).
@@ -88,7 +89,7 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
     if band is None:
         # This writer stands in for the clouds and render stages: it takes their band, and
         # records it in the shard as they do (the trainer reads it from there).
-        from exaug.pipeline.backproject import HEIGHT_BAND
+        from exaug.pipeline.backproject import HEIGHT_BAND  # lazy: loads torch
 
         band = HEIGHT_BAND
     path = Path(path)
@@ -139,8 +140,6 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
     vmask = wr.appender("data/valid", (n, h_px, w_px), bool)
     vmask.append(np.ones((n, h_px, w_px), bool) if valid is None else np.broadcast_to(valid, (n, h_px, w_px)))
     if offpath:
-        from exaug.pipeline.viewsynth import offpath_offsets
-
         wr.appender("data/offpath_image", (n, h_px, w_px, 3), np.uint8).append(255 - np.asarray(wr_images))
         wr.appender("data/offpath_valid", (n, h_px, w_px), bool).append(np.ones((n, h_px, w_px), bool))
         wr.write("data/offpath", offpath_offsets(range(n), offpath["lateral"], offpath["yaw"], offpath.get("seed", 0)))
@@ -162,7 +161,7 @@ def write_synthetic_shard(path: str | Path, dataset: str = "gs", episodes: int =
 
 
 def _write_truth(truth_dir: Path, dataset: str, ep_boxes, ep_attrs, frames: int) -> None:
-    import open3d as o3d
+    import open3d as o3d  # lazy: loads open3d
 
     truth_dir.mkdir(parents=True, exist_ok=True)
     for ep, boxes in zip(ep_attrs, ep_boxes):

@@ -83,6 +83,9 @@ from exaug.pipeline.checkpoints import load_torch, save_torch
 from exaug.pipeline.devices import resolve_device
 from exaug.pipeline.errors import StageError
 from exaug.pipeline.manifests import Field, ManifestError, validate
+from exaug.pipeline.progress import Progress
+from exaug.pipeline.runner import JobOutput, claim_output
+from exaug.trainer import distributed
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate, conditioning_range, coverage_mask
 from exaug.trainer.loading import CHECKPOINTS_DIR, LATEST_FILE, MODEL_FILE
 from exaug.trainer.objective import DEFAULT_WEIGHTS, j_imitation, objective
@@ -392,8 +395,6 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     never a shard it reads or a folder holding one, never a folder that is not a run of this
     trainer unless ``overwrite`` (which replaces it).
     """
-    from exaug.pipeline.runner import JobOutput, claim_output
-
     cfg = resolve_config(config, base)
     out = settle_run(cfg, run_dir)
     claim_output(JobOutput("train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
@@ -410,7 +411,6 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
         if (compat_key(done.get("learning_key"), ADDED_LEARNING_DEFAULTS) == learning_key(cfg)
                 and done.get("steps") == cfg["steps"]):
             return out
-    from exaug.trainer import distributed
 
     # Under torchrun: one process group, this rank's device, its slice of every global batch.
     dd, dev_name = distributed.setup(str(cfg["device"]))
@@ -427,8 +427,6 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
 
 def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, progress: bool) -> Path:
     """:func:`train`'s optimisation, inside :func:`deterministic_run` (torch seeded)."""
-    from exaug.trainer import distributed
-
     B = cfg["batch_size"]
     ck_dir = out / CHECKPOINTS_DIR
     summary = out / "train.json"
@@ -466,7 +464,6 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     if dd.main:
         trim_metrics(out / "metrics.jsonl", lambda r: int(r.get("step", 0)) <= step)
     metrics = (out / "metrics.jsonl").open("a") if dd.main else None  # metrics and checkpoints: rank 0
-    from exaug.pipeline.progress import Progress
 
     bar = Progress(cfg["steps"], f"train {cfg['name']} ({cfg['variant']})", initial=step,
                    enabled=progress and dd.main)

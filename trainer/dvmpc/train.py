@@ -67,7 +67,8 @@ from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.devices import resolve_device
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.image_quality import psnr, ssim
-from exaug.pipeline.manifests import Field, validate
+from exaug.pipeline.manifests import Field, read_yaml, validate
+from exaug.pipeline.progress import Progress
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.dvmpc.data import SequenceDataset, free_ahead
 from exaug.trainer.dvmpc.losses import mpc_objective, predictor_loss, traversability_loss
@@ -224,8 +225,6 @@ def train_only(model: DVMPCPolicy, net: torch.nn.Module) -> None:
 
 
 def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, device, progress: bool):
-    from exaug.pipeline.progress import Progress
-
     net = _params(model, phase)
     steps, B = cfg["steps"][phase], cfg["batch_size"]
     opt = torch.optim.Adam(net.parameters(), lr=cfg["lr"])
@@ -382,8 +381,6 @@ def fidelity(model: DVMPCPolicy, cfg: dict, out: Path, device) -> dict:
 
 
 def load_config(path: str | Path) -> dict:
-    from exaug.pipeline.manifests import read_yaml
-
     path = Path(path).resolve()
     return resolve_config(read_yaml(path), path.parent, path)
 
