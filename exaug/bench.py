@@ -52,7 +52,7 @@ def _commit() -> str | None:
 
 
 def machine() -> dict:
-    import torch  # deferred: a second of start-up, only for the version and CUDA
+    import torch  # lazy: loads torch
 
     model, flags = cpu_model()
     return {"python": platform.python_version(), "torch": torch.__version__, "cpus": os.cpu_count(),
