@@ -498,7 +498,7 @@ def export_cmd(shard, out_format, out, frames_per_tar, cloud_points, crop, pad, 
     click.echo(f"exported {store.n_frames} frames as {out_format} to {os.fspath(out)}")
     if out_format == "lerobot":
         dataset, camera = stage._tag(store)
-        click.echo(f"\nLeRobot (v3.0: lerobot 0.4 and later), offline:\n"
+        click.echo(f"\nLeRobot (a v3.0 dataset: checked with lerobot 0.4.4 and 0.7.1), offline:\n"
                    f"  from lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
                    f"  ds = LeRobotDataset(\"local/{dataset}_{camera}\", root=\"{os.path.abspath(out)}\")")
     if out_format == "gnm":
