@@ -102,7 +102,7 @@ typing-tree:
 	@for d in $$(sed -n 's/^"exaug\.[a-z_]*" = "\([a-z_]*\)"$$/\1/p' pyproject.toml); do ln -s ../../../$$d $(TYPING)/exaug/$$d; done
 
 lint: setup typing-tree
-	$(BIN)/ruff check exaug pipeline stages trainer synth depthnet sim navigation evaluation manifests tests
+	$(BIN)/ruff check exaug pipeline stages trainer synth depthnet sim navigation evaluation experiments manifests tests
 	$(BIN)/mypy
 
 clean:

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from exaug.evaluation import methods
 from exaug.evaluation.metrics import trial_metrics
 from exaug.navigation.topomap import TopoMap, from_recording
 from exaug.sim import gapworld
@@ -254,9 +255,8 @@ def body_clearance(sw: SimWorld, x: float, y: float, robot: SimRobot) -> float:
 
 # ----------------------------------------------------------------------------- controllers
 
-#: The controllers a closed loop runs without a trained policy (the baselines beside the
-#: navigator): the one list the closed-loop stages and their manifests name them from.
-BUILTIN_CONTROLLERS = ("replay", "random")
+#: The controllers a closed loop runs without a trained policy: exaug.evaluation.methods.
+BUILTIN_CONTROLLERS = methods.BUILTIN_CONTROLLERS
 
 
 class NavigatorController:

@@ -154,7 +154,7 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
         for cam in run.target_cameras:
             _render(plan, run, ds.name, renders[ds.name], cam, cam["name"])
     if run.experiments:
-        from exaug.stages.policy import experiment_stages
+        from exaug.experiments.planner import experiment_stages
         from exaug.stages.truth_views import TruthViewStage
 
         def shard(camera: dict | None, camera_name: str, dataset: str, offpath: dict | None = None) -> Input:
@@ -213,7 +213,7 @@ def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | N
             offpath: dict | None = None) -> Input:
     """A render stage for (camera, dataset), added once; ``camera=None`` is the dataset's source camera.
     ``offpath`` (``table_a.offpath``): the shards also hold off-path views (RenderStage)."""
-    from exaug.stages.policy import offpath_render
+    from exaug.experiments.planner import offpath_render
     from exaug.stages.render import RENDER_PARAMS, RenderStage
 
     key = (name, ds_name)

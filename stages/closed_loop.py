@@ -34,135 +34,15 @@ import json
 import math
 import shutil
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from exaug.pipeline.runner import Input, PartResult, Stage
+from exaug.evaluation.methods import BASELINE_LABEL, VARIANT_LABEL
+from exaug.evaluation.paper import PAPER_FIG5, PAPER_ROBOTS, PAPER_TABLE_B, PAPER_TABLE_II
+from exaug.pipeline.runner import PartResult, Stage
 
-#: Row labels of the methods.
-VARIANT_LABEL = {"imitation": "Imitation Learning", "no-aug": "ExAug wo data aug.", "no-geo": "ExAug wo geo. loss",
-                 "full": "ExAug (full)", "dvmpc": "DVMPC", "offpath": "ExAug + off-path (beyond the paper)",
-                 "oracle": "Oracle (true views)"}
-BASELINE_LABEL = {"random": "Random", "replay": "Replay (the map's commands, open loop)"}
+#: The table's environment column of a world kind (row labels of the methods: exaug.evaluation.methods).
 KIND_ENV = {"gs": "Indoor", "recon": "Outdoor", "gap": "Indoor (gap)"}
-
-#: The paper's closed-loop figures (TC, GA, CF), from /work/shared/paper/exaug.tex:
-#: Table I[b] ("Closed-loop navigation using a real robot", a Vizbot) and Table II
-#: ("Comparing performances with perturbed viewpoint").
-PAPER_TABLE_B = {
-    ("Indoor", "DVMPC", "spherical"): (0.678, 0.389, 0.611),
-    ("Indoor", "ExAug", "spherical"): (0.939, 0.889, 0.944),
-    ("Indoor", "ExAug", "wide FoV"): (0.817, 0.556, 0.944),
-    ("Indoor", "ExAug", "narrow FoV"): (0.689, 0.500, 0.722),
-    ("Outdoor", "DVMPC", "spherical"): (0.528, 0.278, 0.889),
-    ("Outdoor", "ExAug", "spherical"): (0.881, 0.722, 0.944),
-    ("Outdoor", "ExAug", "wide FoV"): (0.853, 0.722, 0.833),
-    ("Outdoor", "ExAug", "narrow FoV"): (0.817, 0.500, 0.833),
-}
-PAPER_TABLE_II = {
-    ("DVMPC", 0.6): (0.831, 0.722, 0.722), ("DVMPC", 0.3): (0.678, 0.389, 0.611),
-    ("ExAug", 0.6): (0.961, 0.889, 0.889), ("ExAug", 0.3): (0.939, 0.889, 0.944),
-}
-#: The paper's Fig. 5 and LoCoBot results are qualitative (its words, summarised).
-PAPER_FIG5 = {"radius": "r_s = 1.0 m takes an alternative path around the obstacle (the shortest one would "
-                        "collide with its footprint) and reaches the goal",
-              "w_limit": "a limited ω_l cannot take sharp manoeuvres and takes a smoother trajectory"}
-PAPER_ROBOTS = ("LoCoBot: reaches the goal avoiding unseen obstacles outdoors despite a higher camera and a "
-                "smaller ω range (qualitative, no figures)")
-
-
-def policy_name(spec: dict) -> str:
-    """The TrainStage name of a policy spec (the naming Table I[a] uses, so runs share policies)."""
-    return spec["variant"] if spec["camera"] is None else f"{spec['variant']}-{spec['camera']}"
-
-
-def closed_loops_stages(cls: dict, out: Path, policy: Callable[[dict], "Stage"], target_cameras: list[dict],
-                        run_file=None) -> list[Stage]:
-    """The stages of ``experiments.closed_loops`` (validated by pipeline.manifests.load_closed_loops):
-    per experiment and pair, closed_loop_stages(); then one :class:`ClosedLoopTablesStage`.
-
-    ``policy(spec[, train])`` returns the TrainStages of a policy spec ({variant, camera}), one per
-    training seed (seed 0 first), adding them to the run's plan once; with the experiment's
-    ``train`` ({steps, datasets}) the policy trained for the closed loop (``<name>-closed-loop``).  Each seed gets its own
-    trial set: method ``m``'s seed 0 drives into ``<pair>/m`` (a one-seed run's folders are
-    unchanged), seed k into ``<pair>/m.s<k>``; the tables config lists them under the method's
-    ``seeds``."""
-    from exaug.evaluation.trials import Settings
-    from exaug.pipeline.manifests import ManifestError
-    from exaug.sim import gapworld
-    from exaug.sim.robot import SimRobot
-    from exaug.stages.navigate import (
-        MapStage,
-        NavigateStage,
-        closed_loop_stages,
-        resolved_nav,
-        split_nav_settings,
-    )
-    from exaug.stages.policy import seed_name
-
-    cams = {c["name"]: c for c in target_cameras}
-    stages: list[Stage] = []
-    tables_inputs: dict[str, Input] = {}
-    tables_cfg: dict[str, dict] = {}
-    for exp, e in cls.items():
-        settings = dict(e["settings"])
-        if e["table"] == "conditioning":  # Fig. 5 drives through the gap world, one environment
-            settings = {"kinds": [gapworld.KIND], "envs_per_kind": 1, **settings}
-            if list(settings["kinds"]) != [gapworld.KIND]:
-                raise ManifestError(run_file, f"experiments.closed_loops.{exp}.settings.kinds",
-                                    f"expected [{gapworld.KIND}] (the conditioning table reads paths through the "
-                                    f"gap world), got {settings['kinds']!r}")
-        sim_settings, nav = split_nav_settings(settings)
-        try:
-            Settings.from_json(sim_settings)
-            nav = resolved_nav(nav)
-        except (TypeError, ValueError) as err:  # an unknown Settings field, a bad NavSettings value
-            raise ManifestError(run_file, f"experiments.closed_loops.{exp}.settings", str(err)) from None
-        exp_cfg = {"table": e["table"], "settings": Settings.from_json(sim_settings).to_json(), "nav": nav,
-                   "pairs": []}
-        for i, p in enumerate(e["pairs"]):
-            inputs, methods, conditions = {}, [], {}
-            taken = set(p["policies"]) | set(e["baselines"])
-            for m, spec in p["policies"].items():
-                # with the experiment's own training (``train``), its policies are trained for it
-                sts = policy(spec, e["train"]) if e.get("train") else policy(spec)
-                sts = list(sts) if isinstance(sts, (list, tuple)) else [sts]
-                folders = [seed_name(m, k) for k in range(len(sts))]
-                for f in folders[1:]:
-                    if f in taken:  # another method of the pair is named like this seed's folder
-                        raise ManifestError(run_file, f"experiments.closed_loops.{exp}.pairs[{i}].policies.{f}",
-                                            f"expected a method name other than {f!r}: training seed "
-                                            f"{folders.index(f)} of {m!r} drives into that folder")
-                    taken.add(f)
-                for f, st in zip(folders, sts):
-                    inputs[f] = Input(st.out, producer=st)  # the run folder: the runner checks its report
-                    if p["conditions"].get(m):
-                        conditions[f] = p["conditions"][m]
-                train_cam = cams.get(spec["camera"]) if spec["camera"] else None
-                methods.append({"name": m, "kind": "policy", "variant": spec["variant"], "camera": spec["camera"],
-                                "train_mount_z": train_cam["mount"]["xyz"][2] if train_cam else None,
-                                "condition": dict(e["conditioning"], **(p["conditions"].get(m) or {})),
-                                "seeds": folders})
-            # a built-in controller has no training variance: one trial set
-            methods += [{"name": b, "kind": "baseline", "seeds": [b]} for b in e["baselines"]]
-            robot = SimRobot.from_manifests(p["robot_file"], p["camera_file"])
-            st_pair = closed_loop_stages(out / "closed_loop" / exp / p["name"], inputs, p["robot_file"],
-                                         p["camera_file"], settings=settings, conditioning=e["conditioning"],
-                                         baselines=tuple(e["baselines"]), conditions=conditions,
-                                         tag=f"{exp}/{p['name']}")
-            stages += st_pair
-            for s in st_pair:
-                if isinstance(s, MapStage):
-                    tables_inputs[f"maps:{exp}/{p['name']}"] = Input(s.out, producer=s)
-                elif isinstance(s, NavigateStage):
-                    tables_inputs[f"{exp}/{p['name']}/{s.out.name}"] = Input(s.out, producer=s)
-            exp_cfg["pairs"].append({"name": p["name"], "label": p["label"], "robot": robot.to_json(),
-                                     "camera_mount_z": p["camera"]["mount"]["xyz"][2], "methods": methods})
-        tables_cfg[exp] = exp_cfg
-    stages.append(ClosedLoopTablesStage(out / "closed_loop" / "tables", inputs=tables_inputs,
-                                        config={"experiments": tables_cfg}, label="closed-loop-tables"))
-    return stages
 
 
 # ----------------------------------------------------------------------------- the tables

@@ -47,16 +47,9 @@ NAVIGATION_TRAINER = {"exaug.trainer.loading"}
 TRAINER_FORBIDDEN_MODULES = {"exaug.pipeline.layout", "exaug.pipeline.executors"}
 TRAINER_FORBIDDEN_NAMES = {("exaug.pipeline.manifests", "load_run"), ("exaug.pipeline.manifests", "RunManifest")}
 
-#: Stage-to-stage imports that the experiments layer (issue 24, item 1) takes out of stages/:
-#: the paper's planner and closed-loop planning import the stages they plan.
-KNOWN_CROSSINGS = {
-    ("exaug.stages.closed_loop", "exaug.stages.navigate"),
-    ("exaug.stages.closed_loop", "exaug.stages.policy"),
-    ("exaug.stages.dvmpc", "exaug.stages.policy"),
-    ("exaug.stages.policy", "exaug.stages.closed_loop"),
-    ("exaug.stages.policy", "exaug.stages.dvmpc"),
-    ("exaug.stages.policy", "exaug.stages.navigate"),
-}
+#: Stage-to-stage imports still to be taken out of stages/ (none: the paper's planner and
+#: closed-loop planning, which import the stages they plan, live in experiments/).
+KNOWN_CROSSINGS: set[tuple[str, str]] = set()
 
 
 def module_files() -> dict[str, Path]:
@@ -204,8 +197,8 @@ def test_no_import_cycles():
 
 
 def test_the_import_reader_sees_imports_inside_functions_and_of_submodules():
-    """The reader's oracle: the planner's imports are inside functions; ``from exaug.stages import
+    """The reader's oracle: TrainStage imports the trainer inside a function; ``from exaug.stages import
     ingest_gnm`` imports the submodule, not the package's __init__."""
-    assert "exaug.stages.closed_loop" in {t for t, _n, _l in GRAPH["exaug.stages.policy"]}
+    assert "exaug.trainer.train" in {t for t, _n, _l in GRAPH["exaug.stages.train"]}
     assert "exaug.trainer.loading" in {t for t, _n, _l in GRAPH["exaug.navigation.policy"]}
     assert "exaug.stages.ingest_gnm" in {t for t, _n, _l in GRAPH["exaug.stages.ingest_gs"]}

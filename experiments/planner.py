@@ -1,55 +1,42 @@
-"""The trainer inside a run: ``TrainStage`` (one policy) and ``EvaluateStage`` (the tables).
-
-The trainer (``exaug/trainer``) is a separate consumer of shards; these stages only
-let ``exaug run`` schedule it like any other stage: fingerprinted (a policy is
-retrained only when its shards or settings change), resumable (a killed training
-continues from its last checkpoint, kept in the stage's partial folder), published
-atomically.  Shard paths are inputs, never config, so moving a run folder keeps the
-cache valid.
-
-Outputs::
-
-    OUT/train/<name>/      the trainer's run folder (model.pt, metrics.jsonl, train.json, ...)
-    OUT/eval/              tables.md, tables.json (Table I[a] and I[c] beside the paper's),
-                           conditioning.png
+"""The paper's experiments as stages: a run manifest's ``experiments`` section (validated by
+:mod:`exaug.experiments.schemas`) -> the train, evaluate and closed-loop stages of its plan
+(Table I[a], I[c], Fig. 6, the single closed loop; the named closed loops:
+:mod:`exaug.experiments.closed_loops`).  The stage configs it writes are fingerprinted: a change
+here that changes one retrains or re-evaluates.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
 from pathlib import Path
 from typing import Callable
 
-from exaug.pipeline.runner import Input, PartResult, Stage
+from exaug.evaluation.methods import OFFPATH_VARIANT, ORACLE_VARIANT, TABLE_A_LABEL
+from exaug.evaluation.trials import Settings
+from exaug.experiments.closed_loops import closed_loops_stages, policy_name, seed_name
+from exaug.pipeline.manifests import OFFPATH_DEFAULTS, ManifestError
+from exaug.pipeline.runner import Input, Stage
+from exaug.stages.closed_loop import PredictorRanksStage
+from exaug.stages.navigate import closed_loop_stages, split_nav_settings
+from exaug.stages.train import DVMPCStage, EvaluateStage, TrainStage
 
 #: How each compared method of Table I[a] trains: (label, variant, trains on the source views).
 #: "Without view augmentation" and imitation learning see the datasets' own cameras (the paper's
 #: raw images); the ExAug variants train on shards rendered for the target camera.
-TABLE_A_METHODS = (
-    ("Imitation Learning", "imitation", True),
-    ("ExAug wo data aug.", "no-aug", True),
-    ("ExAug wo geo. loss", "no-geo", False),
-    ("ExAug (full)", "full", False),
-)
+TABLE_A_METHODS = tuple((TABLE_A_LABEL[v], v, on_source) for v, on_source in (
+    ("imitation", True), ("no-aug", True), ("no-geo", False), ("full", False)))
 #: ``table_a.offpath``'s row (beyond the paper): full ExAug trained with off-path views (rendered
 #: into shards ``<camera>-offpath``) relabelled into the offset frame, and r_s' drawn above r_s.
-OFFPATH_VARIANT = "offpath"
-OFFPATH_LABEL = "ExAug + off-path (beyond the paper)"
+OFFPATH_LABEL = TABLE_A_LABEL[OFFPATH_VARIANT]
 
 
 def offpath_render(off: dict) -> dict:
     """The render stage's ``offpath`` config of a ``table_a.offpath`` mapping."""
-    from exaug.pipeline.manifests import OFFPATH_DEFAULTS
-
     off = {**OFFPATH_DEFAULTS, **off}
     return {"lateral": float(off["lateral"]), "yaw": float(off["yaw"]), "seed": int(off["seed"])}
 
 
 def offpath_train(off: dict) -> dict:
     """The trainer settings of a ``table_a.offpath`` mapping."""
-    from exaug.pipeline.manifests import OFFPATH_DEFAULTS
-
     off = {**OFFPATH_DEFAULTS, **off}
     return {"offpath": float(off["probability"]),
             **({"radius_trav_extra": list(off["radius_trav_extra"])} if off.get("radius_trav_extra") else {})}
@@ -57,8 +44,7 @@ def offpath_train(off: dict) -> dict:
 
 #: ``table_a.oracle``'s row: full ExAug trained on the evaluation camera's true views (ray-cast in
 #: the training datasets' worlds) with the same steps and settings: what augmentation could reach.
-ORACLE_VARIANT = "oracle"
-ORACLE_LABEL = "Oracle (true views of the evaluation camera)"
+ORACLE_LABEL = TABLE_A_LABEL[ORACLE_VARIANT]
 
 
 #: The camera name of a dataset's own camera at its own mount (shards of the raw views).
@@ -66,12 +52,6 @@ SOURCE_CAMERA = "source"
 #: r_s [m] at which a true-view shard records how often its paths pass near an obstacle (with the
 #: evaluation robot's own radius), when the run has no conditioning probe: Fig. 6's radii.
 NEAR_RADII = (0.1, 0.4, 0.7, 1.0)
-
-
-def seed_name(name: str, k: int) -> str:
-    """The TrainStage name of training seed ``k`` of policy ``name``: seed 0 keeps the name (a run
-    of one seed is unchanged), seed k > 0 trains with params.train.seed + k into ``name.s<k>``."""
-    return name if k == 0 else f"{name}.s{k}"
 
 
 def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: list[dict], train: dict,
@@ -138,18 +118,14 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         the manifest): ``tr``'s steps on those of ``sets`` it names, equal weights; its name."""
         kept = [d for d in sets if d in tr["datasets"]]
         if not kept:
-            from exaug.pipeline.manifests import ManifestError
-
             raise ManifestError(file, key, f"the {variant} policy trains on {', '.join(sets)}: expected one of them")
         return policy(f"{name}-closed-loop", variant, camera, kept, int(tr["steps"]), {}, cam=cam, offpath=offpath,
                       true_views=true_views)
 
     def dvmpc_policy(sets: list[str]) -> list[TrainStage]:
-        """The run's DVMPC baseline (stages/dvmpc.py) on the source views of ``sets``, one stage per
+        """The run's DVMPC baseline (stages/train.py DVMPCStage) on the source views of ``sets``, one stage per
         training seed, added once."""
         if "dvmpc" not in seeds:
-            from exaug.stages.dvmpc import DVMPCStage, dvmpc_settings
-
             settings = dvmpc_settings(ex["dvmpc"], train)
             seeds["dvmpc"] = []
             for k in range(n_seeds):
@@ -182,7 +158,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
             ([("cross", train_cam, None)] if train_cam else [])
         tables: dict[str, tuple[list, dict]] = {}
         for setting, tcam, tdict in settings:
-            rows, vs = [{"label": "Random", "kind": "random"}], {}
+            rows, vs = [{"label": TABLE_A_LABEL["random"], "kind": "random"}], {}
             for label, variant, on_source in TABLE_A_METHODS:
                 camera = SOURCE_CAMERA if on_source else tcam
                 sets = a["imitation_datasets"] if variant == "imitation" else datasets
@@ -216,11 +192,11 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 eval_inputs[f"eval_p:{ds.name}"] = truth(a["eval_camera"], cam_a, ds, radii, offpath=eval_offpath)
         if not train_cam:
             cam_a = None
-        if ex.get("dvmpc") is not None:  # the DVMPC baseline (stages/dvmpc.py), after IL as in the paper
+        if ex.get("dvmpc") is not None:  # the DVMPC baseline (stages/train.py DVMPCStage), after IL as in the paper
             dvmpc_policy(a["imitation_datasets"])
             for rows in (methods, methods_paper):
                 if rows:
-                    rows.insert(2, {"label": "DVMPC", "policies": seeds["dvmpc"]})
+                    rows.insert(2, {"label": TABLE_A_LABEL["dvmpc"], "policies": seeds["dvmpc"]})
             variants["dvmpc"] = "dvmpc"
         if train_cam:
             for ds in datasets:
@@ -267,21 +243,17 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                                                     cam=sp["cam"], offpath=sp["offpath"], true_views=sp["true_views"])
         closed = closed_loop(ex["closed_loop"], out, cl_variants, policies)
     if ex.get("closed_loops"):
-        from exaug.stages.closed_loop import closed_loops_stages, policy_name
-
         # Table I[a]'s step count and imitation datasets when the run has it, so the policies are shared
         n_a = ex["table_a"].get("steps") if ex.get("table_a") else None
         il_sets = ex["table_a"]["imitation_datasets"] if ex.get("table_a") else \
             [d for d in datasets if d == "gs"] or list(datasets)
 
-        def cl_policy(spec: dict, tr: dict | None = None) -> list["TrainStage"]:
+        def cl_policy(spec: dict, tr: dict | None = None) -> list[TrainStage]:
             """The TrainStages of a policy spec, one per training seed (seed 0 first); with ``tr``
             ({steps, datasets}) the policy trained for the closed loop on those datasets only."""
             variant = spec["variant"]
             if variant == "dvmpc":
                 if ex.get("dvmpc") is None:
-                    from exaug.pipeline.manifests import ManifestError
-
                     raise ManifestError(next(iter(ex["closed_loops"].values()))["file"], "experiments.closed_loops",
                                         "a pair's policy is dvmpc: expected experiments.dvmpc (its settings)")
                 return dvmpc_policy(il_sets)  # Table I[a]'s when the run has one
@@ -304,11 +276,6 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
         return [*policies.values(), *closed]
     cl_methods, cl_kinds = [], []
     if ex.get("closed_loop") and ex.get("table_a"):
-        from exaug.evaluation.trials import (
-            Settings,  # the closed loop's world kinds (synth worlds: imported late)
-        )
-        from exaug.stages.navigate import split_nav_settings
-
         cl_kinds = list(Settings.from_json(split_nav_settings(ex["closed_loop"]["settings"])[0]).kinds)
         # the closed loop's own policies scored offline too: its predictor ranks (stages/closed_loop.py)
         for v in ex["closed_loop"]["policies"]:
@@ -325,8 +292,6 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 **({"methods_paper": methods_paper, "camera_paper": cam_p} if methods_paper else {}),
                 **({"closed_loop_methods": cl_methods, "closed_loop_datasets": cl_kinds} if cl_methods else {})})
     if cl_methods:
-        from exaug.stages.closed_loop import PredictorRanksStage
-
         nav = {st.config.get("controller") == "policy" and st.out.name: st for st in closed if st.name == "navigate"}
         ranks = PredictorRanksStage(out / "closed_loop" / "predictors", label="closed-loop-predictors",
                                     inputs={"eval": Input(evaluate.out, producer=evaluate),
@@ -338,12 +303,9 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
     return [*policies.values(), evaluate, *closed]
 
 
-def closed_loop(cl: dict, out: Path, variants: dict[str, str], policies: dict[str, "TrainStage"]) -> list[Stage]:
+def closed_loop(cl: dict, out: Path, variants: dict[str, str], policies: dict[str, TrainStage]) -> list[Stage]:
     """The closed-loop stages of ``experiments.closed_loop``: maps, then one trial set per policy
     (a Table I[a] variant's trained run folder) and per built-in controller, under OUT/closed_loop/."""
-    from exaug.pipeline.manifests import ManifestError
-    from exaug.stages.navigate import closed_loop_stages
-
     inputs = {}
     for v in cl["policies"]:
         st = policies[variants[v]]
@@ -355,153 +317,12 @@ def closed_loop(cl: dict, out: Path, variants: dict[str, str], policies: dict[st
         raise ManifestError(cl["file"], "experiments.closed_loop.settings", str(e)) from None
 
 
-class TrainStage(Stage):
-    """One policy.  ``inputs``: ``shard:<camera>/<dataset>`` -> shard stores.
-    ``config``: {"variant", "train": trainer settings (no paths), "weights": {input: weight}}."""
-
-    name = "train"
-    version = "2"  # threads default to the process's cores; the run folder records mask.png, conditioning
-    device = "cpu"  # not fingerprinted: where training runs does not change what it learns
-
-    def partitions(self):
-        return ["policy"]
-
-    def _trainer_config(self) -> dict:
-        cfg = dict(self.config["train"])
-        cfg["variant"] = self.config["variant"]
-        cfg["name"] = self.out.name
-        cfg.setdefault("device", self.device)
-        cfg["shards"] = [{"path": str(inp.path), "weight": self.config.get("weights", {}).get(k, 1.0)}
-                         for k, inp in sorted(self.inputs.items())]
-        return cfg
-
-    def process(self, key, work):
-        from exaug.trainer.train import train
-
-        # Training resumes from the checkpoints of the partition's state folder, which survives a
-        # killed run of the same fingerprint (work does not).
-        run = train(self._trainer_config(), run_dir=self.state_dir(key), progress=True)
-        for p in sorted(run.iterdir()):
-            if p.name == "checkpoints":
-                continue  # the final model is model.pt; intermediate checkpoints stay behind
-            shutil.copy2(p, work / p.name)
-        summary = json.loads((work / "train.json").read_text())
-        return PartResult(counts={"items_in": 1, "items_out": 1},
-                          extra={"steps": summary["steps"], "steps_per_s": summary["steps_per_s"]})
-
-    def finalize(self, results, parts, final):
-        for p in sorted(parts["policy"].iterdir()):
-            if not p.name.startswith("_"):
-                shutil.move(str(p), final / p.name)
-        return {"train": results["policy"].extra}
+#: params.train keys that DVMPC inherits (same meaning in both trainers).
+SHARED_TRAIN_KEYS = ("image_size", "n_steps", "seed", "holdout", "max_points", "workers")
 
 
-class EvaluateStage(Stage):
-    """Offline evaluation on the held-out robot and cameras: Table I[a], Table I[c], conditioning.
-
-    ``inputs``: ``policy:<name>`` -> TrainStage outputs, ``eval_a:<dataset>`` and
-    ``eval_c:<dataset>`` -> evaluation shards (the held-out cameras).  ``config``:
-    {"robot": dict, "methods": [{label, policy|kind}], "ablation": [{datasets, policy}],
-    "conditioning": {policy, radii, w_limits}, "settings": evaluate settings}.
-    """
-
-    name = "evaluate"
-    version = "3"  # the closed-loop predictors (evaluation/predictors.py) beside Table I[a]
-
-    def partitions(self):
-        return ["tables"]
-
-    def _shards(self, prefix: str) -> list[str]:
-        return [str(v.path) for k, v in sorted(self.inputs.items()) if k.startswith(prefix)]
-
-    def _run(self, name: str) -> str:
-        return str(self.inputs[f"policy:{name}"].path)
-
-    def process(self, key, work):
-        from functools import partial
-
-        from exaug.evaluation.predictors import closed_loop_predictors
-        from exaug.trainer.evaluate import evaluate as evaluate_tables
-        from exaug.trainer.evaluate import render_tables
-
-        # Table I[a]'s methods also get the closed-loop predictors (Table I[c]'s rows do not)
-        evaluate = partial(evaluate_tables, predictors=closed_loop_predictors)
-        from exaug.trainer.scene import WorldCache
-
-        worlds = WorldCache()  # both tables judge collisions in the same true worlds: sample each once
-
-        c = self.config
-
-        def rows(spec):
-            return [dict(m) if "kind" in m else {"label": m["label"], "runs": [self._run(n) for n in m["policies"]]}
-                    for m in spec]
-
-        common = dict(c["settings"], robot=c["robot"])
-        methods = rows(c["methods"])
-        cond = c.get("conditioning")
-        cond_on = (cond or {}).get("shards", "eval_a:")
-        cond_cfg = {k: v for k, v in cond.items() if k not in ("policies", "shards")} if cond else None
-        if cond:
-            cond_cfg["runs"] = [self._run(n) for n in cond["policies"]]
-        res_p = res_a = res_c = None
-        if c.get("methods_paper"):
-            # every episode of an evaluation dataset is held out: its worlds trained no policy
-            res_p = evaluate(dict(common, out=str(work / "p"), shards=self._shards("eval_p:"), split="all",
-                                  methods=rows(c["methods_paper"]),
-                                  conditioning=cond_cfg if cond_on == "eval_p:" else None), worlds=worlds)
-        if self._shards("eval_a:"):
-            res_a = evaluate(dict(common, out=str(work / "a"), shards=self._shards("eval_a:"), methods=methods,
-                                  conditioning=cond_cfg if cond_on == "eval_a:" else None), worlds=worlds)
-        ablation = [{"datasets": a["datasets"], "runs": [self._run(n) for n in a["policies"]]} for a in c["ablation"]]
-        if ablation and c.get("table_c_true_views"):
-            res_c = evaluate_tables(dict(common, out=str(work / "c"), shards=self._shards("eval_p:"), split="all",
-                                  dataset_ablation=ablation), worlds=worlds)
-        elif self._shards("eval_c:"):
-            res_c = evaluate_tables(dict(common, out=str(work / "c"), shards=self._shards("eval_c:"),
-                                  dataset_ablation=ablation), worlds=worlds)
-        if c.get("closed_loop_methods"):
-            # the closed loop's own policies on the evaluation shards of its world kinds
-            prefix = "eval_p:" if c.get("methods_paper") else "eval_a:"
-            kinds = set(c.get("closed_loop_datasets") or [])
-            shards = [str(v.path) for k, v in sorted(self.inputs.items())
-                      if k.startswith(prefix) and (not kinds or k[len(prefix):] in kinds)] or self._shards(prefix)
-            res_cl = evaluate(dict(common, out=str(work / "cl"), shards=shards, split="all" if prefix == "eval_p:"
-                                   else common.get("split", "test"), methods=rows(c["closed_loop_methods"])),
-                              worlds=worlds)
-        result = dict(res_a) if res_a else dict(res_p, table_a=[], shards=[], significance_a=[])
-        if c.get("closed_loop_methods"):
-            result["closed_loop_predictors"] = {"shards": res_cl["shards"], "rows": res_cl["table_a"]}
-        result.pop("conditioning", None)
-        for res in (res_a, res_p):
-            if res and res.get("conditioning"):
-                result["conditioning"] = res["conditioning"]
-        result["table_c"] = res_c["table_c"] if res_c else []
-        result["significance_c"] = res_c["significance_c"] if res_c else []
-        result["shards_table_c"] = res_c["shards"] if res_c else []
-        cameras = {"table_a": c.get("camera_a"), "table_c": c.get("camera_c")}
-        if res_p:
-            from exaug.pipeline.stores import ShardStore
-
-            cameras["table_a_paper"] = c.get("camera_paper")
-            result.update(table_a_paper=res_p["table_a"], shards_table_a_paper=res_p["shards"],
-                          significance_a_paper=res_p["significance_a"],
-                          pcf_source_paper=res_p["pcf_source"], split_paper=res_p["split"],
-                          near_obstacle={Path(p).stem: ShardStore(p).attrs.get("near_obstacle")
-                                         for p in res_p["shards"]})
-        result["cameras"] = cameras
-        (work / "tables.json").write_text(json.dumps(result, indent=2))
-        (work / "tables.md").write_text(render_tables(result))
-        for sub in ("p", "a"):
-            if (work / sub / "conditioning.png").is_file():
-                shutil.copy2(work / sub / "conditioning.png", work / "conditioning.png")
-        for sub in ("p", "a", "c", "cl"):
-            if (work / sub).is_dir():
-                shutil.rmtree(work / sub)
-        n_items = len(methods) + len(ablation) + len(c.get("methods_paper") or [])
-        return PartResult(counts={"items_in": n_items, "items_out": n_items})
-
-    def finalize(self, results, parts, final):
-        for p in sorted(parts["tables"].iterdir()):
-            if not p.name.startswith("_"):
-                shutil.move(str(p), final / p.name)
-        return {}
+def dvmpc_settings(dvmpc: dict, train: dict) -> dict:
+    """experiments.dvmpc over the shared keys of params.train."""
+    cfg = {k: train[k] for k in SHARED_TRAIN_KEYS if train.get(k) is not None}
+    cfg.update(dvmpc or {})
+    return cfg
