@@ -27,6 +27,7 @@ from pathlib import Path
 
 import click
 
+from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.layout import (
@@ -42,7 +43,7 @@ from exaug.pipeline.layout import (
     shard_path,
     true_views_path,
 )
-from exaug.pipeline.manifests import ManifestError, RunManifest, load_run, validate
+from exaug.pipeline.manifests import ManifestError, RunManifest, validate
 from exaug.pipeline.runner import Input, Stage, format_skips, format_warnings, run_stage, summary_table
 from exaug.stages.ingest import ingest_options
 
@@ -265,7 +266,7 @@ def claim_run_out(run: RunManifest, overwrite: bool) -> None:
 @handle_errors
 def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
     """Run the whole DAG of RUN_MANIFEST; finished stages are cache hits."""
-    run = load_run(run_manifest, extra_cameras=cameras)
+    run = load_run_manifest(run_manifest, extra_cameras=cameras)
     plan = build_plan(run, device=device)
     claim_run_out(run, overwrite)
     executor = make_executor(workers)
@@ -314,7 +315,7 @@ def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
 @handle_errors
 def status_cmd(run_manifest):
     """Which stages of RUN_MANIFEST are done, stale, partially done or missing."""
-    run = load_run(run_manifest)
+    run = load_run_manifest(run_manifest)
     plan = build_plan(run)
     rows = [("stage", "status", "output")]
     for st in plan.stages:

@@ -22,10 +22,11 @@ from pathlib import Path
 import click
 
 from exaug.evaluation.predictors import closed_loop_predictors
+from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.layout import shard_path, train_path
-from exaug.pipeline.manifests import ManifestError, load_camera, load_run, read_yaml
+from exaug.pipeline.manifests import ManifestError, load_camera, read_yaml
 from exaug.pipeline.runner import Input, format_skips, format_warnings, run_stage, summary_table
 from exaug.stages.clouds import CloudStage
 from exaug.stages.render import RenderStage
@@ -39,7 +40,7 @@ def load_train_config(path: str | Path) -> dict:
     raw = read_yaml(path)
     if not (isinstance(raw, dict) and "datasets" in raw and "target_cameras" in raw):
         return resolve_config(raw, path.parent, path)
-    run = load_run(path)
+    run = load_run_manifest(path)
     cfg = dict(run.params.get("train") or {})
     if not run.target_camera_files:
         raise ManifestError(path, "target_cameras", "expected a target camera whose shards to train on")

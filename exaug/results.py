@@ -26,6 +26,7 @@ from pathlib import Path
 import click
 
 from exaug.app import build_plan
+from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.errors import InputError
 from exaug.pipeline.layout import (
@@ -37,7 +38,6 @@ from exaug.pipeline.layout import (
     eval_dir,
     pictures_dir,
 )
-from exaug.pipeline.manifests import load_run
 
 
 def _git(args: list[str], cwd: Path) -> str | None:
@@ -151,7 +151,7 @@ def publish(out: Path, dest: Path, manifest: Path, command: str, wall_s: float |
 @handle_errors
 def results_cmd(run_manifest, dest, command, wall_s, commit):
     """Publish a finished run's tables, plots and provenance into DEST (e.g. results/paper)."""
-    run = load_run(run_manifest)
+    run = load_run_manifest(run_manifest)
     outputs = {Path(st.out).resolve() for st in build_plan(run).stages}
     prov = publish(run.out, Path(dest), Path(run_manifest), command or f"exaug run {run_manifest}", wall_s, commit,
                    outputs)

@@ -34,9 +34,9 @@ from pathlib import Path
 import click
 
 from exaug.app import build_plan
+from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.executors import make_executor
-from exaug.pipeline.manifests import load_run
 from exaug.pipeline.runner import run_stage
 from exaug.results import cpu_name
 
@@ -66,7 +66,7 @@ def measure(run_manifest: Path, out: Path, workers: int, executor: str = "proces
             partition_frames: int | None = None, device: str = "cpu", progress: bool = True) -> list[dict]:
     """Run the data stages of ``run_manifest`` with ``workers`` workers into ``out`` (its own folder,
     not the manifest's ``out``); the :func:`stage_row` of each measured stage."""
-    run = dataclasses.replace(load_run(run_manifest), out=Path(out).resolve(), experiments=None)
+    run = dataclasses.replace(load_run_manifest(run_manifest), out=Path(out).resolve(), experiments=None)
     plan = build_plan(run, device=device)
     ex = make_executor(workers, kind=executor, address=address, partition_frames=partition_frames)
     rows = []

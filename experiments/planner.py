@@ -13,7 +13,7 @@ from typing import Callable
 from exaug.evaluation.methods import OFFPATH_VARIANT, ORACLE_VARIANT, TABLE_A_LABEL
 from exaug.evaluation.trials import Settings
 from exaug.experiments.closed_loops import closed_loops_stages, policy_name, seed_name
-from exaug.pipeline.manifests import OFFPATH_DEFAULTS, ManifestError
+from exaug.experiments.schemas import OFFPATH_DEFAULTS, ManifestError
 from exaug.pipeline.runner import Input, Stage
 from exaug.stages.closed_loop import PredictorRanksStage
 from exaug.stages.navigate import closed_loop_stages, split_nav_settings

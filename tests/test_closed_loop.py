@@ -10,7 +10,8 @@ from run_fixtures import write_recon_dataset
 
 from exaug.app import build_plan
 from exaug.evaluation.trials import EnvSpec, Settings, body_clearance, build_env, environments
-from exaug.pipeline.manifests import ManifestError, load_camera, load_robot, load_run
+from exaug.experiments.schemas import load_run_manifest
+from exaug.pipeline.manifests import ManifestError, load_camera, load_robot
 from exaug.sim import gapworld
 from exaug.sim.robot import SimRobot
 
@@ -129,7 +130,7 @@ CLOSED_LOOPS = f"""\
 
 
 def test_closed_loops_build_one_map_stage_per_pair_and_one_trial_set_per_method_in_their_own_folders(tmp_path):
-    plan = build_plan(load_run(write_run(tmp_path, CLOSED_LOOPS)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, CLOSED_LOOPS)))
     out = tmp_path / "out" / "closed_loop"
     maps = {st.out for st in plan.stages if st.name == "navigate-maps"}
     nav = {st.out: st for st in plan.stages if st.name == "navigate"}
@@ -168,7 +169,7 @@ def test_closed_loops_build_one_map_stage_per_pair_and_one_trial_set_per_method_
 def test_a_closed_loops_experiment_with_train_drives_policies_trained_for_it_and_others_keep_theirs(tmp_path):
     exp = CLOSED_LOOPS.replace("      baselines: [random]\n",
                                "      baselines: [random]\n      train: {steps: 11, datasets: [recon]}\n", 1)
-    plan = build_plan(load_run(write_run(tmp_path, exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, exp)))
     out = tmp_path / "out" / "closed_loop"
     nav = {st.out: st for st in plan.stages if st.name == "navigate"}
     trains = {st.out.name: st for st in plan.stages if st.name == "train"}
@@ -181,11 +182,11 @@ def test_a_closed_loops_experiment_with_train_drives_policies_trained_for_it_and
         trains["full-theta_s_spherical"]
     bad = write_run(tmp_path / "bad", exp.replace("datasets: [recon]}", "datasets: [kitti]}"))
     with pytest.raises(ManifestError, match="closed_loops.train.datasets"):
-        build_plan(load_run(bad))
+        build_plan(load_run_manifest(bad))
 
 
 def test_the_shipped_closed_loop_run_builds_every_experiment_without_output_collisions():
-    plan = build_plan(load_run(MANIFESTS / "runs" / "closed_loop.yaml"))
+    plan = build_plan(load_run_manifest(MANIFESTS / "runs" / "closed_loop.yaml"))
     outs = [st.out for st in plan.stages]
     assert len(outs) == len(set(outs))
     (tables,) = [st for st in plan.stages if st.name == "closed-loop-tables"]
@@ -210,7 +211,7 @@ def test_the_shipped_closed_loop_run_builds_every_experiment_without_output_coll
 ])
 def test_a_bad_closed_loop_experiment_is_a_manifest_error_naming_its_key(tmp_path, edit, key):
     with pytest.raises(ManifestError) as e:
-        load_run(write_run(tmp_path, CLOSED_LOOPS.replace(*edit)))
+        load_run_manifest(write_run(tmp_path, CLOSED_LOOPS.replace(*edit)))
     assert e.value.key == key
 
 

@@ -8,7 +8,7 @@ import pytest
 from test_closed_loop import CLOSED_LOOPS, write_run
 
 from exaug.app import build_plan
-from exaug.pipeline.manifests import load_run
+from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.runner import Input
 from exaug.stages.closed_loop import ClosedLoopTablesStage
 
@@ -17,7 +17,7 @@ def plan_with_seeds(tmp_path, n: int | None):
     run = write_run(tmp_path, CLOSED_LOOPS)
     if n is not None:
         run.write_text(run.read_text().replace("experiments:\n", f"experiments:\n  seeds: {n}\n"))
-    return build_plan(load_run(run))
+    return build_plan(load_run_manifest(run))
 
 
 def test_two_seeds_give_each_trained_method_a_trial_set_per_seed_and_baselines_one(tmp_path):

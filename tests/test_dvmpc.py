@@ -235,14 +235,14 @@ TABLE_A = """\
 
 def test_run_manifest_gives_dvmpc_a_table_row_and_a_closed_loop(tmp_path):
     from exaug.app import build_plan
-    from exaug.pipeline.manifests import load_run
+    from exaug.experiments.schemas import load_run_manifest
 
     exp = TABLE_A + """\
   dvmpc: {{steps: {{predictor: 5}}}}
   closed_loop: {{robot: {m}/robots/vizbot.yaml, camera: {m}/cameras/vizbot_spherical.yaml,
                  policies: [dvmpc], baselines: [], settings: {{kinds: [gs], envs_per_kind: 1, trials: 1}}}}
 """
-    plan = build_plan(load_run(write_run(tmp_path, exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, exp)))
     (st,) = [s for s in plan.stages if s.label == "train:dvmpc"]
     assert set(st.inputs) == {"shard:source/recon"}  # raw views of the imitation datasets, not augmented
     assert st.config["dvmpc"] == {"image_size": 32, "workers": 0, "steps": {"predictor": 5}}
@@ -262,10 +262,11 @@ def test_run_manifest_gives_dvmpc_a_table_row_and_a_closed_loop(tmp_path):
 ])
 def test_bad_dvmpc_experiments_name_file_and_key(tmp_path, exp, key):
     from exaug.app import build_plan
-    from exaug.pipeline.manifests import ManifestError, load_run
+    from exaug.experiments.schemas import load_run_manifest
+    from exaug.pipeline.manifests import ManifestError
 
     with pytest.raises(ManifestError, match=key.replace(".", r"\.")):
-        build_plan(load_run(write_run(tmp_path, exp)))
+        build_plan(load_run_manifest(write_run(tmp_path, exp)))
 
 
 CLOSED_LOOPS = """\
@@ -280,16 +281,17 @@ CLOSED_LOOPS = """\
 
 def test_closed_loop_experiments_drive_the_runs_dvmpc(tmp_path):
     from exaug.app import build_plan
-    from exaug.pipeline.manifests import ManifestError, load_run
+    from exaug.experiments.schemas import load_run_manifest
+    from exaug.pipeline.manifests import ManifestError
 
-    plan = build_plan(load_run(write_run(tmp_path, TABLE_A + "  dvmpc: {{}}\n" + CLOSED_LOOPS)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, TABLE_A + "  dvmpc: {{}}\n" + CLOSED_LOOPS)))
     (st,) = [s for s in plan.stages if s.label == "train:dvmpc"]
     navs = [s for s in plan.stages if s.name == "navigate" and "policy" in s.inputs]
     assert navs and all(s.inputs["policy"].producer is st for s in navs)
     with pytest.raises(ManifestError, match="experiments.dvmpc"):
-        build_plan(load_run(write_run(tmp_path / "no", TABLE_A + CLOSED_LOOPS)))
+        build_plan(load_run_manifest(write_run(tmp_path / "no", TABLE_A + CLOSED_LOOPS)))
     # a closed-loop-only run trains DVMPC on the source views all the same
-    plan = build_plan(load_run(write_run(tmp_path / "cl", "  dvmpc: {{}}\n" + CLOSED_LOOPS)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path / "cl", "  dvmpc: {{}}\n" + CLOSED_LOOPS)))
     (st,) = [s for s in plan.stages if s.label == "train:dvmpc"]
     assert set(st.inputs) == {"shard:source/recon"}
     assert not [s for s in plan.stages if s.name == "evaluate"]

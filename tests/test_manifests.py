@@ -7,7 +7,8 @@ import pytest
 from click.testing import CliRunner
 
 from exaug.cli import main
-from exaug.pipeline.manifests import ManifestError, load_camera, load_dataset, load_robot, load_run
+from exaug.experiments.schemas import load_run_manifest
+from exaug.pipeline.manifests import ManifestError, load_camera, load_dataset, load_robot
 
 CAMERA = """\
 model: pinhole
@@ -49,7 +50,7 @@ def tree(tmp_path):
 
 
 def test_valid_tree_loads_with_defaults_and_relative_paths(tree):
-    run = load_run(tree / "runs" / "run.yaml")
+    run = load_run_manifest(tree / "runs" / "run.yaml")
     assert run.out == (tree / "out").resolve()
     ds = run.datasets[0]
     assert ds.name == "ds" and ds.format == "recon" and ds.rate == 4.0
@@ -101,7 +102,7 @@ def test_unknown_stage_in_run_params(tree):
     p = tree / "runs" / "run.yaml"
     write(p, p.read_text() + "params: {polish: {x: 1}}\n")
     with pytest.raises(ManifestError, match="params.polish"):
-        load_run(p)
+        load_run_manifest(p)
 
 
 def test_yaml_syntax_error_gives_line(tmp_path):

@@ -8,7 +8,8 @@ from run_fixtures import write_recon_dataset
 
 from exaug.app import build_plan
 from exaug.cli import main
-from exaug.pipeline.manifests import ManifestError, load_run
+from exaug.experiments.schemas import load_run_manifest
+from exaug.pipeline.manifests import ManifestError
 
 REPO = Path(__file__).resolve().parents[1]
 MANIFESTS = REPO / "manifests"
@@ -49,7 +50,7 @@ def stages_named(plan, name):
 def test_render_params_reach_the_clouds_stage_and_only_the_keys_each_stage_uses(tmp_path):
     run = write_run(tmp_path, "  render: {height_band: [0.1, 0.5], cloud_radius: 3.0, flying_ratio: 4.0, "
                               "method: nearest}")
-    plan = build_plan(load_run(run))
+    plan = build_plan(load_run_manifest(run))
     (clouds,) = stages_named(plan, "clouds")
     (render,) = stages_named(plan, "render")
     assert clouds.params["height_band"] == [0.1, 0.5] and clouds.params["cloud_radius"] == 3.0
@@ -73,7 +74,7 @@ def test_render_params_reach_the_clouds_stage_and_only_the_keys_each_stage_uses(
 def test_a_setting_no_stage_reads_is_a_manifest_error_naming_file_and_key(tmp_path, params, key):
     run = write_run(tmp_path, params)  # no experiments: params.train is checked all the same
     with pytest.raises(ManifestError) as e:
-        build_plan(load_run(run))
+        build_plan(load_run_manifest(run))
     assert str(run) in str(e.value) and f"'{key}'" in str(e.value)
     res = CliRunner().invoke(main, ["status", str(run)])
     assert res.exit_code == 2 and key in res.output and "Traceback" not in res.output
@@ -81,7 +82,7 @@ def test_a_setting_no_stage_reads_is_a_manifest_error_naming_file_and_key(tmp_pa
 
 def test_run_device_reaches_depth_render_and_training_without_changing_fingerprints(tmp_path):
     exp = TABLE_A
-    run = load_run(write_run(tmp_path, experiments=exp))
+    run = load_run_manifest(write_run(tmp_path, experiments=exp))
     cpu, gpu = build_plan(run), build_plan(run, device="cuda:1")
     assert {st.device for st in stages_named(gpu, "depth") + stages_named(gpu, "render")
             + stages_named(gpu, "train")} == {"cuda:1"}
@@ -94,14 +95,14 @@ def test_run_device_reaches_depth_render_and_training_without_changing_fingerpri
 
 def test_training_state_lives_in_the_stages_own_partial_folder(tmp_path):
     exp = TABLE_A
-    plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, experiments=exp)))
     for st in stages_named(plan, "train"):
         assert st.state_dir("policy").parent.parent == st.partial_dir
 
 
 def test_closed_loop_drives_the_table_a_policies_and_refuses_unknown_settings(tmp_path):
     exp = TABLE_A_AND_CLOSED_LOOP
-    plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, experiments=exp)))
     nav = {st.out.name: st for st in plan.stages if st.out.parent.name == "closed_loop"}
     assert set(nav) == {"maps", "imitation", "full", "replay", "random", "predictors"}
     trained = {st.out: st for st in stages_named(plan, "train")}
@@ -117,13 +118,13 @@ def test_closed_loop_drives_the_table_a_policies_and_refuses_unknown_settings(tm
     assert [m["label"] for m in evaluate.config["closed_loop_methods"]] == ["imitation", "full"]
     bad = write_run(tmp_path / "bad", experiments=exp.replace("trials: 1", "trails: 1"))
     with pytest.raises(ManifestError, match="experiments.closed_loop.settings"):
-        build_plan(load_run(bad))
+        build_plan(load_run_manifest(bad))
 
 
 def test_closed_loop_train_retrains_its_policies_for_its_steps_on_its_datasets_only(tmp_path):
     exp = TABLE_A_AND_CLOSED_LOOP.replace("policies: [imitation, full],",
                                           "policies: [imitation, full], train: {steps: 7, datasets: [recon]},")
-    plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, experiments=exp)))
     nav = {st.out.name: st for st in plan.stages if st.out.parent.name == "closed_loop"}
     trained = {st.out: st for st in stages_named(plan, "train")}
     table_a = {st.out.name: st for st in trained.values()}
@@ -136,7 +137,7 @@ def test_closed_loop_train_retrains_its_policies_for_its_steps_on_its_datasets_o
     assert "imitation" in table_a and table_a["imitation"].config["train"].get("steps") != 7
     bad = write_run(tmp_path / "bad", experiments=exp.replace("steps: 7, datasets: [recon]", "steps: 7, datasets: [gs]"))
     with pytest.raises(ManifestError, match="experiments.closed_loop.train.datasets"):
-        build_plan(load_run(bad))
+        build_plan(load_run_manifest(bad))
 
 
 def test_every_produced_input_is_its_producers_output(tmp_path):
@@ -144,7 +145,7 @@ def test_every_produced_input_is_its_producers_output(tmp_path):
     stage: an input pointing inside its producer's output (say ``train/full/model.pt``) would never
     count as finished."""
     exp = TABLE_A_AND_CLOSED_LOOP
-    plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, experiments=exp)))
     produced = [(st, inp) for st in plan.stages for inp in st.inputs.values() if inp.producer is not None]
     assert produced
     for st, inp in produced:
@@ -175,7 +176,7 @@ experiments:
   table_a: {{eval_camera: {MANIFESTS}/cameras/vizbot_spherical.yaml, eval_datasets: [{ev}],
              train_camera: realsense_d435i, imitation_datasets: [recon]}}
 """
-    plan = build_plan(load_run(write_run(tmp_path, experiments=exp)))
+    plan = build_plan(load_run_manifest(write_run(tmp_path, experiments=exp)))
     trained = {st.out.name: st for st in stages_named(plan, "train")}
     # the paper's setting (ExAug for the evaluation camera) and the cross-camera robustness test,
     # sharing the source-view policies
@@ -214,9 +215,9 @@ experiments:
              imitation_datasets: [recon]}}
 """
     with pytest.raises(ManifestError, match=r"experiments.table_a.eval_datasets\[0\]"):
-        load_run(write_run(tmp_path, experiments=exp))
+        load_run_manifest(write_run(tmp_path, experiments=exp))
     with pytest.raises(ManifestError, match="experiments.table_a"):
-        load_run(write_run(tmp_path / "none", experiments=exp.replace(f"eval_datasets: [{ev}],", "")))
+        load_run_manifest(write_run(tmp_path / "none", experiments=exp.replace(f"eval_datasets: [{ev}],", "")))
 
 
 def test_the_oracle_row_trains_full_exaug_on_the_evaluation_cameras_true_views_of_the_training_worlds(tmp_path):
@@ -234,7 +235,7 @@ experiments:
   closed_loop: {{robot: {MANIFESTS}/robots/vizbot.yaml, camera: {MANIFESTS}/cameras/vizbot_spherical.yaml,
                  policies: [full, oracle], settings: {{kinds: [recon], envs_per_kind: 1, trials: 1}}}}
 """)
-    plan = build_plan(load_run(run))
+    plan = build_plan(load_run_manifest(run))
     trained = {st.out.name: st for st in stages_named(plan, "train")}
     oracle, full = trained["oracle-vizbot_spherical"], trained["full-vizbot_spherical"]
     (shard,) = oracle.inputs.values()
@@ -259,7 +260,7 @@ experiments:
     recorded.write_text("\n".join(ln for ln in recorded.read_text().splitlines() if not ln.startswith("synth:")))
     (bad.parent.parent / "raw" / "recon").mkdir(parents=True, exist_ok=True)
     with pytest.raises(ManifestError, match="experiments.table_a.oracle"):
-        load_run(bad)
+        load_run_manifest(bad)
 
 
 def test_exaug_train_on_a_run_manifest_trains_its_first_target_cameras_shards(tmp_path):
@@ -269,7 +270,7 @@ def test_exaug_train_on_a_run_manifest_trains_its_first_target_cameras_shards(tm
     from exaug.pipeline.layout import shard_path, train_path
 
     run_file = write_run(tmp_path, params="  train: {steps: 3, name: quick}")
-    run = load_run(run_file)
+    run = load_run_manifest(run_file)
     cfg = load_train_config(run_file)
     assert [s["path"] for s in cfg["shards"]] == [str(shard_path(run.out, "realsense_d435i", "recon"))]
     assert cfg["out"] == str(train_path(run.out, "quick")) and cfg["steps"] == 3
