@@ -36,8 +36,8 @@ def policy_name(spec: dict) -> str:
     return spec["variant"] if spec["camera"] is None else f"{spec['variant']}-{spec['camera']}"
 
 
-def closed_loops_stages(cls: dict, out: Path, policy: Callable[..., list[Stage]], target_cameras: list[dict],
-                        run_file=None) -> list[Stage]:
+def named_closed_loops_stages(cls: dict, out: Path, policy: Callable[..., list[Stage]], target_cameras: list[dict],
+                              run_file=None) -> list[Stage]:
     """The stages of ``experiments.closed_loops`` (validated by experiments.schemas.load_closed_loops):
     per experiment and pair, closed_loop_stages(); then one :class:`ClosedLoopTablesStage`.
 

@@ -12,7 +12,7 @@ from typing import Callable
 
 from exaug.evaluation.methods import OFFPATH_VARIANT, ORACLE_VARIANT, TABLE_A_LABEL
 from exaug.evaluation.trials import Settings
-from exaug.experiments.closed_loops import closed_loops_stages, policy_name, seed_name
+from exaug.experiments.closed_loops import named_closed_loops_stages, policy_name, seed_name
 from exaug.experiments.schemas import OFFPATH_DEFAULTS, ManifestError
 from exaug.pipeline.runner import Input, Stage
 from exaug.stages.closed_loop import PredictorRanksStage
@@ -241,7 +241,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 cl_variants[v] = closed_loop_policy(variants[v], sp["variant"], sp["camera"], sp["sets"], tr,
                                                     ex["closed_loop"]["file"], "experiments.closed_loop.train.datasets",
                                                     cam=sp["cam"], offpath=sp["offpath"], true_views=sp["true_views"])
-        closed = closed_loop(ex["closed_loop"], out, cl_variants, policies)
+        closed = table_a_closed_loop_stages(ex["closed_loop"], out, cl_variants, policies)
     if ex.get("closed_loops"):
         # Table I[a]'s step count and imitation datasets when the run has it, so the policies are shared
         n_a = ex["table_a"].get("steps") if ex.get("table_a") else None
@@ -270,7 +270,7 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
                 name = policy(policy_name(spec), "full" if oracle else variant, *tv, sets, n_a, **kw)
             return [policies[n] for n in seeds[name]]
 
-        closed += closed_loops_stages(ex["closed_loops"], out, cl_policy, target_cameras,
+        closed += named_closed_loops_stages(ex["closed_loops"], out, cl_policy, target_cameras,
                                       next(iter(ex["closed_loops"].values()))["file"])
     if not (ex.get("table_a") or ex.get("table_c")):  # a closed-loop-only run: no offline tables
         return [*policies.values(), *closed]
@@ -303,7 +303,8 @@ def experiment_stages(ex: dict, out: Path, datasets: list[str], target_cameras: 
     return [*policies.values(), evaluate, *closed]
 
 
-def closed_loop(cl: dict, out: Path, variants: dict[str, str], policies: dict[str, TrainStage]) -> list[Stage]:
+def table_a_closed_loop_stages(cl: dict, out: Path, variants: dict[str, str],
+                               policies: dict[str, TrainStage]) -> list[Stage]:
     """The closed-loop stages of ``experiments.closed_loop``: maps, then one trial set per policy
     (a Table I[a] variant's trained run folder) and per built-in controller, under OUT/closed_loop/."""
     inputs = {}
