@@ -13,9 +13,9 @@ counted, the ones inside functions too:
 
 Inside ``stages``, a stage module (one that defines a Stage) imports no other stage module, and
 neither does a helper a stage module imports (format readers, ingest_common, contact_sheet, ...).
-No module is part of an import cycle.  The few crossings the experiments layer (issue 24, item 1)
-removes are listed in KNOWN_CROSSINGS; the test fails once one of them is gone, so the list can
-only shrink.
+No module is part of an import cycle.  KNOWN_CROSSINGS lists stage-to-stage imports still
+tolerated; the test fails once one of them is gone, so the list can only shrink (it is empty since
+the experiments layer, issue 24 item 1, took the paper's planner out of stages/).
 """
 
 from __future__ import annotations

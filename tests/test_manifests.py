@@ -105,6 +105,18 @@ def test_unknown_stage_in_run_params(tree):
         load_run_manifest(p)
 
 
+def test_the_pipeline_reads_the_experiments_section_raw_and_the_experiments_layer_validates_it(tree):
+    """pipeline.manifests.load_run knows nothing of the paper's tables: it keeps ``experiments`` the
+    mapping it read; experiments.schemas.load_run_manifest validates it (file and key named)."""
+    from exaug.pipeline.manifests import load_run
+
+    p = tree / "runs" / "run.yaml"
+    write(p, p.read_text() + "experiments: {robot: ../robots/bot.yaml, table_z: {}}\n")
+    assert load_run(p).experiments == {"robot": "../robots/bot.yaml", "table_z": {}}
+    with pytest.raises(ManifestError, match=r"run.yaml: key 'experiments.table_z'"):
+        load_run_manifest(p)
+
+
 def test_yaml_syntax_error_gives_line(tmp_path):
     p = write(tmp_path / "cam.yaml", "model: [pinhole\n")
     with pytest.raises(ManifestError, match="valid YAML at line"):
