@@ -13,9 +13,9 @@ counted, the ones inside functions too:
 
 Inside ``stages``, a stage module (one that defines a Stage) imports no other stage module, and
 neither does a helper a stage module imports (format readers, ingest_common, contact_sheet, ...).
-No module is part of an import cycle.  The few crossings the experiments layer (issue 24, item 1)
-removes are listed in KNOWN_CROSSINGS; the test fails once one of them is gone, so the list can
-only shrink.
+No module is part of an import cycle.  KNOWN_CROSSINGS lists stage-to-stage imports still
+tolerated; the test fails once one of them is gone, so the list can only shrink (it is empty since
+the experiments layer, issue 24 item 1, took the paper's planner out of stages/).
 """
 
 from __future__ import annotations
@@ -47,16 +47,9 @@ NAVIGATION_TRAINER = {"exaug.trainer.loading"}
 TRAINER_FORBIDDEN_MODULES = {"exaug.pipeline.layout", "exaug.pipeline.executors"}
 TRAINER_FORBIDDEN_NAMES = {("exaug.pipeline.manifests", "load_run"), ("exaug.pipeline.manifests", "RunManifest")}
 
-#: Stage-to-stage imports that the experiments layer (issue 24, item 1) takes out of stages/:
-#: the paper's planner and closed-loop planning import the stages they plan.
-KNOWN_CROSSINGS = {
-    ("exaug.stages.closed_loop", "exaug.stages.navigate"),
-    ("exaug.stages.closed_loop", "exaug.stages.policy"),
-    ("exaug.stages.dvmpc", "exaug.stages.policy"),
-    ("exaug.stages.policy", "exaug.stages.closed_loop"),
-    ("exaug.stages.policy", "exaug.stages.dvmpc"),
-    ("exaug.stages.policy", "exaug.stages.navigate"),
-}
+#: Stage-to-stage imports still to be taken out of stages/ (none: the paper's planner and
+#: closed-loop planning, which import the stages they plan, live in experiments/).
+KNOWN_CROSSINGS: set[tuple[str, str]] = set()
 
 
 def module_files() -> dict[str, Path]:
@@ -204,8 +197,8 @@ def test_no_import_cycles():
 
 
 def test_the_import_reader_sees_imports_inside_functions_and_of_submodules():
-    """The reader's oracle: the planner's imports are inside functions; ``from exaug.stages import
+    """The reader's oracle: TrainStage imports the trainer inside a function; ``from exaug.stages import
     ingest_gnm`` imports the submodule, not the package's __init__."""
-    assert "exaug.stages.closed_loop" in {t for t, _n, _l in GRAPH["exaug.stages.policy"]}
+    assert "exaug.trainer.train" in {t for t, _n, _l in GRAPH["exaug.stages.train"]}
     assert "exaug.trainer.loading" in {t for t, _n, _l in GRAPH["exaug.navigation.policy"]}
     assert "exaug.stages.ingest_gnm" in {t for t, _n, _l in GRAPH["exaug.stages.ingest_gs"]}
