@@ -162,6 +162,58 @@ def test_a_policy_with_nan_weights_or_foreign_tensors_is_refused_naming_the_file
         load_policy(run)
 
 
+#: model.pt contents a careless or hostile user may leave in a run folder; (checkpoint edit, words
+#: of the one error line).  ``base`` is a real checkpoint of this trainer.
+HOSTILE_MODELS = {
+    "a-list": (lambda base: [1, 2, 3], "got list"),
+    "dvmpc-without-its-parts": (lambda base: {"kind": "dvmpc"}, "its 'model' is NoneType"),
+    "dvmpc-config-a-list": (lambda base: {"kind": "dvmpc", "policy_config": [1], "model": {}}, "TypeError"),
+    "dvmpc-config-missing-networks": (lambda base: {"kind": "dvmpc", "policy_config": {"n_steps": 8}, "model": {}},
+                                      "KeyError: 'predictor'"),
+    "policy-config-a-list": (lambda base: dict(base, policy_config=[1, 2]), "TypeError"),
+    "policy-config-bad-value": (lambda base: dict(base, policy_config=dict(base["policy_config"], width="wide")),
+                                "ValueError"),
+    "wrong-shapes": (lambda base: dict(base, model={k: torch.zeros(2, 2) for k in base["model"]}),
+                     "the file holds (2, 2), its policy_config builds"),
+    "model-a-list": (lambda base: dict(base, model=[1]), "its 'model' is list"),
+    "config-a-list": (lambda base: dict(base, config=[1]), "TypeError"),
+    "input-size-not-a-size": (lambda base: dict(base, input_size="ab"), "input_size 'ab'"),
+    "input-mask-a-list": (lambda base: dict(base, input_mask=[1, 2]), "input_mask is list"),
+}
+
+
+@pytest.mark.parametrize("case", HOSTILE_MODELS)
+def test_a_damaged_or_foreign_model_pt_is_one_error_naming_the_file(shards, tmp_path, case):
+    """Whatever a model.pt holds, loading it (navigate, evaluate, the closed loop) is a StageError
+    naming the file and what was wrong (exit 1), never a KeyError / TypeError / AttributeError."""
+    run = train(_cfg(shards, tmp_path / "run", steps=1), progress=False)
+    edit, words = HOSTILE_MODELS[case]
+    torch.save(edit(torch.load(run / "model.pt", weights_only=False)), run / "model.pt")
+    with pytest.raises(StageError) as ei:
+        load_policy(run)
+    assert str(run / "model.pt") in str(ei.value) and words in str(ei.value), ei.value
+
+
+def test_a_model_pt_whose_config_claims_a_huge_network_is_refused_before_allocating_it(shards, tmp_path):
+    """policy_config hidden = 10^8 would build a ~27 GB network before load_state_dict saw the
+    mismatch: it is built on the meta device first and refused by its shapes (peak memory of the
+    loading process measured: under 1.5 GB)."""
+    import subprocess
+    import sys
+
+    run = train(_cfg(shards, tmp_path / "run", steps=1), progress=False)
+    ck = torch.load(run / "model.pt", weights_only=False)
+    ck["policy_config"] = dict(ck["policy_config"], hidden=10**8)
+    torch.save(ck, run / "model.pt")
+    code = ("import resource, sys\nfrom exaug.trainer.train import load_policy\nfrom exaug.pipeline.errors import StageError\n"
+            f"try:\n    load_policy({str(run)!r})\nexcept StageError as e:\n    print(e)\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    msg, peak_kb = r.stdout.strip().splitlines()
+    assert "model.pt: not a policy checkpoint" in msg and "its policy_config builds" in msg, r.stdout + r.stderr
+    assert int(peak_kb) < 1.5 * 2**20, peak_kb
+
+
 def test_train_refuses_bad_configs(shards, tmp_path):
     with pytest.raises(ManifestError, match="variant"):
         train(_cfg(shards, tmp_path / "x", variant="fancy"))

@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import random
 import sys
@@ -619,24 +620,58 @@ def load_policy(run_dir: str | Path, device="cpu") -> tuple[Policy, dict]:
         if bad:
             raise StageError(f"{f}: {len(bad)} weight tensor(s) hold NaN or Inf (first: {bad[0]}); "
                              "the training diverged: retrain (a lower lr)")
-    if ck.get("kind") == "dvmpc":  # the DVMPC baseline: the same calling convention (trainer/dvmpc)
-        from exaug.trainer.dvmpc.train import load_dvmpc
-
-        return load_dvmpc(ck, device)
     try:
-        model = Policy.from_config(ck["policy_config"]).to(device)
-        model.load_state_dict(state)
-        cfg = dict(ck["config"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        if ck.get("kind") == "dvmpc":  # the DVMPC baseline: the same calling convention (trainer/dvmpc)
+            from exaug.trainer.dvmpc.networks import DVMPCPolicy
+            from exaug.trainer.dvmpc.train import load_dvmpc
+
+            _check_shapes(f, DVMPCPolicy.from_config, ck)
+            model, cfg = load_dvmpc(ck, device)
+        else:
+            _check_shapes(f, Policy.from_config, ck)
+            model = Policy.from_config(ck["policy_config"]).to(device)
+            model.load_state_dict(state)
+            cfg = dict(ck["config"])
+            cfg["variant"]  # noqa: B018 - a train config names its variant
+        size = ck.get("input_size")
+        if size:
+            if not (isinstance(size, (list, tuple)) and len(size) == 2
+                    and all(isinstance(v, numbers.Integral) and 0 < v <= 16384 for v in size)):
+                raise ValueError(f"input_size {size!r} is not [width, height] in pixels")
+            cfg["image_size"] = list(size)  # the resolved (w, h), also for a height-only setting
+        mask = ck.get("input_mask")
+        if mask is not None and not (torch.is_tensor(mask) and mask.dim() == 2):
+            raise ValueError(f"input_mask is {type(mask).__name__}, expected a 2-D tensor")
+    except StageError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as e:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise StageError(f"{f}: not a policy checkpoint this exaug can load ({type(e).__name__}: {first})") from None
     model.eval()
-    if ck.get("input_size"):
-        cfg["image_size"] = list(ck["input_size"])  # the resolved (w, h), also for a height-only setting
+    if ck.get("kind") == "dvmpc":
+        return model, cfg
     # a run folder older than the coverage mask and the conditioning record loads without them
-    cfg["input_mask"] = None if ck.get("input_mask") is None else np.asarray(ck["input_mask"].cpu().numpy(), bool)
+    cfg["input_mask"] = None if mask is None else np.asarray(mask.cpu().numpy(), bool)
     cfg["trained_conditioning"] = ck.get("conditioning")
     return model, cfg
+
+
+def _check_shapes(f: Path, build, ck: dict) -> None:
+    """Build the network of ``ck["policy_config"]`` on torch's meta device (no memory) and refuse,
+    naming the first tensor, a checkpoint whose tensors are not that network's: a hostile or
+    damaged config (``hidden: 10**12``) would otherwise allocate without bound before
+    ``load_state_dict`` saw the mismatch.  The network then built is the size of the file's tensors."""
+    state = ck.get("model")
+    if not isinstance(state, dict):
+        raise StageError(f"{f}: not a policy checkpoint this exaug can load (its 'model' is "
+                         f"{type(state).__name__}, expected a mapping of tensors)")
+    with torch.device("meta"):
+        want = {k: tuple(v.shape) for k, v in build(ck["policy_config"]).state_dict().items()}
+    have = {k: tuple(v.shape) for k, v in state.items() if torch.is_tensor(v)}
+    for k in sorted(set(want) | set(have)):
+        if want.get(k) != have.get(k):
+            raise StageError(f"{f}: not a policy checkpoint this exaug can load (tensor {k}: the file holds "
+                             f"{have.get(k, 'none')}, its policy_config builds {want.get(k, 'none')})")
 
 
 @click.command("train")
