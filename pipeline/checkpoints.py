@@ -10,6 +10,7 @@ needs anything more is refused with one line naming the file and the global it a
 from __future__ import annotations
 
 import io
+import os
 import pickle
 import re
 from pathlib import Path
@@ -59,8 +60,9 @@ def save_torch(obj, path: str | Path) -> None:
 
     buf = io.BytesIO()
     torch.save(obj, buf)
-    try:
-        with open(path, "wb") as fh:
+    try:  # never through a link planted at the name (O_NOFOLLOW: ELOOP naming it)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+        with open(fd, "wb") as fh:
             fh.write(buf.getbuffer())
     except OSError as e:
         raise OSError(e.errno, e.strerror, str(path)) from None

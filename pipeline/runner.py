@@ -386,7 +386,27 @@ def claim_output(job: JobOutput, overwrite: bool = False) -> Path:
         out.unlink()
     elif out.is_dir() and any(out.iterdir()) and not job.owns(out):
         shutil.rmtree(out)
+    elif out.is_dir():
+        _refuse_links(out, job.label)
     return out
+
+
+def _refuse_links(folder: Path, label: str) -> None:
+    """An OutputError naming the first symbolic link (or other non-file, non-folder) inside a job's
+    own folder: the job writes files there by name (``checkpoints/latest.pt.tmp``, ``config.json``),
+    and a link planted at one would turn that write into one outside ``OUT``."""
+    import stat
+
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        for name in sorted(dirs + files):
+            p = Path(root) / name
+            mode = p.lstat().st_mode
+            if stat.S_ISLNK(mode):
+                raise OutputError(f"{label}: {p} is a symbolic link (to {os.readlink(p)}) inside its run folder; "
+                                  "exaug never writes through a link it did not make: remove the link and run again")
+            if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+                raise OutputError(f"{label}: {p} is not a regular file or folder (a FIFO, a device or a socket) "
+                                  "inside its run folder: remove it and run again")
 
 
 def _own_dir(path: Path, label: str) -> Path:

@@ -421,6 +421,57 @@ def test_a_foreign_train_json_in_a_trainers_run_folder_is_refused_naming_it_and_
     assert (tree(out), victim.read_bytes()) == before
 
 
+def _own_run_folder(trainer: str, out: Path, shard: Path) -> None:
+    """What makes ``out`` a run folder of ``trainer`` (its config.json, depth-train's checkpoint.pt)."""
+    import json
+
+    out.mkdir()
+    (out / "checkpoints").mkdir()
+    if trainer == "depth-train":
+        (out / "checkpoint.pt").write_bytes(b"not read before the folder is checked")
+    else:
+        (out / "config.json").write_text(json.dumps(
+            {"variant": "full", "shards": [str(shard)], "steps": 1, "seed": 0} if trainer == "train" else
+            {"shards": [str(shard)], "steps": {"predictor": 1, "traversability": 1, "policy": 1}, "seed": 0,
+             "n_steps": 2, "trav_radius": 0.35}))
+
+
+@pytest.mark.parametrize("trainer", ["train", "dvmpc-train", "depth-train"])
+@pytest.mark.parametrize("at", ["checkpoints/latest.pt.tmp", "model.pt", "checkpoints", "fifo"])
+def test_a_link_planted_in_a_trainers_run_folder_is_refused_and_its_target_kept(train_config, recon, tmp_path,
+                                                                                trainer, at):
+    """A trainer writes its run folder's files by name (a checkpoint's .tmp, model.pt); a link planted
+    at one (or at checkpoints/) would be written through: refused, exit 2, naming the link; the
+    link's target unchanged.  A FIFO there is refused too (a write to it would block)."""
+    import os
+
+    _config, shard = train_config
+    out = tmp_path / "run"
+    _own_run_folder(trainer, out, shard)
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "latest.pt.tmp").write_text("a user's file")
+    target = victim if at == "checkpoints" else victim / "latest.pt.tmp"
+    if at == "checkpoints":
+        os.rmdir(out / "checkpoints")
+        (out / "checkpoints").symlink_to(victim)
+    elif at == "fifo":
+        os.mkfifo(out / "checkpoints" / "latest.pt.tmp")
+    else:
+        (out / at).symlink_to(target)
+    before = tree(victim), tree(out)
+    if trainer == "depth-train":
+        episodes = tmp_path / "ep.zarr"
+        assert CliRunner().invoke(main, ingest_args(recon, episodes)).exit_code == 0
+        args = ["depth-train", "--episodes", str(episodes), "--arch", "small", "--steps", "1", "--device", "cpu"]
+    else:
+        args = [trainer, str(config_for(trainer, train_config))]
+    res = CliRunner().invoke(main, args + ["--out", str(out)])
+    where = out / ("checkpoints/latest.pt.tmp" if at == "fifo" else at)
+    refused(res, 2, str(where), "not a regular file" if at == "fifo" else "is a symbolic link")
+    assert (tree(victim), tree(out)) == before
+
+
 @pytest.mark.parametrize("kind", ["not-json", "another-tools-json"])
 def test_a_folder_holding_only_a_foreign_train_json_is_not_a_trainers_to_replace(train_config, tmp_path, kind):
     out = tmp_path / "run"

@@ -391,8 +391,11 @@ def build_policy(cfg: dict) -> Policy:
 def is_run_folder(out: Path) -> bool:
     """True when ``out`` holds a run of this trainer (to resume or to find finished): its
     ``config.json``, written before anything else of the run, is a train config."""
+    f = Path(out) / "config.json"
+    if f.is_symlink() or not f.is_file():  # never a link's target, never a read that blocks (a FIFO)
+        return False
     try:
-        cfg = json.loads((Path(out) / "config.json").read_text())
+        cfg = json.loads(f.read_text())
     except (OSError, ValueError):
         return False
     return isinstance(cfg, dict) and {"variant", "shards", "steps", "seed"} <= set(cfg)
