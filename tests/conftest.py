@@ -24,23 +24,31 @@ def render_kernel():
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """``small_disk(size)``: a new empty folder on a tmpfs of ``size`` (e.g. "1m"), a real disk that
-    fills up (ENOSPC from the kernel, not a patched function).  Skips where this process may not
-    mount (not root, no CAP_SYS_ADMIN, no ``mount``); unmounted after the test."""
+    """``small_disk(size, fs="tmpfs")``: a new empty folder on a file system of ``size`` (e.g. "1m")
+    that fills up for real (ENOSPC from the kernel, not a patched function): a tmpfs, or an ext4
+    image on a loop device (delayed allocation: where a sparse memory map dies of SIGBUS).  Skips
+    where this process may not mount (not root, no CAP_SYS_ADMIN, no loop device, no
+    ``mount`` / ``mkfs.ext4``); unmounted after the test."""
     import subprocess
 
     mounted = []
 
-    def make(size: str):
+    def make(size: str, fs: str = "tmpfs"):
         d = tmp_path / f"disk{len(mounted)}"
         d.mkdir()
-        try:
-            r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
-                               capture_output=True, text=True, timeout=30)
-        except (OSError, subprocess.SubprocessError) as e:
-            pytest.skip(f"cannot mount a small tmpfs here ({e})")
-        if r.returncode:
-            pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.strip() or r.returncode})")
+        if fs == "tmpfs":
+            steps = [["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)]]
+        else:
+            img = tmp_path / f"disk{len(mounted)}.img"
+            steps = [["truncate", "-s", size.upper(), str(img)], ["mkfs.ext4", "-q", str(img)],
+                     ["mount", "-o", "loop", str(img), str(d)]]
+        for cmd in steps:
+            try:
+                r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+            except (OSError, subprocess.SubprocessError) as e:
+                pytest.skip(f"cannot make a small {fs} here ({e})")
+            if r.returncode:
+                pytest.skip(f"cannot make a small {fs} here ({cmd[0]}: {r.stderr.strip() or r.returncode})")
         mounted.append(d)
         return d
 

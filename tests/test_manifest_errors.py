@@ -334,22 +334,24 @@ def _one_line(proc, code: int) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("disk", ["tmpfs", "file-size-limit"])
+@pytest.mark.parametrize("disk", ["tmpfs", "ext4", "file-size-limit"])
 @pytest.mark.parametrize("workers", [1, 2])
 def test_ingest_on_a_full_disk_is_one_line_naming_the_file_with_one_or_two_workers(tmp_path, small_disk, disk, workers):
     """The memory maps are reserved where they are written (with ``--workers 2``, in the workers):
-    ENOSPC (a real 1 MB tmpfs; or the kernel's file size limit, which needs no root) comes back
-    naming the file, never a Bus error or a BrokenProcessPool traceback; nothing is published."""
+    ENOSPC (a real 1 MB tmpfs or 4 MB ext4; or the kernel's file size limit, which needs no root)
+    comes back naming the file, never a Bus error or a BrokenProcessPool traceback; nothing is
+    published."""
     from conftest import file_size_limit
 
-    if disk == "tmpfs":
-        root, kw, why = small_disk("1m"), {}, "disk is full"
+    if disk in ("tmpfs", "ext4"):
+        root, kw, why = small_disk("1m" if disk == "tmpfs" else "4m", disk), {}, "disk is full"
     else:
         root, kw, why = tmp_path / "limited", {"preexec_fn": file_size_limit(512 << 10)}, "file size limit"
         root.mkdir()
     out = root / "r.zarr"
     line = _one_line(_exaug(_two_source_ingest(tmp_path, out, workers), **kw), 1)
-    assert str(root) in line and "rgb.npy" in line and why in line, line
+    named = line.split(": ", 2)[1]  # a memory map (rgb.npy) or a chunk of the store being assembled
+    assert named.startswith(f"{root}/.r.zarr.partial-") and why in line, line
     assert not out.exists()
 
 
