@@ -409,8 +409,9 @@ def ingest_options(options: dict) -> dict:
     if opts.get("checksums") is None:
         opts.pop("checksums", None)  # absent, not None: ingests without a list keep their fingerprint
     else:
+        table = source_checksums.read_checksums(opts["checksums"])  # read (and refused) by the name given
         opts["checksums"] = str(Path(opts["checksums"]).resolve())
-        opts["checksums_sha256"] = source_checksums.digest(source_checksums.read_checksums(opts["checksums"]))
+        opts["checksums_sha256"] = source_checksums.digest(table)
     return opts
 
 

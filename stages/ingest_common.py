@@ -42,28 +42,54 @@ MAX_FRAME_FILE_BYTES = 512 << 20
 
 
 def read_frame_file(path: Path, what: str, frame: int | None) -> bytes:
-    """The bytes of one frame's image file, or :class:`InputError` naming it and the frame.
+    """The bytes of one frame's image file, or :class:`InputError` naming it and the frame
+    (:func:`read_source_file`).  ``what`` is what was expected, e.g. ``"a readable JPEG file"``."""
+    return read_source_file(path, what, frame=frame)
 
-    Opened without blocking and checked before it is read: it must be a regular file (a FIFO
-    would hang the read, ``/dev/zero`` would never end) of at most :data:`MAX_FRAME_FILE_BYTES`.
-    ``what`` is what was expected, e.g. ``"a readable JPEG file"``."""
+
+def _opened_regular(path: Path, what: str, frame: int | None, frames: int, limit: int):
+    """``path`` opened without blocking, checked to be a regular file (following links) of at most
+    ``limit`` bytes: (file object, size), or :class:`InputError` naming it."""
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as e:
-        raise InputError(path, f"{what}: {e.strerror or e}", frame=frame) from None
-    with os.fdopen(fd, "rb") as fh:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or \
-                stat.S_ISBLK(st.st_mode) else "not a regular file"
-            raise InputError(path, f"{what} (a regular file), got {kind}", frame=frame)
-        if st.st_size > MAX_FRAME_FILE_BYTES:
-            raise InputError(path, f"{what} of at most {MAX_FRAME_FILE_BYTES >> 20} MB, got {st.st_size} bytes",
-                             frame=frame)
+        raise InputError(path, f"{what}: {e.strerror or e}", frame=frame, frames=frames) from None
+    fh = os.fdopen(fd, "rb")
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        fh.close()
+        kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or \
+            stat.S_ISBLK(st.st_mode) else "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise InputError(path, f"{what} (a regular file), got {kind}", frame=frame, frames=frames)
+    if st.st_size > limit:
+        fh.close()
+        raise InputError(path, f"{what} of at most {limit >> 20} MB, got {st.st_size} bytes", frame=frame,
+                         frames=frames)
+    return fh, st.st_size
+
+
+def read_source_file(path: Path, what: str, frame: int | None = None, frames: int = 1,
+                     limit: int = MAX_FRAME_FILE_BYTES) -> bytes:
+    """The bytes of a source file (a frame's image, a trajectory pickle, a text list), or
+    :class:`InputError` naming it (and the frame) with what was expected.
+
+    Opened without blocking and checked before it is read: it must be a regular file (a FIFO
+    would hang the read, ``/dev/zero`` would never end) of at most ``limit`` bytes.  ``frames``:
+    the frames the problem costs when skipped."""
+    fh, _ = _opened_regular(path, what, frame, frames, limit)
+    with fh:
         try:
-            return fh.read(MAX_FRAME_FILE_BYTES + 1)
+            return fh.read(limit + 1)
         except OSError as e:
-            raise InputError(path, f"{what}: {e.strerror or e}", frame=frame) from None
+            raise InputError(path, f"{what}: {e.strerror or e}", frame=frame, frames=frames) from None
+
+
+def check_regular_file(path: Path, what: str, frames: int = 1, limit: int = 1 << 40) -> int:
+    """The size of ``path`` when it is a regular file (following links) of at most ``limit`` bytes,
+    else :class:`InputError`: for files a library opens itself (h5py), which would block on a FIFO."""
+    fh, size = _opened_regular(path, what, None, frames, limit)
+    fh.close()
+    return size
 
 
 def allocated_memmap(path: Path, dtype, shape: tuple) -> np.ndarray:
@@ -545,13 +571,19 @@ def validate_poses(pose: np.ndarray, file: str, what: str = "odometry") -> list[
             for k in np.flatnonzero(bad).tolist()]
 
 
+#: The largest text file (times, poses, calibration, a split list) ingest reads.
+MAX_TEXT_FILE_BYTES = 64 << 20
+
+
 def read_text_lines(path: Path, what: str, frames: int = 0) -> list[str]:
-    """The lines of a small text file; a missing or unreadable file is an InputError."""
-    if not path.is_file():
+    """The lines of a small text file; a missing, unreadable, non-regular (a FIFO, a device) or
+    oversized file is an InputError."""
+    if not path.exists() and not path.is_symlink():
         raise InputError(path, f"{what} ({path.name}); the file is missing", frames=frames)
+    raw = read_source_file(path, f"a readable text file ({what})", frames=frames, limit=MAX_TEXT_FILE_BYTES)
     try:
-        return path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
+        return raw.decode().splitlines()
+    except UnicodeDecodeError as e:
         raise InputError(path, f"a readable text file ({what}): {e}", frames=frames) from None
 
 

@@ -27,6 +27,8 @@ from exaug.stages.ingest_common import (
     SourceRef,
     is_hidden,
     read_frame_file,
+    read_source_file,
+    read_text_lines,
     safe_key,
     unique_keys,
     validate_poses,
@@ -87,11 +89,12 @@ class _SafeUnpickler(pickle.Unpickler):
 
 
 def load_traj_data(path: Path, frames: int) -> dict:
+    if not path.exists() and not path.is_symlink():
+        raise InputError(path, "traj_data.pkl (position (T, 2), yaw (T,)); the file is missing", frames=frames)
+    # never a read that blocks (a FIFO) or does not end (/dev/zero): a regular file of bounded size
+    raw = read_source_file(path, "traj_data.pkl, a pickle of {'position': (T, 2), 'yaw': (T,)}", frames=frames)
     try:
-        data = _SafeUnpickler(io.BytesIO(path.read_bytes())).load()
-    except FileNotFoundError:
-        raise InputError(path, "traj_data.pkl (position (T, 2), yaw (T,)); the file is missing",
-                         frames=frames) from None
+        data = _SafeUnpickler(io.BytesIO(raw)).load()
     except RefusedGlobal as e:
         raise InputError(path, f"a pickle of plain numpy arrays {{'position': (T, 2), 'yaw': (T,)}}; it names "
                          f"the global {e.name}, which could run code when unpickled: refused",
@@ -135,7 +138,7 @@ def list_sources(src: Path, options: dict, dataset: str = "") -> tuple[list[Sour
     splits = _split_files(options, dataset)
     split_of: dict[str, str] = {}
     for s, f in splits.items():
-        for i, line in enumerate(f.read_text().splitlines(), 1):
+        for i, line in enumerate(read_text_lines(f, "a list of trajectory folder names"), 1):
             name = line.strip()
             if not name:
                 continue

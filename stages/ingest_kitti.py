@@ -203,9 +203,8 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     issues += validate_times(time, str(seq / TIMES))
 
     # The camera: intrinsics and cam2's offset from calib.txt; height and orientation from the manifest.
-    first = images[0].read_bytes() if images[0].is_file() else b""
-    try:
-        w, h = image_size(first, "png", str(images[0]), 0)
+    try:  # a bounded read of a regular file (read_frame_file); a bad first frame is that frame's issue
+        w, h = image_size(read_frame_file(images[0], "a readable PNG file", 0), "png", str(images[0]), 0)
     except InputError:
         w, h = config["camera"]["width"], config["camera"]["height"]
     intr, c2 = cam2_from_p2(calib["P2"])

@@ -19,6 +19,7 @@ from exaug.stages.ingest_common import (
     FrameIssue,
     Source,
     SourceRef,
+    check_regular_file,
     is_hidden,
     safe_key,
     unique_keys,
@@ -111,6 +112,7 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     if not rate:
         raise InputError(path, "a frame rate: RECON files store no timestamps; set rate in the dataset manifest "
                          "or pass --rate", frames=0)
+    check_regular_file(path, "a RECON HDF5 file", frames=0)  # h5py would block on a FIFO
     try:
         f = h5py.File(path, "r")
     except OSError as e:

@@ -37,11 +37,15 @@ _CHUNK = 1 << 20
 def read_checksums(path: str | Path) -> dict[str, str]:
     """{relative POSIX path: lowercase sha256 hex} from a ``sha256sum`` list, or InputError naming
     the list and the line that is not ``<64 hex digits>  <relative path>``."""
+    from exaug.stages.ingest_common import MAX_TEXT_FILE_BYTES, read_source_file
+
     path = Path(path)
+    # a regular file of bounded size: a FIFO or /dev/zero given as the list never hangs the run
+    raw = read_source_file(path, "a readable UTF-8 sha256sum list", limit=MAX_TEXT_FILE_BYTES)
     try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"a readable UTF-8 sha256sum list: {getattr(e, 'strerror', None) or e}") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(path, f"a readable UTF-8 sha256sum list: {e}") from None
     out: dict[str, str] = {}
     for i, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.startswith("#"):

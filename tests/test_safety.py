@@ -525,6 +525,54 @@ def test_a_frame_file_that_is_not_a_regular_file_is_refused_without_reading_it(t
     assert not (tmp_path / "o.zarr").exists()
 
 
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero"])
+@pytest.mark.parametrize("which", ["gnm-traj_data.pkl", "recon-hdf5", "kitti-times.txt", "checksums-list"])
+def test_a_source_file_that_is_not_a_regular_file_is_refused_without_reading_it(tmp_path, kind, which):
+    """Not only frames: a trajectory pickle, a RECON file (which h5py would open and block on), a
+    KITTI text file and a --checksums list that are a FIFO or a link to /dev/zero are refused by
+    name, exit 1, never read (no hang, no unbounded read); nothing is written."""
+    import os
+
+    from fixtures_formats import write_gnm_traj, write_kitti
+
+    from exaug.pipeline.manifests import validate_camera
+
+    src = tmp_path / "src"
+    robot = {"radius": 0.25, "v_max": 2.0, "w_max": 1.5}
+    extra = []
+    if which.startswith("recon"):
+        write_recon(src, frames=6)
+        write_recon(src, name="jackal_2019-08-02-16-23-30_0_r01", frames=6)
+        bad = src / "recon_release" / "jackal_2019-08-02-16-23-30_0_r01.hdf5"
+        fmt, camera = "recon", {"model": "pinhole", "width": 80, "height": 60, "fx": 40.0, "fy": 40.0,
+                                "cx": 39.5, "cy": 29.5}
+        extra = ["--rate", "4"]
+    elif which.startswith("kitti"):
+        fx = write_kitti(src, frames=6, size=(124, 38))
+        bad = fx["seq_dir"] / "times.txt"
+        fmt, camera = "kitti", {"model": "pinhole", "width": 124, "height": 38, "fx": 60.0, "fy": 60.0,
+                                "cx": 62.0, "cy": 19.0, "mount": {"xyz": [0, 0, 1.65]}}
+        robot = {"radius": 0.9, "v_max": 12.0, "w_max": 0.6}
+    else:
+        t = write_gnm_traj(src, "traj", frames=6)
+        fmt, camera = "gnm", {"model": "kannala_brandt", "width": 64, "height": 48, "fx": 25.6, "fy": 25.6,
+                              "cx": 32, "cy": 24}
+        extra = ["--rate", "4"]
+        bad = t["dir"] / "traj_data.pkl" if which.startswith("gnm") else tmp_path / "SHA256SUMS"
+        if which == "checksums-list":
+            extra += ["--checksums", str(bad)]
+    if bad.exists():
+        bad.unlink()
+    os.mkfifo(bad) if kind == "fifo" else bad.symlink_to("/dev/zero")
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(validate_camera(camera)))
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump(robot))
+    res = CliRunner().invoke(main, ["ingest", "--format", fmt, "--src", str(src), "--out", str(tmp_path / "o.zarr"),
+                                    "--camera", str(tmp_path / "cam.yaml"), "--robot", str(tmp_path / "robot.yaml"),
+                                    "--min-episode-frames", "2", *extra])
+    refused(res, 1, str(bad), "(a regular file), got a " + ("FIFO" if kind == "fifo" else "device"))
+    assert not (tmp_path / "o.zarr").exists()
+
+
 def test_a_writer_waiting_on_a_stopped_lock_holder_stops_naming_its_pid(tmp_path):
     """A second writer does not hang behind a holder that is stopped (SIGSTOP): it gives up after
     the grace time naming the PID and how to resume it, and the output is not touched."""
