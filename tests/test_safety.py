@@ -498,6 +498,25 @@ def test_dvmpc_train_refuses_its_input_shard_and_a_foreign_folder_and_keeps_them
         assert (tree(shard), tree(dataset)) == before
 
 
+def test_evaluate_refuses_its_input_shard_and_a_foreign_folder_and_keeps_them(train_config, tmp_path):
+    """evaluate --out (its config's out) gets the runner's output checks too: never its shard or a
+    folder inside it, never a folder with a user's own tables.json unless --overwrite."""
+    config, shard = train_config
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "tables.json").write_text('{"my": "numbers"}')
+    for out, words in ((shard, ("is the input", "destroy that input")), (shard / "eval", ("lies inside the input",)),
+                       (mine, ("not an exaug output", "--overwrite"))):
+        cfg = tmp_path / "eval.yaml"
+        cfg.write_text(yaml.safe_dump({"out": str(out), "shards": [str(shard)], "samples": 4, "batch_size": 4,
+                                       "robot": {"name": "vizbot", "radius": 0.35, "w_max": 0.8},
+                                       "methods": [{"label": "Random", "kind": "random"}]}))
+        before = tree(shard), tree(mine)
+        res = CliRunner().invoke(main, ["evaluate", str(cfg)])
+        refused(res, 2, str(out), *words)
+        assert (tree(shard), tree(mine)) == before
+
+
 # ----------------------------------------------------------------------------
 # Hangs: a frame file that is a FIFO or a link to /dev/zero is refused by name, never read
 

@@ -66,7 +66,7 @@ from pathlib import Path
 
 import click
 
-from exaug.pipeline.cliutil import handle_errors
+from exaug.pipeline.cliutil import handle_errors, overwrite_option
 from exaug.pipeline.manifests import Field, ManifestError, validate
 from exaug.trainer.conditioning import conditioning
 from exaug.trainer.dataset import ShardSource
@@ -173,7 +173,8 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
     return cfg
 
 
-def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None = None) -> dict:
+def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None = None,
+             overwrite: bool = False) -> dict:
     """Evaluate the configured methods, dataset ablation and conditioning; write tables.md,
     tables.json and conditioning.png into ``out``; return the result dict (tables.json's content).
 
@@ -185,13 +186,32 @@ def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None =
     prev = torch.get_num_threads()
     torch.set_num_threads(cfg["threads"])
     try:
-        return _evaluate(cfg, worlds)
+        return _evaluate(cfg, worlds, overwrite)
     finally:
         torch.set_num_threads(prev)
 
 
-def _evaluate(cfg: dict, worlds: WorldCache | None) -> dict:
+def is_evaluation_folder(out: Path) -> bool:
+    """True when ``out`` holds an evaluation of this module (its tables.json, a regular file with
+    ``table_a``): a later evaluation replaces its tables there."""
+    f = Path(out) / "tables.json"
+    if f.is_symlink() or not f.is_file():
+        return False
+    try:
+        done = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(done, dict) and "table_a" in done
+
+
+def _evaluate(cfg: dict, worlds: WorldCache | None, overwrite: bool = False) -> dict:
+    from exaug.pipeline.runner import JobOutput, claim_output
+
     out = Path(cfg["out"])
+    # the runner's output checks, as train's: never a shard it reads, never a folder (a dataset, a
+    # user's own tables.json) that is not an evaluation, unless overwrite (which replaces it)
+    claim_output(JobOutput("evaluate", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
+                           owns=is_evaluation_folder), overwrite)
     out.mkdir(parents=True, exist_ok=True)
     paths = [Path(s["path"]) for s in cfg["shards"]]
     truth = TruthScenes(paths, cfg["mesh_density"], worlds)
@@ -243,11 +263,12 @@ def load_eval_config(path: str | Path) -> dict:
 @click.command("evaluate")
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--samples", type=int, default=None, help="Evaluation pairs (overrides 'samples').")
+@overwrite_option
 @handle_errors
-def evaluate_cmd(config, samples):
+def evaluate_cmd(config, samples, overwrite):
     """Evaluate policies offline on held-out shards: Table I[a], Table I[c], conditioning plots."""
     cfg = load_eval_config(config)
     if samples is not None:
         cfg["samples"] = samples
-    evaluate(cfg)
+    evaluate(cfg, overwrite=overwrite)
     click.echo((Path(cfg["out"]) / "tables.md").read_text())
