@@ -437,3 +437,13 @@ def test_a_full_disk_is_one_line_naming_the_file_for_train_and_every_export(tmp_
     named = line.split(": ", 2)[1]
     assert named.startswith(str(disk)) and Path(named) != out and "disk is full" in line, line
     assert not (out / "train.json").exists() and not (out / "_stage.json").exists()
+
+
+def test_a_manifest_error_crosses_a_process_pool_as_itself():
+    """A worker's ManifestError reaches the user as that one line, not as a pool that cannot
+    rebuild the error (BrokenProcessPool: 'A result has failed to un-serialize')."""
+    import pickle
+
+    e = pickle.loads(pickle.dumps(ManifestError("cam.yaml", "fx", "a number in [1e-3, 1e6] px")))
+    assert isinstance(e, ManifestError) and (e.file, e.key) == ("cam.yaml", "fx")
+    assert str(e) == "cam.yaml: key 'fx': a number in [1e-3, 1e6] px"
