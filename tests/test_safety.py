@@ -401,8 +401,9 @@ def config_for(trainer: str, train_config) -> Path:
 def test_a_foreign_train_json_in_a_trainers_run_folder_is_refused_naming_it_and_kept(train_config, tmp_path,
                                                                                      trainer, kind):
     """A run folder of the trainer (its config.json) whose train.json is not the trainer's summary
-    (damaged, another tool's, a link, a FIFO): one line naming the file, exit 1; the folder, the
-    file and a link's target unchanged (no hang on a FIFO)."""
+    (damaged, another tool's): one line naming the file, exit 1; a link or a FIFO there is refused
+    with the run folder's check, exit 2.  The folder, the file and a link's target unchanged (no
+    hang on a FIFO)."""
     import json
 
     _config, shard = train_config
@@ -417,7 +418,10 @@ def test_a_foreign_train_json_in_a_trainers_run_folder_is_refused_naming_it_and_
     _plant_summary(out / "train.json", kind, victim)
     before = tree(out), victim.read_bytes()
     res = CliRunner().invoke(main, [trainer, str(config_for(trainer, train_config)), "--out", str(out)])
-    refused(res, 1, str(out / "train.json"), "move it away")
+    if kind in ("link", "fifo"):
+        refused(res, 2, str(out / "train.json"), "symbolic link" if kind == "link" else "not a regular file")
+    else:
+        refused(res, 1, str(out / "train.json"), "move it away")
     assert (tree(out), victim.read_bytes()) == before
 
 

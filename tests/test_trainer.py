@@ -195,9 +195,9 @@ def test_a_damaged_or_foreign_model_pt_is_one_error_naming_the_file(shards, tmp_
 
 
 def test_a_model_pt_whose_config_claims_a_huge_network_is_refused_before_allocating_it(shards, tmp_path):
-    """policy_config hidden = 10^8 would build a ~27 GB network before load_state_dict saw the
-    mismatch: it is built on the meta device first and refused by its shapes (peak memory of the
-    loading process measured: under 1.5 GB)."""
+    """policy_config hidden = 10^8 claims 2e16 parameters, which the loader would try to allocate
+    before load_state_dict saw the mismatch: the network is built on the meta device first and
+    refused by its shapes (peak RSS of the loading process measured: 0.28 GB, asserted < 1.5 GB)."""
     import subprocess
     import sys
 
