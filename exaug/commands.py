@@ -124,12 +124,13 @@ def render_cmd(episodes, depth, camera, out, clouds, method, depth_scale, device
 @click.command("evaluate")
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--samples", type=int, default=None, help="Evaluation pairs (overrides 'samples').")
+@overwrite_option
 @handle_errors
-def evaluate_cmd(config, samples):
+def evaluate_cmd(config, samples, overwrite):
     """Evaluate policies offline on held-out shards: Table I[a] (with the closed-loop predictors),
     Table I[c], conditioning plots."""
     cfg = load_eval_config(config)
     if samples is not None:
         cfg["samples"] = samples
-    evaluate(cfg, predictors=closed_loop_predictors)
+    evaluate(cfg, predictors=closed_loop_predictors, overwrite=overwrite)
     click.echo((Path(cfg["out"]) / "tables.md").read_text())

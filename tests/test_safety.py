@@ -402,8 +402,9 @@ def config_for(trainer: str, train_config) -> Path:
 def test_a_foreign_train_json_in_a_trainers_run_folder_is_refused_naming_it_and_kept(train_config, tmp_path,
                                                                                      trainer, kind):
     """A run folder of the trainer (its config.json) whose train.json is not the trainer's summary
-    (damaged, another tool's, a link, a FIFO): one line naming the file, exit 1; the folder, the
-    file and a link's target unchanged (no hang on a FIFO)."""
+    (damaged, another tool's): one line naming the file, exit 1; a link or a FIFO there is refused
+    with the run folder's check, exit 2.  The folder, the file and a link's target unchanged (no
+    hang on a FIFO)."""
     import json
 
     _config, shard = train_config
@@ -418,8 +419,62 @@ def test_a_foreign_train_json_in_a_trainers_run_folder_is_refused_naming_it_and_
     _plant_summary(out / "train.json", kind, victim)
     before = tree(out), victim.read_bytes()
     res = CliRunner().invoke(main, [trainer, str(config_for(trainer, train_config)), "--out", str(out)])
-    refused(res, 1, str(out / "train.json"), "move it away")
+    if kind in ("link", "fifo"):
+        refused(res, 2, str(out / "train.json"), "symbolic link" if kind == "link" else "not a regular file")
+    else:
+        refused(res, 1, str(out / "train.json"), "move it away")
     assert (tree(out), victim.read_bytes()) == before
+
+
+def _own_run_folder(trainer: str, out: Path, shard: Path) -> None:
+    """What makes ``out`` a run folder of ``trainer`` (its config.json, depth-train's checkpoint.pt)."""
+    import json
+
+    out.mkdir()
+    (out / "checkpoints").mkdir()
+    if trainer == "depth-train":
+        (out / "checkpoint.pt").write_bytes(b"not read before the folder is checked")
+    else:
+        (out / "config.json").write_text(json.dumps(
+            {"variant": "full", "shards": [str(shard)], "steps": 1, "seed": 0} if trainer == "train" else
+            {"shards": [str(shard)], "steps": {"predictor": 1, "traversability": 1, "policy": 1}, "seed": 0,
+             "n_steps": 2, "trav_radius": 0.35}))
+
+
+@pytest.mark.parametrize("trainer", ["train", "dvmpc-train", "depth-train"])
+@pytest.mark.parametrize("at", ["checkpoints/latest.pt.tmp", "model.pt", "checkpoints", "fifo"])
+def test_a_link_planted_in_a_trainers_run_folder_is_refused_and_its_target_kept(train_config, recon, tmp_path,
+                                                                                trainer, at):
+    """A trainer writes its run folder's files by name (a checkpoint's .tmp, model.pt); a link planted
+    at one (or at checkpoints/) would be written through: refused, exit 2, naming the link; the
+    link's target unchanged.  A FIFO there is refused too (a write to it would block)."""
+    import os
+
+    _config, shard = train_config
+    out = tmp_path / "run"
+    _own_run_folder(trainer, out, shard)
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "latest.pt.tmp").write_text("a user's file")
+    target = victim if at == "checkpoints" else victim / "latest.pt.tmp"
+    if at == "checkpoints":
+        os.rmdir(out / "checkpoints")
+        (out / "checkpoints").symlink_to(victim)
+    elif at == "fifo":
+        os.mkfifo(out / "checkpoints" / "latest.pt.tmp")
+    else:
+        (out / at).symlink_to(target)
+    before = tree(victim), tree(out)
+    if trainer == "depth-train":
+        episodes = tmp_path / "ep.zarr"
+        assert CliRunner().invoke(main, ingest_args(recon, episodes)).exit_code == 0
+        args = ["depth-train", "--episodes", str(episodes), "--arch", "small", "--steps", "1", "--device", "cpu"]
+    else:
+        args = [trainer, str(config_for(trainer, train_config))]
+    res = CliRunner().invoke(main, args + ["--out", str(out)])
+    where = out / ("checkpoints/latest.pt.tmp" if at == "fifo" else at)
+    refused(res, 2, str(where), "not a regular file" if at == "fifo" else "is a symbolic link")
+    assert (tree(victim), tree(out)) == before
 
 
 @pytest.mark.parametrize("kind", ["not-json", "another-tools-json"])
@@ -448,6 +503,25 @@ def test_dvmpc_train_refuses_its_input_shard_and_a_foreign_folder_and_keeps_them
         assert (tree(shard), tree(dataset)) == before
 
 
+def test_evaluate_refuses_its_input_shard_and_a_foreign_folder_and_keeps_them(train_config, tmp_path):
+    """evaluate --out (its config's out) gets the runner's output checks too: never its shard or a
+    folder inside it, never a folder with a user's own tables.json unless --overwrite."""
+    config, shard = train_config
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "tables.json").write_text('{"my": "numbers"}')
+    for out, words in ((shard, ("is the input", "destroy that input")), (shard / "eval", ("lies inside the input",)),
+                       (mine, ("not an exaug output", "--overwrite"))):
+        cfg = tmp_path / "eval.yaml"
+        cfg.write_text(yaml.safe_dump({"out": str(out), "shards": [str(shard)], "samples": 4, "batch_size": 4,
+                                       "robot": {"name": "vizbot", "radius": 0.35, "w_max": 0.8},
+                                       "methods": [{"label": "Random", "kind": "random"}]}))
+        before = tree(shard), tree(mine)
+        res = CliRunner().invoke(main, ["evaluate", str(cfg)])
+        refused(res, 2, str(out), *words)
+        assert (tree(shard), tree(mine)) == before
+
+
 # ----------------------------------------------------------------------------
 # Hangs: a frame file that is a FIFO or a link to /dev/zero is refused by name, never read
 
@@ -472,6 +546,54 @@ def test_a_frame_file_that_is_not_a_regular_file_is_refused_without_reading_it(t
                                     "--camera", str(tmp_path / "cam.yaml"), "--robot", str(tmp_path / "robot.yaml"),
                                     "--rate", "4"])
     refused(res, 1, f"{jpg} frame 0", "a readable JPEG file (a regular file), got a")
+    assert not (tmp_path / "o.zarr").exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero"])
+@pytest.mark.parametrize("which", ["gnm-traj_data.pkl", "recon-hdf5", "kitti-times.txt", "checksums-list"])
+def test_a_source_file_that_is_not_a_regular_file_is_refused_without_reading_it(tmp_path, kind, which):
+    """Not only frames: a trajectory pickle, a RECON file (which h5py would open and block on), a
+    KITTI text file and a --checksums list that are a FIFO or a link to /dev/zero are refused by
+    name, exit 1, never read (no hang, no unbounded read); nothing is written."""
+    import os
+
+    from fixtures_formats import write_gnm_traj, write_kitti
+
+    from exaug.pipeline.manifests import validate_camera
+
+    src = tmp_path / "src"
+    robot = {"radius": 0.25, "v_max": 2.0, "w_max": 1.5}
+    extra = []
+    if which.startswith("recon"):
+        write_recon(src, frames=6)
+        write_recon(src, name="jackal_2019-08-02-16-23-30_0_r01", frames=6)
+        bad = src / "recon_release" / "jackal_2019-08-02-16-23-30_0_r01.hdf5"
+        fmt, camera = "recon", {"model": "pinhole", "width": 80, "height": 60, "fx": 40.0, "fy": 40.0,
+                                "cx": 39.5, "cy": 29.5}
+        extra = ["--rate", "4"]
+    elif which.startswith("kitti"):
+        fx = write_kitti(src, frames=6, size=(124, 38))
+        bad = fx["seq_dir"] / "times.txt"
+        fmt, camera = "kitti", {"model": "pinhole", "width": 124, "height": 38, "fx": 60.0, "fy": 60.0,
+                                "cx": 62.0, "cy": 19.0, "mount": {"xyz": [0, 0, 1.65]}}
+        robot = {"radius": 0.9, "v_max": 12.0, "w_max": 0.6}
+    else:
+        t = write_gnm_traj(src, "traj", frames=6)
+        fmt, camera = "gnm", {"model": "kannala_brandt", "width": 64, "height": 48, "fx": 25.6, "fy": 25.6,
+                              "cx": 32, "cy": 24}
+        extra = ["--rate", "4"]
+        bad = t["dir"] / "traj_data.pkl" if which.startswith("gnm") else tmp_path / "SHA256SUMS"
+        if which == "checksums-list":
+            extra += ["--checksums", str(bad)]
+    if bad.exists():
+        bad.unlink()
+    os.mkfifo(bad) if kind == "fifo" else bad.symlink_to("/dev/zero")
+    (tmp_path / "cam.yaml").write_text(yaml.safe_dump(validate_camera(camera)))
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump(robot))
+    res = CliRunner().invoke(main, ["ingest", "--format", fmt, "--src", str(src), "--out", str(tmp_path / "o.zarr"),
+                                    "--camera", str(tmp_path / "cam.yaml"), "--robot", str(tmp_path / "robot.yaml"),
+                                    "--min-episode-frames", "2", *extra])
+    refused(res, 1, str(bad), "(a regular file), got a " + ("FIFO" if kind == "fifo" else "device"))
     assert not (tmp_path / "o.zarr").exists()
 
 

@@ -174,7 +174,8 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
     return cfg
 
 
-def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None = None, predictors=None) -> dict:
+def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None = None, predictors=None,
+             overwrite: bool = False) -> dict:
     """Evaluate the configured methods, dataset ablation and conditioning; write tables.md,
     tables.json and conditioning.png into ``out``; return the result dict (tables.json's content).
 
@@ -188,13 +189,32 @@ def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None =
     prev = torch.get_num_threads()
     torch.set_num_threads(cfg["threads"])
     try:
-        return _evaluate(cfg, worlds, predictors)
+        return _evaluate(cfg, worlds, predictors, overwrite)
     finally:
         torch.set_num_threads(prev)
 
 
-def _evaluate(cfg: dict, worlds: WorldCache | None, predictors=None) -> dict:
+def is_evaluation_folder(out: Path) -> bool:
+    """True when ``out`` holds an evaluation of this module (its tables.json, a regular file with
+    ``table_a``): a later evaluation replaces its tables there."""
+    f = Path(out) / "tables.json"
+    if f.is_symlink() or not f.is_file():
+        return False
+    try:
+        done = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(done, dict) and "table_a" in done
+
+
+def _evaluate(cfg: dict, worlds: WorldCache | None, predictors=None, overwrite: bool = False) -> dict:
+    from exaug.pipeline.runner import JobOutput, claim_output
+
     out = Path(cfg["out"])
+    # the runner's output checks, as train's: never a shard it reads, never a folder (a dataset, a
+    # user's own tables.json) that is not an evaluation, unless overwrite (which replaces it)
+    claim_output(JobOutput("evaluate", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
+                           owns=is_evaluation_folder), overwrite)
     out.mkdir(parents=True, exist_ok=True)
     paths = [Path(s["path"]) for s in cfg["shards"]]
     truth = TruthScenes(paths, cfg["mesh_density"], worlds)
