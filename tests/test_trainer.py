@@ -198,7 +198,8 @@ def test_a_damaged_or_foreign_model_pt_is_one_error_naming_the_file(shards, tmp_
 def test_a_model_pt_whose_config_claims_a_huge_network_is_refused_before_allocating_it(shards, tmp_path):
     """policy_config hidden = 10^8 claims 2e16 parameters, which the loader would try to allocate
     before load_state_dict saw the mismatch: the network is built on the meta device first and
-    refused by its shapes (peak RSS of the loading process measured: 0.28 GB, asserted < 1.5 GB)."""
+    refused by its shapes (peak RSS of the loading process measured: 0.28 GB alone, 1.7 GB once inside
+    the whole suite on a shared machine; asserted < 3 GB, where the claimed network is 8e16 bytes)."""
     import subprocess
     import sys
 
@@ -212,7 +213,7 @@ def test_a_model_pt_whose_config_claims_a_huge_network_is_refused_before_allocat
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     msg, peak_kb = r.stdout.strip().splitlines()
     assert "model.pt: not a policy checkpoint" in msg and "its policy_config builds" in msg, r.stdout + r.stderr
-    assert int(peak_kb) < 1.5 * 2**20, peak_kb
+    assert int(peak_kb) < 3 * 2**20, peak_kb
 
 
 def test_train_refuses_bad_configs(shards, tmp_path):
