@@ -375,17 +375,25 @@ def settle_run(cfg: dict, run_dir: str | Path | None) -> Path:
     return out
 
 
-def is_run_folder(out: Path) -> bool:
-    """True when ``out`` holds a run of this trainer (to resume or to find finished): its
-    ``config.json``, written before anything else of the run, is a train config."""
+def read_run_config(out: Path) -> dict | None:
+    """A run folder's ``config.json`` (written before anything else of a run) as a mapping, or None
+    where it is missing, not a regular file or not a JSON mapping.  Shared by every trainer's
+    :func:`is_run_folder`."""
     f = Path(out) / "config.json"
     if f.is_symlink() or not f.is_file():  # never a link's target, never a read that blocks (a FIFO)
-        return False
+        return None
     try:
         cfg = json.loads(f.read_text())
     except (OSError, ValueError):
-        return False
-    return isinstance(cfg, dict) and {"variant", "shards", "steps", "seed"} <= set(cfg)
+        return None
+    return cfg if isinstance(cfg, dict) else None
+
+
+def is_run_folder(out: Path) -> bool:
+    """True when ``out`` holds a run of this trainer (to resume or to find finished): its
+    ``config.json`` is a train config."""
+    cfg = read_run_config(out)
+    return cfg is not None and {"variant", "shards", "steps", "seed"} <= set(cfg)
 
 
 def read_summary(path: Path, what: str = "train summary") -> dict | None:

@@ -82,6 +82,7 @@ from exaug.trainer.train import (
     compat_key,
     deterministic_run,
     loader_generator,
+    read_run_config,
     read_summary,
     resolve_paths,
     seed_worker,
@@ -283,14 +284,8 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
 def is_run_folder(out: Path) -> bool:
     """True when ``out`` holds a DVMPC run (to resume or to find finished): its ``config.json``,
     written before any checkpoint, is a DVMPC train config."""
-    f = Path(out) / "config.json"
-    if f.is_symlink() or not f.is_file():  # never a link's target, never a read that blocks (a FIFO)
-        return False
-    try:
-        cfg = json.loads(f.read_text())
-    except (OSError, ValueError):
-        return False
-    return (isinstance(cfg, dict) and {"shards", "steps", "seed", "n_steps", "trav_radius"} <= set(cfg)
+    cfg = read_run_config(out)
+    return (cfg is not None and {"shards", "steps", "seed", "n_steps", "trav_radius"} <= set(cfg)
             and isinstance(cfg["steps"], dict) and set(cfg["steps"]) == set(PHASES))
 
 
