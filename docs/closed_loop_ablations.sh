@@ -1,7 +1,8 @@
 #!/bin/bash
 # The closed loop's fixes, one at a time (issue 22): the navigator's localisation rule and the input
 # mask on one trained policy, and the training additions (off-path views, traversability negatives)
-# as the demo's own "full" and "offpath" rows, all driven through the same worlds.
+# as the demo's own "full" and "offpath" rows and a full ExAug trained again with traversability
+# probes (trav_probes: 4; about 6 minutes on 2 cores), all driven through the same worlds.
 #
 # Usage: docs/closed_loop_ablations.sh RUN_OUT OUT [exaug navigate options...]
 #   RUN_OUT  a finished `make demo` out (out/demo): its closed-loop policies are
@@ -31,3 +32,15 @@ nav paper "full: localisation paper (Algorithm 1 as written)" "$full" --localisa
 nav next "full: localisation next" "$full" --localisation next "$@"
 nav nomask "full: no input mask" "$full" --no-mask "$@"
 nav offpath "off-path views and r_s' negatives in training" "$off" "$@"
+nav backoff "full: back-off 0.1 m/s when t_1 <= 0.1" "$full" --backoff 0.1 "$@"
+# traversability probes (trav_probes: 4): the closed loop's full ExAug trained again, same config
+PY=${PY:-.venv/bin/python}
+$PY - "$full/config.json" "$out/probes.json" <<'PYEOF'
+import json, sys
+c = json.load(open(sys.argv[1]))
+c.pop("out", None)
+c.update(name="full-probes", trav_probes=4)
+json.dump(c, open(sys.argv[2], "w"), indent=1)
+PYEOF
+$EXAUG train "$out/probes.json" --out "$out/full-probes" > "$out/full-probes.log" 2>&1
+nav probes "full + trav_probes 4, back-off 0.1 m/s" "$out/full-probes" --backoff 0.1 "$@"

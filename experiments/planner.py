@@ -39,7 +39,8 @@ def offpath_train(off: dict) -> dict:
     """The trainer settings of a ``table_a.offpath`` mapping."""
     off = {**OFFPATH_DEFAULTS, **off}
     return {"offpath": float(off["probability"]),
-            **({"radius_trav_extra": list(off["radius_trav_extra"])} if off.get("radius_trav_extra") else {})}
+            **({"radius_trav_extra": list(off["radius_trav_extra"])} if off.get("radius_trav_extra") else {}),
+            **({"trav_probes": int(off["trav_probes"])} if off.get("trav_probes") else {})}
 
 
 #: ``table_a.oracle``'s row: full ExAug trained on the evaluation camera's true views (ray-cast in

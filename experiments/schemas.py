@@ -191,7 +191,8 @@ def load_closed_loops(d: dict, run_file: Path, base: Path, camera_names: list[st
 
 
 #: ``experiments.table_a.offpath`` (absent: no off-path row): its keys and defaults.
-OFFPATH_DEFAULTS = {"lateral": 0.3, "yaw": 0.4, "seed": 0, "probability": 0.5, "radius_trav_extra": None}
+OFFPATH_DEFAULTS = {"lateral": 0.3, "yaw": 0.4, "seed": 0, "probability": 0.5, "radius_trav_extra": None,
+                    "trav_probes": 0}
 
 
 def _offpath_check(d: dict) -> str | None:
@@ -208,6 +209,9 @@ def _offpath_check(d: dict) -> str | None:
     if r is not None and not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, num) for x in r)
                               and 0 <= r[0] <= r[1]):
         return f"radius_trav_extra [lo, hi] m with 0 <= lo <= hi, got {r!r}"
+    k = d.get("trav_probes", 0)
+    if not (isinstance(k, int) and not isinstance(k, bool) and k >= 0):
+        return f"trav_probes an integer >= 0 (probe arcs per sample), got {k!r}"
     return None
 
 
@@ -224,7 +228,8 @@ TABLE_A_SCHEMA = {
     "steps": Field("int", check=_positive),  # optimiser steps of the Table I[a] policies (default params.train)
     # beyond the paper: a row "ExAug + off-path", full ExAug whose I_c is, with ``probability``, a view
     # rendered from a robot offset by dy ~ U(+-lateral) m, dyaw ~ U(+-yaw) rad (goal and J_geo cloud
-    # relabelled into that frame), and r_s' = r_s + U(radius_trav_extra) for the traversability head
+    # relabelled into that frame), r_s' = r_s + U(radius_trav_extra) for the traversability head, and
+    # trav_probes probe arcs per sample that the traversability head learns to score (negatives)
     "offpath": Field("mapping", check=lambda d: _offpath_check(d)),
     # an "Oracle" row: full ExAug trained on eval_camera's true views of the training datasets'
     # worlds (ray-cast; the training datasets must be synthetic): the bound augmentation can reach

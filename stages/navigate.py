@@ -339,13 +339,16 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
                    "after two consecutive passes; next: only the next node.")
 @click.option("--mask/--no-mask", "input_mask", default=True, show_default=True,
               help="Multiply the images by the run's training coverage mask (mask.png).")
+@click.option("--backoff", type=float, default=0.0, show_default=True,
+              help="Beyond the paper: reverse at this speed (m/s) while t_1 <= 0.1 (the policy judges the robot "
+                   "in contact); 0 = the paper's pivot only.")
 @click.option("--route-m", type=float, default=None,
               help="Route length (m) of every world (default: 10 indoor, 20 outdoor).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=1, show_default=True, help="Parallel trials.")
 @handle_errors
 def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, seed, radius, radius_trav, w_limit,
-                 dt, localisation, input_mask, route_m, out, workers):
+                 dt, localisation, input_mask, backoff, route_m, out, workers):
     """Closed-loop trials: per-trial JSON, bird's-eye PNG and video, and a summary table."""
     if not policies and not controllers:
         raise click.UsageError("give --policy RUN_DIR and/or --controller replay|random")
@@ -369,7 +372,9 @@ def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, see
     if route_m is not None:
         settings["route_m"] = {"gs": float(route_m), "recon": float(route_m)}
     cond = {"radius": radius, "radius_trav": radius_trav, "w_limit": w_limit, "dt": dt}
-    nav = {"localisation": localisation, "input_mask": bool(input_mask)}
+    if backoff < 0:
+        raise click.UsageError(f"--backoff: a speed >= 0 m/s, got {backoff}")
+    nav = {"localisation": localisation, "input_mask": bool(input_mask), "backoff": float(backoff)}
     stages = closed_loop_stages(out, pol_inputs, robot, camera, settings, cond, nav=nav, baselines=tuple(controllers))
     ex = make_executor(int(workers))
     summaries = {}

@@ -33,6 +33,7 @@ def test_navigate_runs_a_policy_and_a_baseline_and_resumes(tmp_path):
     t = json.loads((tmp_path / "out" / "tiny" / "trials" / "gs-00-t0" / "trial.json").read_text())
     assert t["policy"]["input_size"] == [32, 32] and t["navigator"]["settings"]["n_t"] == 5
     assert t["navigator"]["settings"]["localisation"] == "confirmed"
+    assert t["navigator"]["settings"]["backoff"] == 0.0  # the paper's pivot only, unless asked
     # an old run folder records no training conditioning: dt 0.5 s, nothing to warn about
     assert t["navigator"]["conditioning"]["dt"] == 0.5 and t["conditioning_warnings"] == []
     assert t["steps"] > 0 and set(t["metrics"]) >= {"GA", "CF", "TC", "SPL", "time_s", "path_length_m"}
@@ -60,3 +61,16 @@ def test_a_policy_folder_whose_name_clashes_is_refused_before_anything_runs(tmp_
         res = CliRunner().invoke(navigate_cmd, args + base)
         assert res.exit_code == 2 and words in res.output and "Traceback" not in res.output, res.output
     assert not (tmp_path / "out").exists()
+
+
+def test_backoff_is_recorded_with_the_trials_and_a_negative_speed_is_refused(tmp_path):
+    run = _tiny_run(tmp_path / "tiny")
+    base = ["--policy", str(run), "--robot", str(shipped_manifest("robots", "vizbot.yaml")),
+            "--camera", str(shipped_manifest("cameras", "vizbot_cam.yaml")), "--worlds", "gs", "--envs", "1",
+            "--trials", "1", "--route-m", "2"]
+    res = CliRunner().invoke(navigate_cmd, base + ["--backoff", "-0.1", "--out", str(tmp_path / "bad")])
+    assert res.exit_code == 2 and "--backoff" in res.output and not (tmp_path / "bad").exists(), res.output
+    res = CliRunner().invoke(navigate_cmd, base + ["--backoff", "0.1", "--out", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    t = json.loads((tmp_path / "out" / "tiny" / "trials" / "gs-00-t0" / "trial.json").read_text())
+    assert t["navigator"]["settings"]["backoff"] == 0.1

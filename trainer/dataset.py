@@ -21,6 +21,13 @@ pose and J_geo cloud are relabelled into that offset robot frame, exactly.  A sa
 its off-path view only when the clouds cover its collision checks from the offset origin
 (r_s' + |dy| within the cut); the draw is a pure function of ``(seed, index)`` as well.
 
+Traversability probes (``trav_probes`` K > 0; beyond the paper): each sample also carries K
+constant-velocity arcs, v ~ U(0, v_max), w ~ U(-w_l, w_l), that the trainer scores with the
+traversability head against their own t_gt.  The paper's t_gt is taken at the policy's own
+waypoints, which J_geo keeps clear of the cloud: on recorded (collision-free) drives t_gt = 0
+almost never occurs and t never learns to fire.  Arcs that swing into walls and obstacles
+give it the negatives.  Drawn from their own stream of ``(seed, index)``.
+
 Zarr stores are opened lazily in each worker process (never pickled).  When all
 images fit the per-worker cache (``cache_mb``) they are read in whole zarr shards
 (blocks of frames) into an LRU cache; otherwise one frame chunk per read.  The ragged
@@ -234,13 +241,15 @@ class ShardDataset(Dataset):
     radius_trav_extra: (lo, hi) m or None: r_s' = r_s + U(lo, hi), capped at what the clouds
         cover (``radius_trav`` in the sample: the traversability head's input and t_gt's
         cylinder); None: r_s' = r_s (no ``radius_trav`` key), as in the paper.
+    trav_probes: K constant-velocity probe arcs per sample for the traversability head
+        (``probe_vel``; 0: none, as in the paper).  See the module docstring.
     """
 
     def __init__(self, sources, n_steps: int = 8, length: int | None = None, seed: int = 0, split: str = "train",
                  holdout: float = 0.2, image_size: tuple[int, int] | None = None,
                  radius_range=(0.0, 1.0), w_limit_range=(0.5, 1.5), radius: float | None = None,
                  w_limit: float | None = None, max_points: int = 4096, cache_mb: int = 512,
-                 offpath: float = 0.0, radius_trav_extra=None):
+                 offpath: float = 0.0, radius_trav_extra=None, trav_probes: int = 0):
         self.sources = [ShardSource.coerce(s) for s in sources]
         if not self.sources:
             raise StoreError("ShardDataset needs at least one shard store")
@@ -279,6 +288,9 @@ class ShardDataset(Dataset):
         self.radius_trav_extra = None if radius_trav_extra is None else tuple(float(x) for x in radius_trav_extra)
         if self.radius_trav_extra is not None and not 0 <= self.radius_trav_extra[0] <= self.radius_trav_extra[1]:
             raise StoreError(f"radius_trav_extra must be [lo, hi] with 0 <= lo <= hi, got {radius_trav_extra!r}")
+        self.trav_probes = int(trav_probes)
+        if self.trav_probes < 0:
+            raise StoreError(f"trav_probes must be >= 0, got {trav_probes!r}")
         self.max_points = int(max_points)
         self.cache_bytes = int(cache_mb) * 2 ** 20
         # Whole-block reads pay off only when every block stays cached; otherwise random
@@ -399,6 +411,8 @@ class ShardDataset(Dataset):
                                                  recorded frame (zeros: the recorded view); goal
                                                  and cloud are in that robot's frame
         ``radius_trav``         () float32       r_s' [m]: only with ``radius_trav_extra``
+        ``probe_vel``           (K, N_s, 2) f32  K probe arcs [v m/s, w rad/s], constant over the
+                                                 N_s steps: only with ``trav_probes`` K > 0
         ======================  ===============  ==================================================
         """
         s, c, g, r, wl = self.draw(index)
@@ -441,7 +455,16 @@ class ShardDataset(Dataset):
             "frame_g": torch.tensor(g, dtype=torch.int64),
             "offpath": torch.tensor(o, dtype=torch.float32),
             **({"radius_trav": torch.tensor(r_t, dtype=torch.float32)} if r_t is not None else {}),
+            **({"probe_vel": torch.from_numpy(self.draw_probes(index, ix.v_max, wl))} if self.trav_probes else {}),
         }
+
+    def draw_probes(self, index: int, v_max: float, w_limit: float) -> np.ndarray:
+        """(K, N_s, 2) float32 probe arcs [v m/s, w rad/s] of sample ``index``: per arc v ~ U(0, v_max)
+        and w ~ U(-w_l, w_l), held for the N_s steps; a pure function of ``(seed, index)``."""
+        rng = np.random.default_rng((self.seed, int(index), 3))
+        u = rng.uniform(size=(self.trav_probes, 2))
+        vw = np.stack([v_max * u[:, 0], w_limit * (2.0 * u[:, 1] - 1.0)], axis=1)
+        return np.ascontiguousarray(np.repeat(vw[:, None, :], self.n_steps, axis=1), dtype=np.float32)
 
 
 def relabel_offpath(offset, goal, points):

@@ -21,6 +21,12 @@ Readings of the paper that are ours (the paper leaves them open):
   the *predicted* waypoints: t_gt_i = 1 when no valid cloud point lies inside the robot
   cylinder (radius r_s', height band) at waypoint i, else 0.
 
+Beyond the paper, probe trajectories (``trav_probe`` in ``out``): the traversability head also
+scores K probe arcs per sample (the dataset's ``probe_vel``), each against its own t_gt from
+the same cylinder test, and w_t J_trav averaged over the probes joins J.  The policy's own
+waypoints are kept clear of the cloud by J_geo, so without probes t_gt = 0 is rare and t_1
+does not fall when the robot drives into an obstacle.
+
 The body height band (paper: h_min = 0.2 m masks the ground, h_s = 0.45 m of body) is not
 restated here: it is the band each sample's J_geo cloud was cut to, its shard store's
 ``height_band`` attribute, which the dataset hands over in every batch (``band``).
@@ -153,7 +159,10 @@ def objective(out: dict, batch: dict, w_g: float = DEFAULT_WEIGHTS["w_g"], w_d: 
     ``cloud_points`` (B, P, 3), ``cloud_weights`` (B, P), ``cloud_valid`` (B, P), ``band``
     (B, 2) the body height band [m] each cloud was cut to (its shard's ``height_band``),
     ``radius`` (B,) r_s and optionally ``radius_trav`` (B,) r_s' (defaults to r_s; equal in
-    training).
+    training).  With ``out["trav_probe"]`` (B, K, N_s) the head's traversability of K probe
+    trajectories ``out["probe_waypoints"]`` (B, K, N_s, 3), the terms add ``trav_probe`` (J_trav
+    averaged over the probes, in ``total`` with weight w_t), ``trav_probe_gt`` (B, K, N_s) and
+    ``trav_probe_neg`` (the batch's share of probe waypoints with t_gt = 0).
 
     Returns a dict with ``pose``, ``geo``, ``diff``, ``trav`` (when ``out`` has ``trav``),
     ``trav_gt`` (B, N_s), ``j_dagger`` = J_pose + w_g J_geo + w_d J_diff (the paper's J-dagger,
@@ -176,5 +185,14 @@ def objective(out: dict, batch: dict, w_g: float = DEFAULT_WEIGHTS["w_g"], w_d: 
     if out.get("trav") is not None:
         terms["trav"] = j_trav(out["trav"], terms["trav_gt"], reduction)
         total = total + w_t * terms["trav"]
+    if out.get("trav_probe") is not None:
+        pw = out["probe_waypoints"].detach()
+        B, K, N = pw.shape[:3]
+        # the K probes' waypoints side by side: one cylinder test against each sample's cloud
+        gt = traversability_gt(pw.reshape(B, K * N, 3), pts, val, r_t, band).reshape(B, K, N)
+        terms["trav_probe_gt"] = gt
+        terms["trav_probe_neg"] = 1.0 - gt.mean()  # the share of t_gt = 0 the head learns from (logged)
+        terms["trav_probe"] = _reduce(((gt - out["trav_probe"]) ** 2).sum(dim=2).mean(dim=1), reduction)
+        total = total + w_t * terms["trav_probe"]
     terms["total"] = total
     return terms

@@ -23,6 +23,8 @@ traversability head learns to judge a trajectory, it does not move it.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -65,11 +67,20 @@ class Policy(nn.Module):
         x = x.float() / 255.0 if not x.is_floating_point() else x
         return self.cnn((x - 0.5) / 0.25)
 
-    def forward(self, image_c, image_g, radius, w_limit, v_max, dt, radius_trav=None) -> dict:
+    def forward(self, image_c, image_g, radius, w_limit, v_max, dt, radius_trav=None, probe_vel=None) -> dict:
         """radius r_s (B,) [m], w_limit w_l (B,) [rad/s], v_max (B,) [m/s], dt (B,) [s];
-        radius_trav r_s' (B,) [m] for the traversability head (default r_s)."""
+        radius_trav r_s' (B,) [m] for the traversability head (default r_s).  probe_vel (B, K, N_s, 2)
+        [m/s, rad/s] (training only, beyond the paper): K probe trajectories whose waypoints
+        (``probe_waypoints`` (B, K, N_s, 3)) the traversability head also scores (``trav_probe``
+        (B, K, N_s))."""
         z = self.encode(image_c, image_g)
-        return self.heads(z, radius, w_limit, v_max, dt, radius_trav)
+        out = self.heads(z, radius, w_limit, v_max, dt, radius_trav)
+        if probe_vel is not None and self.fct is not None:
+            B, K, N = probe_vel.shape[:3]
+            pw = integrate_unicycle(probe_vel.reshape(B * K, N, 2), dt.repeat_interleave(K)).reshape(B, K, N, 3)
+            out["probe_waypoints"] = pw
+            out["trav_probe"] = self.trav(z, pw, radius if radius_trav is None else radius_trav)
+        return out
 
     def heads(self, z, radius, w_limit, v_max, dt, radius_trav=None) -> dict:
         """FCv, integration and FCt on a given embedding z (B, z_dim): lets callers vary the
@@ -87,10 +98,21 @@ class Policy(nn.Module):
         wp = integrate_unicycle(vel, dt)
         out = {"vel": vel, "waypoints": wp, "trav": None}
         if self.fct is not None:
-            r_t = radius if radius_trav is None else radius_trav
-            x = torch.cat([z, wp.detach().flatten(1), r_t[:, None].to(z.dtype)], dim=1)
-            out["trav"] = torch.sigmoid(self.fct(x))
+            out["trav"] = self.trav(z, wp, radius if radius_trav is None else radius_trav)
         return out
+
+    def trav(self, z: torch.Tensor, waypoints: torch.Tensor, radius_trav: torch.Tensor) -> torch.Tensor:
+        """FCt: traversability (..., N_s) in (0, 1) of given waypoints (..., N_s, 3) [m, m, rad] in
+        I_c's robot frame, for the embeddings z (B, z_dim) and r_s' (B,) [m].  Leading dims after B
+        (e.g. K probe trajectories per sample, (B, K, N_s, 3)) share their sample's z and r_s'."""
+        if self.fct is None:
+            raise ValueError("this policy has no traversability head (predict_trav=False)")
+        extra = waypoints.shape[1:-2]
+        n = math.prod(extra)
+        zz = z.repeat_interleave(n, dim=0) if n > 1 else z
+        rr = radius_trav.repeat_interleave(n, dim=0) if n > 1 else radius_trav
+        x = torch.cat([zz, waypoints.detach().reshape(zz.shape[0], -1), rr[:, None].to(z.dtype)], dim=1)
+        return torch.sigmoid(self.fct(x)).reshape(*waypoints.shape[:-1])
 
     @classmethod
     def from_config(cls, cfg: dict) -> Policy:
@@ -101,8 +123,9 @@ def policy_inputs(batch: dict, device=None) -> dict:
     """The keyword arguments of :meth:`Policy.forward` taken from a collated batch."""
     keys = ("image_c", "image_g", "radius", "w_limit", "v_max", "dt")
     d = {k: batch[k].to(device) if device is not None else batch[k] for k in keys}
-    if "radius_trav" in batch:
-        d["radius_trav"] = batch["radius_trav"].to(device) if device is not None else batch["radius_trav"]
+    for k in ("radius_trav", "probe_vel"):
+        if k in batch:
+            d[k] = batch[k].to(device) if device is not None else batch[k]
     return d
 
 

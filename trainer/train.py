@@ -158,6 +158,9 @@ TRAIN_SETTINGS: dict[str, Field] = {
     # off-path views), and r_s' = r_s + U(lo, hi) for the traversability head (null: r_s' = r_s)
     "offpath": Field("float", default=0.0, check=lambda x: None if 0 <= x <= 1 else f"a probability, got {x}"),
     "radius_trav_extra": Field("list[float]", length=2, check=_range),
+    # beyond the paper: K probe arcs per sample that the traversability head learns to score
+    # (trainer/dataset.py), so that t_gt = 0 occurs; 0 = the paper's t_gt at the own waypoints only
+    "trav_probes": Field("int", default=0, check=_non_negative),
     "workers": Field("int", default=2, check=_non_negative),
     # Intra-op CPU threads: "auto" = default_threads(), resolved before the learning key is formed,
     # so a run records (and is deterministic for) the count it used.  2 threads train 1.9x faster
@@ -267,7 +270,7 @@ def trim_metrics(path: Path, keep) -> None:
 
 #: Settings added to the learning key after runs were recorded: their value for an older run.
 ADDED_LEARNING_DEFAULTS = {"threads": 1}
-ADDED_LEARNING_DEFAULTS.update(offpath=0.0, radius_trav_extra=None)  # off-path training (issue 22)
+ADDED_LEARNING_DEFAULTS.update(offpath=0.0, radius_trav_extra=None, trav_probes=0)  # beyond the paper (issue 22)
 
 
 @contextmanager
@@ -333,7 +336,7 @@ def make_dataset(cfg: dict, length: int, split: str = "train", **over) -> ShardD
     kw = dict(n_steps=cfg["n_steps"], length=length, seed=cfg["seed"], split=split, holdout=cfg["holdout"],
               image_size=cfg["image_size"], radius_range=cfg["radius_range"], w_limit_range=cfg["w_limit_range"],
               max_points=cfg["max_points"], offpath=cfg.get("offpath", 0.0),
-              radius_trav_extra=cfg.get("radius_trav_extra"))
+              radius_trav_extra=cfg.get("radius_trav_extra"), trav_probes=cfg.get("trav_probes", 0))
     kw.update(over)
     return ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], **kw)
 
