@@ -584,6 +584,46 @@ class Camera:
         mount = _compose(self._mount, _transform(L.T))
         return Camera("kannala_brandt", self.width, self.height, q, mount, f"{self.name}_{which}", self.description)
 
+    @classmethod
+    def side_by_side(cls, front: "Camera", rear: "Camera") -> "Camera":
+        """Two images of one ``dual_fisheye`` camera put side by side: ``front``'s image on the left
+        (its front lens kept), ``rear``'s on the right (its rear lens kept, its centre shifted by
+        ``front.width``).  Both are the same physical camera after their own crop / rotate / resize
+        steps (GS ingest's two upright lens crops): they must agree on the mount, the focal lengths
+        and the lens model; each keeps its own lens roll.  The result is ``front.width +
+        rear.width`` by their (common) height; each pixel still belongs to the nearer lens centre."""
+        for c in (front, rear):
+            if c.model != "dual_fisheye":
+                raise ValueError(f"side_by_side needs dual_fisheye cameras, got {c.model}")
+        if front.height != rear.height:
+            raise ValueError(f"side_by_side: image heights differ ({front.height} vs {rear.height})")
+        p, q = front.params, rear.params
+        for k in ("fx", "fy", "k1", "k2", "k3", "k4", "max_theta", "rd_max"):
+            a, b = p[k], q[k]
+            if (a is None) != (b is None) or (a is not None and abs(a - b) > 1e-9 * max(1.0, abs(a))):
+                raise ValueError(f"side_by_side: the two images disagree on {k} ({a} vs {b}): not one camera")
+        if not np.array_equal(front._mount, rear._mount):
+            raise ValueError("side_by_side: the two images have different mounts: not one camera")
+        joined = front._replace(width=front.width + rear.width, cx_rear=q["cx_rear"] + front.width,
+                                cy_rear=q["cy_rear"], roll_rear=q["roll_rear"])
+        if joined.side_by_side_split() != front.width:
+            raise ValueError("side_by_side: a lens centre is nearer the other image's pixels (the lens "
+                             "centres must lie in their own images)")
+        return joined
+
+    def side_by_side_split(self) -> int | None:
+        """A ``dual_fisheye`` whose front lens owns exactly the columns ``[0, s)`` and the rear lens
+        the rest (two lens images side by side, ``side_by_side``): ``s``; None for any other camera.
+        The depth network sees such a camera's lens images one at a time."""
+        if self.model != "dual_fisheye":
+            return None
+        front = self.front_pixels()
+        cols = front.all(axis=0)
+        s = int(cols.sum())
+        if 0 < s < self.width and cols[:s].all() and not front[:, s:].any():
+            return s
+        return None
+
     def _lens_from_cam(self, which: str) -> np.ndarray:
         p = self.params
         if which == "front":

@@ -269,6 +269,31 @@ def test_official_theta_crop_makes_both_lenses_upright():
     assert dual_up.to_manifest()["lens_roll"] == 0.0 and torch.equal(dual_up.mount, raw.mount)
 
 
+def test_the_two_upright_theta_crops_side_by_side_are_one_dual_fisheye_of_both_lenses():
+    """GS lens: both: the front crop turned clockwise beside the rear crop turned counter-clockwise
+    is a dual fisheye whose front lens is the front crop's camera and whose rear lens is the rear
+    crop's, one image width to the right; both lenses upright."""
+    raw = Camera.from_manifest(load_camera(MANIFESTS / "theta_s_raw.yaml"))
+    f = raw.crop(310 - 280, 321 - 280, 560, 560).rotate90(1).resize(416, 128)
+    r = raw.crop(971 - 280, 321 - 280, 560, 560).rotate90(-1).resize(416, 128)
+    both = Camera.side_by_side(f, r)
+    assert (both.width, both.height) == (832, 128) and both.side_by_side_split() == 416
+    assert both.params["roll_front"] == 0.0 and both.params["roll_rear"] == 0.0
+    pts = torch.tensor([[2.0, 0.5, 0.9], [1.0, -1.5, 0.2], [-2.0, 0.7, 0.6], [-0.5, -2.0, 1.2]], dtype=torch.float64)
+    uv, ok = both.project_robot(pts)
+    assert ok.all() and (uv[:2, 0] < 416).all() and (uv[2:, 0] >= 416).all()  # ahead: left half; behind: right
+    for which, img, shift, sel in (("front", f, 0.0, slice(0, 2)), ("rear", r, 416.0, slice(2, 4))):
+        uv1, ok1 = img.lens(which).project_robot(pts[sel])
+        assert ok1.all() and torch.allclose(uv[sel], uv1 + torch.tensor([shift, 0.0], dtype=torch.float64),
+                                             atol=1e-9)
+    assert raw.side_by_side_split() == 641  # the raw stream, too, is two lens images side by side
+    assert f.side_by_side_split() is None and f.lens("front").side_by_side_split() is None
+    with pytest.raises(ValueError, match="fx"):
+        Camera.side_by_side(f, r.resize(400, 128))
+    with pytest.raises(ValueError, match="dual_fisheye"):
+        Camera.side_by_side(f.lens("front"), r)
+
+
 def test_rotate90_inverse_and_pinhole_tangential():
     c = cam("pinhole")
     back = c.rotate90(1).rotate90(-1)
