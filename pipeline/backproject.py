@@ -5,10 +5,10 @@ Frames and units: depth is z-depth in metres in the source camera's optical fram
 frame (x forward, y left, z up, origin on the ground under the robot), metres,
 via ``Camera.mount`` (robot-from-optical).  A pixel gives no point when it is
 outside the lens (``camera.valid_mask()``), its ray is more than
-``MAX_INCIDENCE_DEG`` off the optical axis (z-depth is ill-conditioned there, see
-below), its depth is <= 0 or non-finite, or it is a *flying pixel*: a depth
-value stranded between two surfaces at a depth discontinuity (see
-:func:`flying_pixels`).
+``MAX_INCIDENCE_DEG`` off its lens's axis (z-depth is ill-conditioned there, see
+below; each pixel of a dual fisheye is along its own lens's axis, so both lenses give
+points), its depth is <= 0 or non-finite, or it is a *flying pixel*: a depth value
+stranded between two surfaces at a depth discontinuity (see :func:`flying_pixels`).
 
 The J_geo cloud of a frame (paper eq. jgeo and appendix "Masked normalization
 weight") is its robot-frame points in the collision height band (0.2-0.65 m) and
@@ -119,7 +119,7 @@ def _torch_rays(camera: Camera, device=None) -> tuple:
     """The torch path's rays (no C compiler): ``Camera.ray_grid`` through the mount, within
     ``splat_kernel.TORCH_UV_TOLERANCE_PX``-level agreement with the kernel's."""
     rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
-    rz = rays[..., 2]
+    rz = rays[..., 2] * camera.lens_sign(rays.device)  # along the pixel's own lens axis (a dual fisheye's rear: -z)
     ok = ok & (rz > COS_MAX_INCIDENCE)
     z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
     T = camera.mount.to(device=rays.device, dtype=torch.float64)

@@ -276,7 +276,8 @@ def _rays_uncached(camera, variant: str | None = None):
     parts = [(camera, None)]
     if camera.model == "dual_fisheye":
         front = camera.front_pixels()
-        # the front lens's pixels back-project (its z-depth); the rear lens's only for the mask
+        # each lens's own pixels back-project, each pixel's z-depth along its own lens's axis
+        # (Camera.lens_sign); both lenses share the optical centre, so one origin serves both
         parts = [(camera.lens("front"), front), (camera.lens("rear"), ~front)]
     for i, (lens, own) in enumerate(parts):
         c, _ = describe(lens)
@@ -292,17 +293,20 @@ def _rays_uncached(camera, variant: str | None = None):
             dirs, origin, ok = d, o, k
             rays[own], lens_ok[own] = r[own], lk[own]
         else:
-            # the rear lens's rays in the dual camera's optical frame: turned by pi about y (_RY180)
-            # and its roll; Camera.unproject gives them, the kernel needs only its validity
+            if not np.array_equal(o, origin):  # Camera.lens keeps the mount's translation exactly
+                raise ValueError(f"{camera.name}: the lenses of a dual fisheye must share the optical centre")
+            dirs[own], ok[own] = d[own], k[own]
+            # the rear lens's unit rays in the dual camera's optical frame are turned by pi about y
+            # (_RY180) and its roll; Camera.unproject gives them, the kernel needs only its validity
             lens_ok[own] = lk[own]
     return dirs, origin, ok.astype(bool), rays, lens_ok.astype(bool)
 
 
 def rays_cpu(camera, variant: str | None = None):
     """Kernel version of ``backproject.robot_rays`` for any camera: dirs (H, W, 3) float32 (robot
-    frame, per unit z-depth), origin (3,) float32 and ok (H, W) bool (a ray within
-    MAX_INCIDENCE_DEG of the axis; a dual fisheye's front lens only), and the camera's own
-    validity (H, W) bool (``Camera.valid_mask``), numpy."""
+    frame, per unit z-depth along the pixel's own lens axis), origin (3,) float32 and ok (H, W)
+    bool (a ray within MAX_INCIDENCE_DEG of its lens's axis; a dual fisheye: of either lens), and
+    the camera's own validity (H, W) bool (``Camera.valid_mask``), numpy."""
     dirs, origin, ok, _rays_f64, lens_ok = _rays(camera, variant)
     return dirs, origin, ok, lens_ok
 

@@ -368,6 +368,49 @@ def test_torch_back_projection_and_projection_agree_with_the_kernel_within_toler
     assert n_seen > 1000
 
 
+@pytest.mark.usefixtures("render_kernel")
+@pytest.mark.parametrize("name", list(SYNTH_TARGETS))
+def test_every_camera_model_as_a_source_has_the_same_rays_on_torch_and_the_kernel(name):
+    from exaug.pipeline import splat_kernel
+    from exaug.pipeline.backproject import _torch_rays
+
+    src = Camera.from_manifest(SYNTH_TARGETS[name])
+    kd, ko, kok, klens = splat_kernel.rays_cpu(src)
+    td, to, tok, tsky = _torch_rays(src)
+    assert kok.mean() > 0.3, name
+    # a ray's validity may differ only where it is at the edge of the incidence limit
+    assert (tok.numpy() != kok).sum() <= 2 and (tsky.numpy() != (kok & klens)).sum() <= 2, name
+    both = tok.numpy() & kok
+    assert np.abs(td.numpy() - kd)[both].max() < 1e-5 * max(1.0, float(np.abs(kd[both]).max())), name
+    assert np.array_equal(to.numpy(), ko), name
+
+
+@pytest.mark.usefixtures("render_kernel")
+def test_a_dual_fisheye_source_back_projects_both_lenses_each_along_its_own_axis():
+    """GS with both lenses: every pixel within MAX_INCIDENCE_DEG of its own lens's axis gives a
+    point, z-depth along that axis (the rear lens's: -z of the camera), and the point lands back
+    on its pixel; no pixel of one lens gives a point the other lens owns."""
+    from exaug.pipeline.backproject import COS_MAX_INCIDENCE, jgeo_cloud, robot_points
+
+    cam = Camera.from_manifest(SYNTH_TARGETS["dual_fisheye"])
+    depth = torch.full((1, cam.height, cam.width), 2.0)
+    pts, valid = robot_points(depth, cam, remove_flying=False)
+    front = torch.from_numpy(cam.front_pixels())
+    rays, lens_ok = cam.ray_grid()
+    along = rays[..., 2] * cam.lens_sign()
+    assert torch.equal(valid[0], lens_ok & (along > COS_MAX_INCIDENCE))
+    assert valid[0][front].sum() > 100 and valid[0][~front].sum() == valid[0][front].sum()  # mirror images
+    opt = (cam.optical_from_robot[:3, :3].float() @ pts[0][valid[0]].T).T + cam.optical_from_robot[:3, 3].float()
+    z_expected = torch.where(front[valid[0]], 2.0, -2.0)
+    assert torch.allclose(opt[:, 2], z_expected, atol=1e-5)
+    uv, ok = cam.project_robot(pts[0][valid[0]].double())
+    assert ok.all() and (uv - cam.pixel_grid()[valid[0]]).abs().max() < 1e-3
+    # the J_geo cloud holds both lenses' points: ahead of the robot and behind it
+    (p, w), = jgeo_cloud(pts, valid, 10.0, band=(-10.0, 10.0))
+    x_robot = p[:, 0] - float(cam.mount[0, 3])
+    assert (x_robot > 0.5).sum() > 50 and (x_robot < -0.5).sum() > 50 and (w > 0).all()
+
+
 def test_synthesis_refuses_a_forced_kernel_for_inputs_it_does_not_take():
     from exaug.pipeline.viewsynth import synthesize
 

@@ -36,7 +36,7 @@ GOLDEN = {
     'rays/kannala_brandt_lens': '8c87bb6c2c4943b4',
     'render/kannala_brandt_lens/paper': '7f585da9228cb883',
     'render/kannala_brandt_lens/nearest': '955b4b01749b8851',
-    'rays/dual_fisheye': '4f0a265ae8559467',
+    'rays/dual_fisheye': '84d0f6b5f85dbd43',
     'render/dual_fisheye/paper': '3edb69b9f34f4cb9',
     'render/dual_fisheye/nearest': '74d00afa0f825137',
     'rays/ucm': '70066e69ef7d3a4e',
@@ -54,15 +54,19 @@ GOLDEN = {
     'rays/learned': 'd5e29cf05a1495cc',
     'render/learned/paper': 'db754d1e9e92fb4e',
     'render/learned/nearest': '101628bf4d23979a',
+    'dual_src/render/dual_fisheye/paper': '788a836dfae069bd',
+    'dual_src/render/dual_fisheye/nearest': 'dfe5405715058980',
+    'dual_src/render/pinhole/paper': '418bd2f25b12dce4',
+    'dual_src/render/pinhole/nearest': '2f52bf8f6575d760',
     'clouds/fish_src': 'a4ed7930d4bc17a8',
+    'clouds/dual_src': '450a663685c20849',
 }
 
 
-def _inputs(B: int = 3):
+def _inputs(B: int = 3, H: int = FISH_SRC["height"], W: int = FISH_SRC["width"]):
     """Depth and colours built from integers and one PCG64 stream (no transcendental function:
     the inputs are the same bits on every CPU): two surfaces, sky (NaN), zero, negative and
     infinite depth, a column stranded between the surfaces."""
-    H, W = FISH_SRC["height"], FISH_SRC["width"]
     rng = np.random.default_rng(7)
     u = np.arange(W, dtype=np.float32)[None, None, :]
     tri = np.abs((u % 10) - 5).astype(np.float32) * np.float32(0.06)  # a ridged wall
@@ -109,10 +113,26 @@ def digests(variant: str | None = None) -> dict[str, str]:
                                            2, 3, _vis_factor(0.2), sky_depth=SKY_DEPTH if method == "paper" else None,
                                            variant=variant)
             out[f"render/{name}/{method}"] = _h(im, v)
+    # a dual-fisheye source (GS with both lenses): each lens back-projects along its own axis
+    dual = Camera.from_manifest(SYNTH_TARGETS["dual_fisheye"])
+    ddepth, drgb = _inputs(H=dual.height, W=dual.width)
+    for name in DUAL_SOURCE_TARGETS:
+        cam = Camera.from_manifest(SYNTH_TARGETS[name])
+        for method in ("paper", "nearest"):
+            im, v = splat_kernel.synth_cpu(ddepth, drgb, dual, target_lenses(cam), cam.height, cam.width,
+                                           method == "paper", True, 8, 2, 3, _vis_factor(0.2),
+                                           sky_depth=SKY_DEPTH if method == "paper" else None, variant=variant)
+            out[f"dual_src/render/{name}/{method}"] = _h(im, v)
     if variant is None:  # the clouds stage's work (torch and numpy on the kernel's rays)
-        pts, valid = robot_points(torch.from_numpy(np.nan_to_num(depth, nan=2.0, posinf=2.0)), src)
-        out["clouds/fish_src"] = _h(*[a for p, w in jgeo_cloud(pts, valid, 3.0) for a in (p, w)])
+        for key, cam, d in (("clouds/fish_src", src, depth), ("clouds/dual_src", dual, ddepth)):
+            pts, valid = robot_points(torch.from_numpy(np.nan_to_num(d, nan=2.0, posinf=2.0)), cam)
+            out[key] = _h(*[a for p, w in jgeo_cloud(pts, valid, 3.0) for a in (p, w)])
     return out
+
+
+#: Targets of the dual-fisheye source fixtures: the spherical target (GS into the Vizbot's
+#: camera) and a forward pinhole.
+DUAL_SOURCE_TARGETS = ("dual_fisheye", "pinhole")
 
 
 def _check(got: dict[str, str], where: str) -> None:
@@ -137,7 +157,7 @@ def test_every_build_variant_this_cpu_runs_gives_the_golden_bytes():
 
     for variant in splat_kernel.cpu_variants():
         got = digests(variant)
-        _check({**got, "clouds/fish_src": GOLDEN["clouds/fish_src"]}, f"build variant {variant}")
+        _check({**got, **{k: v for k, v in GOLDEN.items() if k.startswith("clouds/")}}, f"build variant {variant}")
     _check(digests(), "the loaded kernel")
 
 
