@@ -139,6 +139,9 @@ class EpisodeFrames:
         self.store = EpisodeStore(path)
         self.path = Path(path)
         n, h, w = self.store.data["rgb"].shape[:3]
+        if (self.store.attrs.get("camera") or {}).get("model") == "dual_fisheye":
+            raise StageError(f"{path}: frames hold the two lenses of a dual fisheye side by side (GS lens: both); "
+                             "depth-train learns from one lens image at a time: ingest its GS with lens: front")
         if (w, h) != (cfg.width, cfg.height):
             raise StageError(f"{path}: frames are {w}x{h}, the depth network is configured for "
                              f"{cfg.width}x{cfg.height}; train stores of one working size together")

@@ -19,6 +19,13 @@ Output ``exaug.depth/1`` (N frames of the episode store, h x w its working size)
            store's, or the learned camera averaged over the frames), sparse (bool),
            episodes_fingerprint, dataset, working_size, provenance
 
+A store of two lens images side by side (GS ``lens: both``: a dual-fisheye camera,
+``Camera.side_by_side_split``) is estimated lens by lens: the network sees one fisheye
+image at a time, as it was trained, and the two depth images are put back side by side,
+each z-depth along its own lens's axis (what ``Camera.lens_sign`` says back-projection
+expects).  Estimators that calibrate their own camera (Depth360's learned lens: one lens)
+are refused for such stores.
+
 Partitions are blocks of ``block`` frames (a multiple of the store's shard size, so
 the final store is written shard by shard from the parts in order).
 """
@@ -153,20 +160,43 @@ class DepthStage(Stage):
                     from exaug.depthnet.infer import ellipse_mask
 
                     pred.mask = ellipse_mask(pred.height, pred.width).to(pred.device)
+            tiles = self._lens_tiles(es)
             out = np.empty((b - a,) + tuple(es.data["rgb"].shape[1:3]), np.float16)
             cams = {"drops": [], "widths": [], "range": [], "offset": []}
             bs = self.params["batch"]
             for i in range(a, b, bs):
                 rgb = np.asarray(es.data["rgb"][i:min(i + bs, b)])
-                d, cam = pred.predict(rgb)
-                d = d * float(self.config.get("scale") or 1.0)
-                out[i - a:i - a + len(d)] = np.clip(d, 0, 65000).astype(np.float16)
-                for k in cams:
-                    cams[k].append(cam[k])
+                for u0, u1 in tiles:  # one lens image at a time (the whole frame for one lens)
+                    d, cam = pred.predict(rgb[:, :, u0:u1])
+                    d = d * float(self.config.get("scale") or 1.0)
+                    out[i - a:i - a + len(d), :, u0:u1] = np.clip(d, 0, 65000).astype(np.float16)
+                    for k in cams:
+                        cams[k].append(cam[k])
             np.save(work / "depth.npy", out)
             np.savez(work / "camera.npz", **{k: np.concatenate(v) for k, v in cams.items()})
             extra = {}
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a}, extra=extra)
+
+    def _lens_tiles(self, es: EpisodeStore) -> list[tuple[int, int]]:
+        """The column ranges [u0, u1) of the frames' lens images: one per lens of a dual fisheye
+        whose lenses are side by side (GS lens: both), else the whole frame.  Refuses an estimator
+        with a learned (one-lens) camera for two lenses."""
+        from exaug.pipeline.cameras import Camera
+
+        W = int(es.data["rgb"].shape[2])
+        cam = es.attrs.get("camera")
+        split = Camera.from_manifest(cam).side_by_side_split() if cam and not es.attrs.get("camera_per_episode") \
+            else None
+        if split is None:
+            return [(0, W)]
+        if self.estimator == "exaug-official" or self._predictor().checkpoint["config"].get(
+                "camera_mode", "learned") == "learned":
+            raise StageError(
+                f"{self.label}: {es.path} holds two lens images side by side (a dual fisheye, GS lens: both), but "
+                f"the {self.estimator} network calibrates its own camera (Depth360's learned lens), one lens, which "
+                "cannot back-project both; ingest with lens: front (or rear), or use a depth-train checkpoint "
+                "trained with camera_mode calibrated")
+        return [(0, split), (split, W)]
 
     def _truth(self, es: EpisodeStore, a: int, b: int):
         if "depth_true" in es.data:

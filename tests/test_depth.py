@@ -325,6 +325,54 @@ def test_calibrated_camera_training_runs(tmp_path):
     assert np.isfinite(res["last"]["loss"])
 
 
+#: Two 96x64 lens images side by side (GS lens: both at this test's working size).
+DUAL = {"model": "dual_fisheye", "width": 2 * W, "height": H, "fx": 30.0, "fy": 20.0, "cx": (W - 1) / 2,
+        "cy": (H - 1) / 2, "cx_rear": W + (W - 1) / 2, "cy_rear": (H - 1) / 2, "k1": 0.0, "k2": 0.0, "k3": 0.0,
+        "k4": 0.0, "lens_roll": 0.0, "lens_roll_rear": 0.0, "mount": {"xyz": [0.0, 0, 0.46], "rpy": [0, 0, 0]}}
+
+
+def test_a_store_of_two_lenses_is_estimated_one_lens_image_at_a_time(tmp_path):
+    from exaug.depthnet.infer import DepthPredictor
+    from exaug.depthnet.train import Trainer
+    from exaug.pipeline.cameras import Camera
+    from exaug.stages.depth import depth_stage
+
+    assert Camera.from_manifest(validate_camera(DUAL)).side_by_side_split() == W
+    run = tmp_path / "run"
+    Trainer(_cfg(make_episode_store(tmp_path / "one.zarr"), arch="small", camera_mode="calibrated", steps=1), run,
+            stream=None).run()
+    eps = make_episode_store(tmp_path / "dual.zarr", w=2 * W, camera=DUAL, truth=False)
+    out = tmp_path / "dual_depth.zarr"
+    run_stage(depth_stage(eps, out, "selfsup", run / "checkpoint.pt", params={"batch": 4}), progress=False)
+    ds = DepthStore(out)
+    d = np.asarray(ds.data["depth"][:], np.float32)
+    assert d.shape == (16, H, 2 * W) and ds.attrs["camera"]["model"] == "dual_fisheye"
+    # each half is the network's depth of that lens image alone (not of the frame squeezed to one)
+    pred = DepthPredictor.from_checkpoint(run / "checkpoint.pt", flip=False)
+    rgb = np.asarray(make_store_rgb(eps))
+    for cols in (slice(0, W), slice(W, 2 * W)):
+        want = pred.predict(rgb[:, :, cols])[0].astype(np.float16).astype(np.float32)
+        np.testing.assert_array_equal(d[:, :, cols], want)
+    assert not np.array_equal(d[:, :, :W], d[:, :, W:])  # the two lens images differ
+
+
+def make_store_rgb(path):
+    from exaug.pipeline.stores import EpisodeStore
+
+    return EpisodeStore(path).data["rgb"][:]
+
+
+def test_learned_camera_depth_of_two_lenses_is_refused_with_what_to_do(tmp_path):
+    from exaug.depthnet.train import Trainer
+    from exaug.stages.depth import depth_stage
+
+    run = tmp_path / "run"
+    Trainer(_cfg(make_episode_store(tmp_path / "one.zarr"), arch="small", steps=1), run, stream=None).run()
+    eps = make_episode_store(tmp_path / "dual.zarr", w=2 * W, camera=DUAL, truth=False)
+    with pytest.raises(StageError, match="lens: front"):
+        run_stage(depth_stage(eps, tmp_path / "d.zarr", "selfsup", run / "checkpoint.pt"), progress=False)
+
+
 def test_depth_cli_errors_and_gt(tmp_path):
     from click.testing import CliRunner
 
@@ -566,3 +614,11 @@ def test_residual_pose_source_without_the_pose_loss_is_not_metric(tmp_path):
     store = tmp_path / "d.zarr"
     run_stage(depth_stage(eps, store, "selfsup", tmp_path / "run" / "model.pt", params={"batch": 4}), progress=False)
     assert DepthStore(store).attrs["metric"] is False
+
+
+def test_depth_train_refuses_a_store_of_two_lenses_saying_which_lens_to_ingest(tmp_path):
+    from exaug.depthnet.train import Trainer
+
+    eps = make_episode_store(tmp_path / "dual.zarr", w=2 * W, camera=DUAL)
+    with pytest.raises(StageError, match="lens: front"):
+        Trainer(_cfg(eps), tmp_path / "run", stream=None)
