@@ -98,10 +98,12 @@ def render_params(run: RunManifest, schema: dict) -> dict:
     return {k: v for k, v in _params(run, "render").items() if k in schema}
 
 
-def dataset_config(ds) -> dict:
-    """What ingest needs of a dataset manifest (all of it is fingerprinted)."""
+def dataset_config(ds, lens: str | None = None) -> dict:
+    """What ingest needs of a dataset manifest (all of it is fingerprinted); ``lens`` (the run's
+    ``lens``) replaces a GS dataset's own."""
+    options = dict(ds.options, lens=lens) if lens is not None and ds.format == "gs" else ds.options
     return {"format": ds.format, "name": ds.name, "rate": ds.rate, "robot": ds.robot, "camera": ds.camera,
-            "options": ingest_options(ds.options)}
+            "options": ingest_options(options)}
 
 
 def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
@@ -132,7 +134,8 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
                 plan.stages.append(producer)
             ingest = IngestStage(out / EPISODES_DIR / f"{ds.name}.zarr",
                                  inputs={"source": Input(ds.source, producer=producer)},
-                                 params=_params(run, "ingest"), config=dataset_config(ds), label=f"ingest:{ds.name}")
+                                 params=_params(run, "ingest"), config=dataset_config(ds, run.lens),
+                                 label=f"ingest:{ds.name}")
             plan.stages.append(ingest)
             ep = Input(ingest.out, producer=ingest)
         depth_inputs = {"episodes": ep}

@@ -504,6 +504,10 @@ def load_robot(path: str | Path) -> dict:
 # Datasets
 
 DATASET_FORMATS = ("kitti", "recon", "gs", "gnm")
+#: The lenses GS ingest keeps of a raw Theta S frame: both (side by side, a dual-fisheye working
+#: camera; the default), the front one (as the paper) or the rear one.
+GS_LENSES = ("both", "front", "rear")
+DEFAULT_GS_LENS = "both"
 
 SYNTH_SCHEMA = {
     "seed": Field("int", default=0),
@@ -528,9 +532,10 @@ DATASET_SCHEMA = {
     # gnm / gs: which split's traj_names.txt to honour, and where splits live
     "split": Field("choice", default="all", choices=("all", "train", "test")),
     "split_dir": Field("path"),
-    # gs: raw dual-fisheye frames or already-cropped front fisheye; which lens
+    # gs: raw dual-fisheye frames or already-cropped front fisheye; which lens of a raw frame
+    # (both: the two upright lens crops side by side, a dual-fisheye working camera)
     "image_kind": Field("choice", default="auto", choices=("auto", "raw_dual", "cropped")),
-    "lens": Field("choice", default="front", choices=("front", "rear")),
+    "lens": Field("choice", default=DEFAULT_GS_LENS, choices=GS_LENSES),
     # pairing window for the trainer (frames); GS/RECON 12, KITTI 2 in the paper
     "pair_window": Field("int", check=_positive),
     # a sha256sum list of source files that ingest verifies (stages/source_checksums.py)
@@ -611,6 +616,9 @@ RUN_SCHEMA = {
     "params": Field("mapping", default={}),
     "experiments": Field("mapping"),
     "description": Field("str"),
+    # the lens(es) every GS dataset of the run keeps of its raw frames (default: each dataset
+    # manifest's own): the setting of a front-lens against both-lenses comparison
+    "lens": Field("choice", choices=GS_LENSES),
 }
 
 #: The paper's offline evaluation (Table I[a], I[c], Fig. 6) as run by ``exaug run``.
@@ -849,6 +857,7 @@ class RunManifest:
     params: dict
     file: Path
     experiments: dict | None = None
+    lens: str | None = None  # GS datasets' lens for this run (None: each dataset manifest's)
 
 
 def _eval_datasets(t: dict, run_file: Path, base: Path, dataset_names: list[str]) -> list:
@@ -1005,4 +1014,5 @@ def load_run(path: str | Path, extra_cameras: list[str | Path] = ()) -> RunManif
     return RunManifest(
         name=d["name"] or path.stem, out=d["out"], datasets=datasets, target_cameras=cams,
         target_camera_files=cam_files, depth=depth, params=params, file=path, experiments=experiments,
+        lens=d["lens"],
     )

@@ -7,7 +7,8 @@ converts them to the working size, cleans the episodes and writes the store.
 Store layout (N frames, E episodes; working size W x H, default 416 x 128)::
 
     episodes/<dataset>.zarr/
-        data/rgb           (N, H, W, 3) uint8   the source camera's view at the working size
+        data/rgb           (N, H, W, 3) uint8   the source camera's view at the working size (GS
+                                                 lens both: the two lenses side by side, 2W wide)
         data/time          (N,) float64 s       from the start of the source file
         data/pose          (N, 3) float64       planar [x m, y m, yaw rad], odometry frame
         data/vel           (N, 2) float64       measured [v m/s, w rad/s] (finite differences
@@ -21,14 +22,15 @@ Store layout (N frames, E episodes; working size W x H, default 416 x 128)::
 
     attrs: schema, dataset, format, rate (Hz), robot {radius, v_max, w_max}, camera (the
     source camera at the working size, with its mount: Camera.from_manifest(attrs["camera"])),
-    working_size [W, H], image_kind (gs), episodes [{source, split, truth_id,
+    working_size [W, H] (of the stored images), image_kind and lens (gs), episodes [{source, split, truth_id,
     first_source_frame, frames}], truth (the _truth folder relative to the store's parent, or
     null), fingerprint, provenance.
 
 Conversion: a reader's geometric steps (GS: lens crop and rotation), an optional centre crop to
 the working aspect (``fit: crop``), then a resize; the same steps go through the camera
 library (``Camera.crop/rotate90/resize``), the only place intrinsics change, so the stored
-camera matches the stored pixels.  True depth follows the same steps with nearest sampling.
+camera matches the stored pixels.  GS with both lenses converts each lens so and stores the
+two side by side (``Camera.side_by_side``: a dual-fisheye working camera, 2W x H).  True depth follows the same steps with nearest sampling.
 
 Every frame is accounted for: per source, frames_in = frames_out + frames_skipped, where the
 skipped ones are bad input (``--on-error skip``) or removed by cleaning (driving backwards,
@@ -195,7 +197,7 @@ class IngestStage(Stage):
         # keeping torch out of the workers saves seconds of start-up per process).
         native_size = src.image_size or (int(src.camera["width"]), int(src.camera["height"]))
         ops = working_ops(native_size, src.image_ops, p["width"], p["height"], p["fit"])
-        W, H = p["width"], p["height"]
+        W, H = ops_output_size(native_size, ops)  # 2 x width for both lenses of a dual fisheye
 
         # Decode and convert every usable frame.  Rows of rgb.npy are source frame indices.
         rgb = allocated_memmap(work / RGB_FILE, np.uint8, (n, H, W, 3))
@@ -276,7 +278,7 @@ class IngestStage(Stage):
         if depth.shape != want:
             raise InputError(path, f"true depth of shape {want} (one native-size map per source frame), got "
                              f"{depth.shape}", frames=src.n)
-        W, H = self.params["width"], self.params["height"]
+        W, H = ops_output_size(native_size, ops)
         out = allocated_memmap(work / DEPTH_FILE, np.float16, (len(rows), H, W))
         for i, k in enumerate(rows.tolist()):
             out[i] = apply_image_ops(np.asarray(depth[k]), ops, nearest=True)
@@ -298,7 +300,11 @@ class IngestStage(Stage):
                              "image_kind in the dataset manifest or ingest them separately")
         with_truth = [r.extra.get("truth_id") is not None for _k, r in used]
         has_truth = bool(used) and all(with_truth)
-        W, H = self.params["width"], self.params["height"]
+        W, H = int(camera["width"]), int(camera["height"])  # the stored images' size (2 lenses: 2 x width)
+        lenses = sorted({r.extra.get("lens") for _k, r in used if r.extra.get("lens")})
+        if len(lenses) > 1:
+            raise StageError(f"{self.label}: sources keep different lenses {lenses} (cropped images hold the front "
+                             "lens only); set lens in the dataset manifest or ingest them separately")
 
         episodes, ends, n_total = [], [], 0
         for _k, r in used:
@@ -320,7 +326,9 @@ class IngestStage(Stage):
             "dataset": self.config.get("name"), "format": self.config["format"], "rate": rate,
             "robot": self.config["robot"], "camera": camera, "camera_per_episode": per_episode_camera,
             "working_size": [W, H], "image_kind": kinds[0] if kinds else None,
-            "lens": (self.config.get("options") or {}).get("lens") if self.config["format"] == "gs" else None,
+            # the lens(es) kept: both, front or rear (what the sources held, e.g. front for cropped images)
+            "lens": (lenses[0] if lenses else (self.config.get("options") or {}).get("lens"))
+            if self.config["format"] == "gs" else None,
             "pair_window": (self.config.get("options") or {}).get("pair_window"),
             "episodes": episodes, "truth": truth_rel, "fingerprint": self.fingerprint(),
             "provenance": {"stage": self.name, "version": self.version, "format": self.config["format"],
@@ -369,15 +377,21 @@ class IngestStage(Stage):
         c = self.config["camera"]
         pre = []
         if self.config["format"] == "gs" and c.get("model") == "dual_fisheye":
-            pre = ingest_gs.lens_ops((self.config.get("options") or {}).get("lens") or "front")
+            pre = ingest_gs.lens_ops((self.config.get("options") or {}).get("lens") or ingest_gs.DEFAULT_LENS)
         ops = working_ops((c["width"], c["height"]), pre, self.params["width"], self.params["height"],
                           self.params["fit"])
         return working_camera(c, ops)
 
 
 def working_ops(size: tuple[int, int], image_ops: list, W: int, H: int, fit: str) -> list:
-    """A reader's steps, then (``fit: crop``) a centre crop to the W:H aspect, then the resize to W x H."""
+    """A reader's steps, then (``fit: crop``) a centre crop to the W:H aspect, then the resize to W x H.
+    Steps ending in ``side_by_side`` (two lens images of one frame) get the crop and resize on each
+    side: the stored image is then 2W x H."""
     ops = [tuple(o) for o in image_ops]
+    if ops and ops[-1][0] == "side_by_side":
+        _, a, b = ops[-1]
+        return ops[:-1] + [("side_by_side", working_ops(size, list(ops[:-1]) + list(a), W, H, fit)[len(ops) - 1:],
+                            working_ops(size, list(ops[:-1]) + list(b), W, H, fit)[len(ops) - 1:])]
     if fit == "crop":
         w, h = ops_output_size(size, ops)
         if w * H > h * W:
@@ -417,7 +431,7 @@ def ingest_options(options: dict) -> dict:
 def stage_from_args(fmt: str, src: Path, out: Path, camera: dict, robot: dict, rate: float | None,
                     name: str | None = None, options: dict | None = None, params: dict | None = None,
                     producer: Stage | None = None) -> IngestStage:
-    opts = {"sequences": None, "split": "all", "split_dir": None, "image_kind": "auto", "lens": "front",
+    opts = {"sequences": None, "split": "all", "split_dir": None, "image_kind": "auto", "lens": ingest_gs.DEFAULT_LENS,
             "pair_window": None}
     opts.update(options or {})
     opts = ingest_options(opts)
@@ -460,12 +474,12 @@ def stage_from_manifest(path: Path, out: Path, params: dict | None = None, produ
 @click.option("--split-dir", type=click.Path(file_okay=False, path_type=Path), help="GNM/GS: where splits live.")
 @click.option("--image-kind", type=click.Choice(["auto", "raw_dual", "cropped"]), default="auto", show_default=True,
               help="GS: raw dual-fisheye frames or cropped front fisheye (auto: from the image size).")
-@click.option("--lens", type=click.Choice(["front", "rear"]), default="front", show_default=True,
-              help="GS raw frames: which lens to keep.")
+@click.option("--lens", type=click.Choice(ingest_gs.LENS_CHOICES), default=ingest_gs.DEFAULT_LENS, show_default=True,
+              help="GS raw frames: which lens to keep (both: side by side, a dual-fisheye camera).")
 @click.option("--checksums", type=click.Path(dir_okay=False, path_type=Path),
               help="A sha256sum list of source files (paths relative to --src): each source's listed files "
                    "are verified before its frames are decoded.")
-@click.option("--width", type=int, default=416, show_default=True, help="Working width (px).")
+@click.option("--width", type=int, default=416, show_default=True, help="Working width (px, per lens).")
 @click.option("--height", type=int, default=128, show_default=True, help="Working height (px).")
 @click.option("--min-episode-frames", type=int, default=8, show_default=True,
               help="Episodes shorter than this are dropped (and counted).")

@@ -144,7 +144,9 @@ class Source:
     image_kind: str | None = None  # gs: "raw_dual" | "cropped"
     #: Geometric steps from the stored image to the upright lens image, applied to the pixels and
     #: (through the camera library) to ``camera`` alike: ("lens", "front"|"rear"),
-    #: ("crop", x0, y0, w, h), ("rotate90", k clockwise quarter turns).  The stage adds the resize.
+    #: ("crop", x0, y0, w, h), ("rotate90", k clockwise quarter turns), ("side_by_side", steps_a,
+    #: steps_b): two lens images of one dual-fisheye frame, each from its own steps, side by side
+    #: (the camera stays a dual fisheye).  The stage adds the resize (to each side's image).
     image_ops: list = field(default_factory=list)
     #: Steps applied to ``camera`` only, before ``image_ops``: they make the camera of the stored
     #: images from the manifest's camera (GS cropped images from the raw dual-fisheye camera).
@@ -339,7 +341,11 @@ def image_size(data: bytes, codec: str, file: str, frame: int | None) -> tuple[i
 def apply_camera_ops(cam, ops):
     """``cam`` (a ``Camera``) after the steps ``ops`` (see ``Source.image_ops``, plus ``("resize", w, h)``)."""
     for op in ops:
-        if op[0] == "lens":
+        if op[0] == "side_by_side":
+            from exaug.pipeline.cameras import Camera
+
+            cam = Camera.side_by_side(apply_camera_ops(cam, op[1]), apply_camera_ops(cam, op[2]))
+        elif op[0] == "lens":
             cam = cam.lens(op[1])
         elif op[0] == "crop":
             cam = cam.crop(*op[1:])
@@ -360,6 +366,12 @@ def apply_image_ops(img: np.ndarray, ops, nearest: bool = False) -> np.ndarray:
     import cv2
 
     for op in ops:
+        if op[0] == "side_by_side":
+            a, b = apply_image_ops(img, op[1], nearest), apply_image_ops(img, op[2], nearest)
+            if a.shape[0] != b.shape[0]:
+                raise ValueError(f"side_by_side: lens images of {a.shape[0]} and {b.shape[0]} rows")
+            img = np.concatenate([a, b], axis=1)
+            continue
         if op[0] == "lens":
             continue  # lens selection changes the camera only; pixels stay in full-image coordinates
         if op[0] == "crop":
@@ -386,7 +398,10 @@ def ops_output_size(size: tuple[int, int], ops) -> tuple[int, int]:
     """(W, H) of an image of ``size`` after ``ops``."""
     w, h = size
     for op in ops:
-        if op[0] == "crop":
+        if op[0] == "side_by_side":
+            (wa, h), (wb, _hb) = ops_output_size((w, h), op[1]), ops_output_size((w, h), op[2])
+            w = wa + wb
+        elif op[0] == "crop":
             w, h = int(op[3]), int(op[4])
         elif op[0] == "rotate90" and int(op[1]) % 2:
             w, h = h, w

@@ -248,7 +248,8 @@ def test_gnm_true_depth_follows_the_resize_with_nearest_sampling(tmp_path):
 def test_gs_raw_dual_fisheye_front_and_rear_lens(tmp_path):
     data = tmp_path / "gs"
     write_gnm_traj(data, "traj0", frames=3, image=theta_raw_frame, rate=3.0)
-    outcome, s = ingest("gs", data, tmp_path / "front.zarr", validate_camera(THETA), rate=3.0)
+    outcome, s = ingest("gs", data, tmp_path / "front.zarr", validate_camera(THETA), rate=3.0,
+                        options={"lens": "front"})
     assert s.attrs["image_kind"] == "raw_dual" and s.attrs["lens"] == "front"
     img = s.rgb(0).astype(int)
     assert img[64, 208, 0] > 150 and img[64, 208, 2] < 80  # the front (red) lens
@@ -279,7 +280,8 @@ def test_gs_raw_truth_depth_and_camera_agree_with_the_pixels(tmp_path):
     rng = np.random.default_rng(1)
     depth = rng.uniform(0.5, 30, (2, 720, 1280)).astype(np.float16)
     write_truth(data, "gs", [("ep000", "traj0", depth)], THETA)
-    outcome, s = ingest("gs", data, tmp_path / "g.zarr", validate_camera(THETA), rate=3.0)
+    outcome, s = ingest("gs", data, tmp_path / "g.zarr", validate_camera(THETA), rate=3.0,
+                        options={"lens": "front"})
     work = s.camera()
     raw_front = Camera.from_manifest(validate_camera(THETA)).lens("front")
     uv = torch.tensor([[60.0, 64.0], [208.0, 64.0], [350.0, 100.0], [208.0, 20.0]], dtype=torch.float64)
@@ -295,11 +297,55 @@ def test_gs_raw_truth_depth_and_camera_agree_with_the_pixels(tmp_path):
         assert np.any(window.astype(np.float32) == d)
 
 
+def test_gs_raw_frames_keep_both_lenses_side_by_side_by_default(tmp_path):
+    """lens both (the default): the front crop on the left, the rear on the right, each exactly
+    what lens: front / lens: rear store, under one dual-fisheye camera whose lenses are those
+    stores' cameras."""
+    import torch
+
+    data = tmp_path / "gs"
+    write_gnm_traj(data, "traj0", frames=2, image=theta_raw_frame, rate=3.0)
+    depth = np.random.default_rng(1).uniform(0.5, 30, (2, 720, 1280)).astype(np.float16)
+    write_truth(data, "gs", [("ep000", "traj0", depth)], THETA)
+    stores = {}
+    for lens in ("both", "front", "rear"):
+        opts = None if lens == "both" else {"lens": lens}
+        _outcome, stores[lens] = ingest("gs", data, tmp_path / f"{lens}.zarr", validate_camera(THETA), rate=3.0,
+                                        options=opts)
+    s = stores["both"]
+    assert s.attrs["lens"] == "both" and s.attrs["working_size"] == [832, 128]
+    assert s.data["rgb"].shape[1:] == (128, 832, 3) and s.data["depth_true"].shape[1:] == (128, 832)
+    for i in range(2):
+        np.testing.assert_array_equal(s.rgb(i)[:, :416], stores["front"].rgb(i))
+        np.testing.assert_array_equal(s.rgb(i)[:, 416:], stores["rear"].rgb(i))
+        np.testing.assert_array_equal(s.depth_true(i)[:, :416], stores["front"].depth_true(i))
+        np.testing.assert_array_equal(s.depth_true(i)[:, 416:], stores["rear"].depth_true(i))
+    cam = s.camera()
+    assert cam.model == "dual_fisheye" and (cam.width, cam.height) == (832, 128)
+    assert cam.side_by_side_split() == 416
+    # each lens is the single-lens store's camera, the rear one 416 px to the right
+    g = torch.stack(torch.meshgrid(torch.arange(0, 416, 7.0), torch.arange(0, 128, 5.0), indexing="xy"), -1)
+    g = g.reshape(-1, 2).double()
+    for lens, shift in (("front", 0.0), ("rear", 416.0)):
+        one = stores[lens].camera()
+        rays, ok = one.unproject(g)
+        mine, ok2 = cam.unproject(g + torch.tensor([shift, 0.0], dtype=torch.float64))
+        assert ok.any() and torch.equal(ok, ok2)
+        robot = (one.mount[:3, :3] @ rays[ok].T).T
+        err = ((cam.mount[:3, :3] @ mine[ok].T).T - robot).abs().max()
+        assert err < 1e-6, (lens, float(err))  # the stores' mounts went through rpy and back
+        uv, vis = cam.project_robot(robot * 3.0 + cam.mount[:3, 3])
+        assert vis.all() and torch.allclose(uv, g[ok] + torch.tensor([shift, 0.0], dtype=torch.float64), atol=1e-6)
+
+
 def test_gs_cropped_front_images_are_detected(tmp_path):
     data = tmp_path / "gs"
     write_gnm_traj(data, "traj0", frames=3, size=(160, 160), rate=3.0)
     outcome, s = ingest("gs", data, tmp_path / "g.zarr", validate_camera(THETA), rate=3.0)
     assert s.attrs["image_kind"] == "cropped"
+    # the default lens: both holds the one lens cropped images have, and the report says so
+    assert s.attrs["lens"] == "front" and s.attrs["camera"]["model"] == "kannala_brandt"
+    assert any("front lens only" in n for n in outcome.report["notes"])
     cam = s.attrs["camera"]
     # the official front crop (560 px square) resized to 160 and then to the working size
     assert cam["fx"] == pytest.approx(185 * 416 / 560) and cam["fy"] == pytest.approx(185 * 128 / 560)

@@ -20,19 +20,22 @@ FRAMES = 6
 RATES = {"gs": 3.0, "recon": 4.0, "kitti": None}
 
 
-@pytest.fixture(scope="module", params=["gs", "recon", "kitti"])
+@pytest.fixture(scope="module", params=["gs", "gs_both", "recon", "kitti"])
 def ingested(request, tmp_path_factory):
-    kind = request.param
-    tmp = tmp_path_factory.mktemp(f"synth_{kind}")
+    """(kind, raw folder, native camera, outcome, store); ``gs`` keeps the front lens, ``gs_both``
+    (the default) both lenses side by side."""
+    kind = request.param.split("_")[0]
+    tmp = tmp_path_factory.mktemp(f"synth_{request.param}")
     src = tmp / "raw" / kind
     st = synth.SynthStage(src, params={"stereo": False, "velodyne": False},
                           config={"dataset": kind, "seed": 0, "episodes": 1, "frames": FRAMES})
     run_stage(st, progress=False)
     camera = default_source_camera(kind)
+    options = {"lens": "front"} if request.param == "gs" else None
     stage = stage_from_args(kind, src, tmp / "episodes" / f"{kind}.zarr", camera, default_source_robot(kind),
-                            RATES[kind], name=kind, params={"min_episode_frames": 2})
+                            RATES[kind], name=kind, params={"min_episode_frames": 2}, options=options)
     outcome = run_stage(stage, progress=False)
-    return kind, src, camera, outcome, EpisodeStore(stage.out)
+    return request.param, src, camera, outcome, EpisodeStore(stage.out)
 
 
 def test_counts_and_truth_links(ingested):
@@ -42,7 +45,7 @@ def test_counts_and_truth_links(ingested):
     assert c["frames_in"] == sum(e["frames"] for e in truth["episodes"])
     assert c["frames_in"] == c["frames_out"] + c["frames_skipped"]
     assert c["frames_bad"] == 0 and s.n_frames == c["frames_out"] > 0
-    assert s.attrs["truth"] == "../raw/" + kind + "/_truth"
+    assert s.attrs["truth"] == "../raw/" + kind.split("_")[0] + "/_truth"
     assert [e["truth_id"] for e in s.attrs["episodes"]] == [truth["episodes"][0]["id"]] * s.n_episodes
 
 
@@ -96,6 +99,16 @@ def test_velocities(ingested):
 def test_intrinsics_follow_the_documented_steps(ingested):
     kind, _src, camera, _outcome, s = ingested
     c = s.attrs["camera"]
+    if kind == "gs_both":
+        # two lenses side by side: the front one as below, the rear crop at (691, 41) turned
+        # counter-clockwise, 416 px to the right; both upright (no roll left)
+        assert (c["width"], c["height"]) == (832, 128) == tuple(s.attrs["working_size"])
+        assert c["model"] == "dual_fisheye" and c["lens_roll"] == 0.0 and c["lens_roll_rear"] == 0.0
+        assert c["fx"] == pytest.approx(camera["fy"] * 416 / 560)
+        assert c["cx"] == pytest.approx((559 - (camera["cy"] - 41) + 0.5) * 416 / 560 - 0.5)
+        assert c["cx_rear"] == pytest.approx(416 + ((camera["cy_rear"] - 41) + 0.5) * 416 / 560 - 0.5)
+        assert c["cy_rear"] == pytest.approx((559 - (camera["cx_rear"] - 691) + 0.5) * 128 / 560 - 0.5)
+        return
     assert (c["width"], c["height"]) == (416, 128) == tuple(s.attrs["working_size"])
     if kind == "gs":
         # front lens, 560 crop at (30, 41), a clockwise quarter turn, then 560x560 -> 416x128
@@ -119,13 +132,15 @@ def test_true_depth_is_aligned(ingested):
     depth = np.load(src / "_truth" / ep["truth_id"] / "depth.npy", mmap_mode="r")
     k = int(s.data["source_frame"][0])
     d = s.depth_true(0)
-    if kind == "gs":
+    if kind.startswith("gs"):
         W = H = 560
         u = np.floor((np.arange(416) + 0.5) * W / 416).astype(int)
         v = np.floor((np.arange(128) + 0.5) * H / 128).astype(int)
         # rotated (u, v) comes from crop (v, 559 - u), i.e. raw (30 + v, 41 + 559 - u)
         raw = np.asarray(depth[k], np.float32)
         expect = raw[41 + 559 - u[None, :], 30 + v[:, None]]
+        if kind == "gs_both":  # the rear crop turned counter-clockwise: (u, v) from crop (559 - v, u)
+            expect = np.concatenate([expect, raw[41 + u[None, :], 691 + 559 - v[:, None]]], axis=1)
     else:
         Wn, Hn = camera["width"], camera["height"]
         u = np.floor((np.arange(416) + 0.5) * Wn / 416).astype(int)
@@ -147,22 +162,31 @@ def test_true_depth_and_odometry_warp_a_neighbour_onto_the_frame(ingested):
 
     from exaug.depthnet.camera import FixedCamera, odometry_camera_motion
     from exaug.depthnet.losses import photometric_error, reproject
+    from exaug.pipeline.cameras import Camera
 
     kind, src_dir, _camera, _outcome, s = ingested
-    cam = s.attrs["camera"]
     t, src = 1, 3
-    rgb = torch.from_numpy(np.asarray(s.data["rgb"][[t, src]])).permute(0, 3, 1, 2).float() / 255
-    depth = np.nan_to_num(np.asarray(s.depth_true(t), np.float32), nan=1e3)  # sky: at infinity
+    rgb_all = torch.from_numpy(np.asarray(s.data["rgb"][[t, src]])).permute(0, 3, 1, 2).float() / 255
+    depth_all = np.nan_to_num(np.asarray(s.depth_true(t), np.float32), nan=1e3)  # sky: at infinity
     pose = np.asarray(s.data["pose"][:], np.float64)
-    T = torch.from_numpy(odometry_camera_motion(pose[[t]], pose[[src]], cam.get("mount"))).float()
     ground = np.load(src_dir / "_truth" / s.attrs["episodes"][0]["truth_id"] / "ground_z.npy")
     sf = s.data["source_frame"][:]
-    T[0, 1, 3] += float(ground[sf[src]] - ground[sf[t]])  # optical y points down: a higher camera sees it lower
-    fixed = FixedCamera(cam, *rgb.shape[2:])
-    warped, valid = reproject(rgb[1:], torch.from_numpy(depth)[None, None], T, fixed)
-    inv_warped, _ = reproject(rgb[1:], torch.from_numpy(depth)[None, None], torch.linalg.inv(T), fixed)
-    m = valid[0, 0]
-    assert m.float().mean() > 0.3
-    err = lambda x: float(photometric_error(x, rgb[:1])[0, 0][m].mean())  # noqa: E731
-    assert err(warped) < 0.7 * err(rgb[1:])
-    assert err(warped) < 0.7 * err(inv_warped)  # the motion's direction matters, not just smoothing
+    views = [(s.attrs["camera"], slice(None))]
+    if kind == "gs_both":  # each lens image on its own, through its lens of the dual camera
+        dual = s.camera()
+        views = [(dual.lens(which).crop(u0, 0, 416, 128).to_manifest(), slice(u0, u0 + 416))
+                 for which, u0 in (("front", 0), ("rear", 416))]
+    for cam, cols in views:
+        rgb, depth = rgb_all[..., cols], depth_all[:, cols]
+        T = torch.from_numpy(odometry_camera_motion(pose[[t]], pose[[src]], cam.get("mount"))).float()
+        # the camera rides the ground up by dz: points move by -dz along the robot's z, in optical axes
+        dz = float(ground[sf[src]] - ground[sf[t]])
+        T[0, :3, 3] -= dz * Camera.from_manifest(cam).optical_from_robot[:3, 2].float()
+        fixed = FixedCamera(cam, *rgb.shape[2:])
+        warped, valid = reproject(rgb[1:], torch.from_numpy(depth)[None, None], T, fixed)
+        inv_warped, _ = reproject(rgb[1:], torch.from_numpy(depth)[None, None], torch.linalg.inv(T), fixed)
+        m = valid[0, 0]
+        assert m.float().mean() > 0.3
+        err = lambda x, rgb=rgb, m=m: float(photometric_error(x, rgb[:1])[0, 0][m].mean())  # noqa: E731
+        assert err(warped) < 0.7 * err(rgb[1:])
+        assert err(warped) < 0.7 * err(inv_warped)  # the motion's direction matters, not just smoothing

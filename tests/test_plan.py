@@ -260,3 +260,26 @@ experiments:
     (bad.parent.parent / "raw" / "recon").mkdir(parents=True, exist_ok=True)
     with pytest.raises(ManifestError, match="experiments.table_a.oracle"):
         load_run(bad)
+
+
+@pytest.mark.parametrize("run_lens, want", [(None, "both"), ("front", "front"), ("rear", "rear")])
+def test_a_runs_lens_sets_every_gs_datasets_lens_and_no_other_datasets_config(tmp_path, run_lens, want):
+    """The embedded GS keeps both lenses; a run's ``lens`` (the front-lens ablation) replaces it for
+    the GS ingest only: the other datasets' stages keep their fingerprints."""
+    write_recon_dataset(tmp_path / "m")
+    run = tmp_path / "m" / "run.yaml"
+    run.write_text(f"""\
+out: ../out
+datasets: [recon.yaml, {MANIFESTS}/datasets/gs_synth.yaml]
+target_cameras: [{MANIFESTS}/cameras/vizbot_spherical.yaml]
+{f"lens: {run_lens}" if run_lens else ""}
+""")
+    plan = build_plan(load_run(run))
+    ingests = {st.config["name"]: st for st in stages_named(plan, "ingest")}
+    assert ingests["gs"].config["options"]["lens"] == want
+    base = {st.config["name"]: st for st in stages_named(build_plan(load_run(write_run(tmp_path / "base"))),
+                                                          "ingest")}
+    assert ingests["recon"].config == base["recon"].config
+    with pytest.raises(ManifestError, match="lens"):
+        run.write_text(run.read_text().replace(f"lens: {run_lens}" if run_lens else "out:", "lens: left\nout:"))
+        load_run(run)

@@ -11,6 +11,6 @@ rate: 3.0
 robot: ../robots/vizbot.yaml
 camera: ../cameras/theta_s_raw.yaml
 image_kind: raw_dual
-lens: front
+lens: both            # both lenses of the raw Theta S frame, side by side (front: the paper)
 pair_window: 12
 synth: {seed: 100, episodes: 8, frames: 40, clutter: 6.0}

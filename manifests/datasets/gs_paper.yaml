@@ -7,6 +7,6 @@ rate: 3.0
 robot: ../robots/turtlebot2.yaml
 camera: ../cameras/theta_s_raw.yaml
 image_kind: raw_dual
-lens: front
+lens: both            # both lenses of the raw Theta S frame, side by side (front: the paper)
 pair_window: 12
 synth: {seed: 0, episodes: 16, frames: 60}

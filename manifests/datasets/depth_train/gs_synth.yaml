@@ -9,6 +9,6 @@ rate: 3.0
 robot: ../../robots/turtlebot2.yaml
 camera: ../../cameras/theta_s_raw.yaml
 image_kind: raw_dual
-lens: front
+lens: front           # depth-train learns from one lens image at a time (it refuses a two-lens store)
 pair_window: 12
 synth: {seed: 1, episodes: 8, frames: 40}
