@@ -231,6 +231,9 @@ DEFAULT_SOURCE_CAMERA = {"gs": "theta_s_raw.yaml", "recon": "recon_elp_640.yaml"
 DEFAULT_SOURCE_ROBOT = {"gs": "turtlebot2.yaml", "recon": "jackal.yaml", "kitti": "kitti_car.yaml"}
 #: The paper's three target cameras (narrow, wide, spherical FoV), as shipped manifests.
 PAPER_TARGET_CAMERAS = ("realsense_d435i.yaml", "elp_fisheye.yaml", "theta_s_spherical.yaml")
+#: The held-out evaluation camera of Table I[a] (the Vizbot's spherical camera): the fidelity
+#: table also reports how much of it renders cover, per dataset.
+EVAL_CAMERA = "vizbot_spherical.yaml"
 
 
 def shipped_manifest(kind: str, name: str) -> Path:

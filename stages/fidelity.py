@@ -13,7 +13,10 @@ eroded by the window radius).
 
 ``fidelity_table(episode_stores, cameras)`` returns rows and a Markdown table;
 ``bench()`` runs it on a finished run (``out/demo`` by default) for the paper's
-three target cameras and both splat variants.
+three target cameras and the evaluation camera (``manifests.EVAL_CAMERA``, the Vizbot's
+spherical camera), both splat variants.  Its coverage column is how much of each
+camera's lens the renders of each dataset fill (a GS store of both lenses fills both of a
+spherical target's).
 """
 
 from __future__ import annotations
@@ -161,13 +164,18 @@ def to_markdown(rows) -> str:
 
 def bench(run_out: str | Path = "out/demo", frames: int = 3) -> dict:
     """Fidelity table on a finished run's synthetic episode stores (``RUN_OUT/episodes/*.zarr``)."""
+    from exaug.pipeline.manifests import EVAL_CAMERA, PAPER_TARGET_CAMERAS, shipped_manifest
+
     stores = sorted(p for p in (Path(run_out) / "episodes").glob("*.zarr") if (p / "_stage.json").is_file())
     if not stores:
         return {"fidelity_skipped": f"no finished episode stores under {run_out}/episodes"}
     t0 = time.perf_counter()
-    rows, md = fidelity_table(stores, frames=frames)
+    cameras = [shipped_manifest("cameras", n) for n in PAPER_TARGET_CAMERAS + (EVAL_CAMERA,)]
+    rows, md = fidelity_table(stores, cameras, frames=frames)
     out = {f"fidelity_{r['dataset']}_{r['camera']}_{r['method']}_psnr": r["psnr"] for r in rows}
     out.update({f"fidelity_{r['dataset']}_{r['camera']}_{r['method']}_ssim": r["ssim"] for r in rows})
+    out.update({f"fidelity_{r['dataset']}_{r['camera']}_coverage": r["coverage"] for r in rows
+                if r["method"] == "paper"})
     paper_wins = sum(1 for r in rows if r["method"] == "paper" and any(
         q["method"] == "nearest" and q["dataset"] == r["dataset"] and q["camera"] == r["camera"]
         and r["psnr"] > q["psnr"] for q in rows))

@@ -317,9 +317,28 @@ def _dir_bytes(p: Path) -> int:
     return sum(f.stat().st_size for f in Path(p).rglob("*") if f.is_file()) if Path(p).exists() else 0
 
 
+def shard_coverage(path) -> dict:
+    """How much of its camera a shard's renders fill, over all its frames: ``coverage`` (the
+    share of the image's pixels that received colour), ``lens_pixels`` (the share inside the
+    camera's lens, the most a render can fill: a true view's coverage) and ``lens_coverage``
+    (coverage / lens_pixels)."""
+    from exaug.pipeline.cameras import Camera
+    from exaug.pipeline.stores import ShardStore
+
+    sh = ShardStore(path)
+    filled, n = 0, sh.n_frames
+    for a in range(0, n, 256):
+        filled += int(np.count_nonzero(sh.read_frames("valid", a, min(n, a + 256))))
+    h, w = sh.data["valid"].shape[1:]
+    cov = filled / max(1, n * h * w)
+    lens = float(np.mean(Camera.from_manifest(sh.attrs["camera"]).valid_mask().numpy()))
+    return {"coverage": cov, "lens_pixels": lens, "lens_coverage": cov / lens if lens else 0.0}
+
+
 def shard_figures(path, reads: int = 200, seed: int = 0) -> dict:
-    """Bytes per frame of a shard store (images + masks, clouds) and its random-access
-    read rate (frames/s: one image, mask and J_geo cloud per read, fresh store handle)."""
+    """Bytes per frame of a shard store (images + masks, clouds), its random-access read rate
+    (frames/s: one image, mask and J_geo cloud per read, fresh store handle) and its coverage
+    (:func:`shard_coverage`)."""
     from exaug.pipeline.stores import ShardStore
 
     path = Path(path)
@@ -328,7 +347,7 @@ def shard_figures(path, reads: int = 200, seed: int = 0) -> dict:
     out = {"frames": sh.n_frames,
            "image_bytes_per_frame": (_dir_bytes(path / "data" / "image") + _dir_bytes(path / "data" / "valid")) / n,
            "cloud_bytes_per_frame": _dir_bytes(path / "clouds") / n,
-           "cloud_points_per_frame": float(sh.cloud_offsets[-1]) / n}
+           "cloud_points_per_frame": float(sh.cloud_offsets[-1]) / n, **shard_coverage(path)}
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, sh.n_frames, reads)
     sh = ShardStore(path)
@@ -342,18 +361,19 @@ def shard_figures(path, reads: int = 200, seed: int = 0) -> dict:
 
 
 def bench(run_out: str | Path = "out/demo") -> dict:
-    """Per shard of a finished run: bytes per frame (images vs clouds) and random-access read rate.
+    """Per shard of a finished run: bytes per frame (images vs clouds), random-access read rate and
+    coverage (the share of the camera's pixels its renders fill, and of its lens's pixels).
     (The per-frame synthesis rate is pipeline.viewsynth.bench; the fidelity table stages.fidelity.bench.)"""
     out = {}
     shards = sorted(p for p in (Path(run_out) / "shards").glob("*/*.zarr") if (p / "_stage.json").is_file())
     for p in shards:
         f = shard_figures(p)
         key = f"shard_{p.parent.name}_{p.stem}"
-        for k in ("image_bytes_per_frame", "cloud_bytes_per_frame", "random_read_fps"):
+        for k in ("image_bytes_per_frame", "cloud_bytes_per_frame", "random_read_fps", "coverage", "lens_coverage"):
             out[f"{key}_{k}"] = f[k]
     if not shards:
         out["shards_skipped"] = f"no finished shards under {run_out}/shards"
     return out
 
 
-__all__ = ["RenderStage", "render_cmd", "bench", "shard_attrs", "shard_figures", "write_shard"]
+__all__ = ["RenderStage", "render_cmd", "bench", "shard_attrs", "shard_coverage", "shard_figures", "write_shard"]

@@ -190,3 +190,18 @@ def test_true_depth_and_odometry_warp_a_neighbour_onto_the_frame(ingested):
         err = lambda x, rgb=rgb, m=m: float(photometric_error(x, rgb[:1])[0, 0][m].mean())  # noqa: E731
         assert err(warped) < 0.7 * err(rgb[1:])
         assert err(warped) < 0.7 * err(inv_warped)  # the motion's direction matters, not just smoothing
+
+
+def test_both_lenses_fill_most_of_the_evaluation_camera_where_the_front_lens_fills_half(ingested):
+    """The fidelity table's coverage of the Vizbot's spherical camera (its lens pixels that renders
+    from true depth fill): about half from the front lens alone, nearly all from both lenses; the
+    rest is the band within 10 deg of the lenses' common plane that no lens gives."""
+    from exaug.pipeline.manifests import EVAL_CAMERA, shipped_manifest
+    from exaug.stages.fidelity import fidelity_table
+
+    kind, _src, _camera, _outcome, s = ingested
+    if not kind.startswith("gs"):
+        pytest.skip("a spherical camera's coverage from GS's lenses")
+    rows, _md = fidelity_table([s.path], [shipped_manifest("cameras", EVAL_CAMERA)], frames=1, methods=("paper",))
+    coverage = rows[0]["coverage"]
+    assert (coverage < 0.62) if kind == "gs" else (coverage > 0.8), (kind, coverage)

@@ -22,7 +22,7 @@ from exaug.pipeline.runner import Input, run_stage
 from exaug.pipeline.schemas import jgeo_reach
 from exaug.pipeline.stores import DEPTH_SCHEMA, EPISODES_SCHEMA, CloudStore, ShardStore, StoreWriter
 from exaug.stages.clouds import CLOUD_PARAMS, CloudStage
-from exaug.stages.render import RenderStage
+from exaug.stages.render import RenderStage, shard_coverage
 
 H, W = 24, 40
 SRC = validate_camera({"model": "pinhole", "width": W, "height": H, "fx": 20.0, "fy": 20.0, "cx": 19.5,
@@ -42,7 +42,10 @@ def scene_depth(n: int) -> np.ndarray:
     return d
 
 
-def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2)):
+def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2), camera: dict = SRC, depth=None):
+    """Episode and depth stores of ``n`` random-colour frames seen by ``camera`` (default SRC, with
+    :func:`scene_depth`; another camera needs its ``depth`` (n, h, w))."""
+    H, W = camera["height"], camera["width"]
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
     ends = np.cumsum(episodes).astype(np.int64)
@@ -51,7 +54,7 @@ def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2)):
     w = StoreWriter(ep, EPISODES_SCHEMA, attrs={
         "dataset": "toy", "format": "gnm", "rate": 4.0, "robot": {"name": "r", "radius": 0.3, "v_max": 0.5,
                                                                   "w_max": 1.0},
-        "camera": SRC, "working_size": [W, H], "pair_window": 12,
+        "camera": camera, "working_size": [W, H], "pair_window": 12,
         "episodes": [{"source": f"e{i}", "split": "train", "truth_id": None, "first_source_frame": 0}
                      for i in range(len(episodes))], "truth": None})
     w.appender("data/rgb", (n, H, W, 3), np.uint8).append(rgb)
@@ -66,8 +69,8 @@ def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2)):
     _finish(ep)
     dp = tmp / "depth.zarr"
     w = StoreWriter(dp, DEPTH_SCHEMA, attrs={"estimator": "gt", "metric": metric, "scale_source": "test",
-                                             "camera": SRC, "episodes_fingerprint": "x"})
-    w.appender("data/depth", (n, H, W), np.float16).append(scene_depth(n))
+                                             "camera": camera, "episodes_fingerprint": "x"})
+    w.appender("data/depth", (n, H, W), np.float16).append(scene_depth(n) if depth is None else depth)
     w.write("meta/episode_ends", ends)
     w.close()
     _finish(dp)
@@ -79,7 +82,8 @@ def stages(tmp, ep, dp, camera: dict, params=None, name="shard.zarr"):
     params = params or {}
     cloud_params = {k: v for k, v in params.items() if k in CLOUD_PARAMS}
     cs = CloudStage(tmp / "clouds.zarr", inputs=dict(inputs), params=cloud_params)
-    rs = RenderStage(tmp / name, inputs={**inputs, "clouds": Input(cs.out, producer=cs)}, params=params or {},
+    rs = RenderStage(tmp / name, inputs={**inputs, "clouds": Input(cs.out, producer=cs)},
+                     params={k: v for k, v in params.items() if k in RenderStage.PARAMS},
                      config={"camera": camera, "camera_name": camera["name"]})
     return cs, rs
 
@@ -151,6 +155,7 @@ def test_identity_render_reproduces_the_source(tmp_path):
         assert val.all()
         # Projection round-off is far below the 1/256 px grid of the splat: exact for both.
         assert np.array_equal(img, rgb), method
+        assert shard_coverage(rs.out) == {"coverage": 1.0, "lens_pixels": 1.0, "lens_coverage": 1.0}
 
 
 def test_shard_round_trip(tmp_path):
@@ -182,6 +187,36 @@ def test_shard_round_trip(tmp_path):
     assert a["pair_window"] == r["pair_window"] == 12 and r["v_max"] >= 0.5 and r["max_robot_radius"] == 1.0
     assert a["cloud_radius"] == pytest.approx(12 * r["v_max"] / 4.0 + 1.0)
     assert out.report["counts"]["frames_out"] == n
+
+
+#: Two 24x24 upright lenses side by side (GS lens: both, at a test's size), on a robot.
+DUAL_SRC = validate_camera({"model": "dual_fisheye", "width": 48, "height": 24, "fx": 8.5, "fy": 8.5, "cx": 11.5,
+                            "cy": 11.5, "cx_rear": 35.5, "cy_rear": 11.5, "lens_roll": 0.0, "lens_roll_rear": 0.0,
+                            "max_theta": 1.658, "lens_radius": 14.0, "name": "dual_src",
+                            "mount": {"xyz": [0.0, 0.0, 0.46], "rpy": [0.0, 0.0, 0.0]}})
+
+
+def test_a_two_lens_source_fills_both_lenses_of_a_spherical_target_and_its_clouds_hold_both(tmp_path):
+    """GS with both lenses into the Vizbot's spherical camera: the rear lens of the target is filled
+    from the source's rear lens (it was empty with the front lens alone), and each frame's J_geo
+    cloud holds points ahead of the robot and behind it."""
+    n = 4
+    depth = np.full((n, 24, 48), 1.5, np.float32)  # within the J_geo cloud radius (2.5 m here)
+    target = validate_camera(dict(DUAL_SRC, name="sphere", mount={"xyz": [0.1, 0.0, 0.55], "rpy": [0.0, 0.0, 0.0]}))
+    ep, dp, rgb = make_stores(tmp_path, n=n, episodes=(n,), camera=DUAL_SRC, depth=depth)
+    cs, rs = stages(tmp_path, ep, dp, target, params={"height_band": [-10.0, 10.0]})
+    run_stage(cs, progress=False)
+    run_stage(rs, progress=False)
+    sh = ShardStore(rs.out)
+    valid = np.asarray(sh.data["valid"][:])
+    lens = Camera.from_manifest(target).valid_mask().numpy()
+    for half in (slice(0, 24), slice(24, 48)):  # both lenses of the target, each mostly filled
+        assert valid[:, :, half].sum() > 0.6 * n * lens[:, half].sum()
+    cov = shard_coverage(rs.out)
+    assert cov["lens_pixels"] == pytest.approx(lens.mean()) and cov["lens_coverage"] > 0.6
+    for i in range(n):
+        p, _w = sh.cloud(i)
+        assert (p[:, 0] > 0.5).sum() > 20 and (p[:, 0] < -0.5).sum() > 20
 
 
 def test_render_refuses_non_metric_depth(tmp_path):
