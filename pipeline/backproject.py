@@ -30,7 +30,7 @@ from exaug.pipeline.schemas import DEFAULT_HEIGHT_BAND
 
 __all__ = [
     "flying_pixels", "robot_rays", "sky_rays", "robot_points", "colored_cloud", "area_weights", "jgeo_cloud",
-    "HEIGHT_BAND", "SKY_DEPTH",
+    "incidence_cos", "HEIGHT_BAND", "SKY_DEPTH",
 ]
 
 #: Collision height band of the robot cylinder, metres (its one owner: pipeline/schemas.py).
@@ -43,7 +43,7 @@ HEIGHT_BAND = DEFAULT_HEIGHT_BAND
 #: range amplifies z-depth errors 5.8x; beyond, clouds were unusable.
 MAX_INCIDENCE_DEG = 80.0
 
-#: cos(MAX_INCIDENCE_DEG), the literal the render kernel uses (splat_kernel.c).
+#: cos(MAX_INCIDENCE_DEG), the literal the render kernel is handed (splat_kernel.c's exaug_rays).
 COS_MAX_INCIDENCE = float.fromhex("0x1.63a1a7e0b738cp-3")
 
 #: z-depth (m) at which :func:`colored_cloud` places rays that hit nothing (sky), when asked.
@@ -87,14 +87,28 @@ _RAYS_MAX = 16
 _RAYS_LOCK = threading.Lock()
 
 
+def incidence_cos(max_incidence_deg: float | None = None) -> float:
+    """cos of the incidence limit of back-projection: :data:`COS_MAX_INCIDENCE` (None, the default
+    :data:`MAX_INCIDENCE_DEG`), else of ``max_incidence_deg`` (params ``max_incidence_deg``), from
+    the portable cosine: the same bits on every CPU, as the kernel's rays need."""
+    if max_incidence_deg is None:
+        return COS_MAX_INCIDENCE
+    from exaug.pipeline.geometry import portable_sincos
+
+    if not 0.0 < float(max_incidence_deg) < 90.0:
+        raise ValueError(f"max_incidence_deg must lie in (0, 90): z-depth has no ray beyond, got {max_incidence_deg}")
+    return portable_sincos(float(max_incidence_deg) * (np.pi / 180.0))[1]
+
+
 def _camera_key(camera: Camera) -> tuple:
     """Everything that decides a camera's rays: model, size, intrinsics (``params``) and mount."""
     return (camera.model, camera.width, camera.height, repr(sorted(camera.params.items())),
             camera.mount.numpy().tobytes())
 
 
-def _rays(camera: Camera, device=None) -> tuple:
-    key = (_camera_key(camera), str(torch.device(device) if device is not None else torch.device("cpu")))
+def _rays(camera: Camera, device=None, max_incidence_deg: float | None = None) -> tuple:
+    key = (_camera_key(camera), str(torch.device(device) if device is not None else torch.device("cpu")),
+           max_incidence_deg)
     with _RAYS_LOCK:
         hit = _RAYS.get(key)
         if hit is not None:
@@ -104,10 +118,10 @@ def _rays(camera: Camera, device=None) -> tuple:
 
     if splat_kernel.available():
         # the render kernel's rays are the definition (the same bits on every CPU); CUDA gets them too
-        d, o, k, lens_ok = splat_kernel.rays_cpu(camera)
+        d, o, k, lens_ok = splat_kernel.rays_cpu(camera, max_incidence_deg=max_incidence_deg)
         hit = tuple(torch.from_numpy(np.ascontiguousarray(a)).to(device) for a in (d, o, k, k & lens_ok))
     else:
-        hit = _torch_rays(camera, device)
+        hit = _torch_rays(camera, device, max_incidence_deg)
     with _RAYS_LOCK:
         _RAYS[key] = hit
         while len(_RAYS) > _RAYS_MAX:
@@ -115,12 +129,12 @@ def _rays(camera: Camera, device=None) -> tuple:
     return hit
 
 
-def _torch_rays(camera: Camera, device=None) -> tuple:
+def _torch_rays(camera: Camera, device=None, max_incidence_deg: float | None = None) -> tuple:
     """The torch path's rays (no C compiler): ``Camera.ray_grid`` through the mount, within
     ``splat_kernel.TORCH_UV_TOLERANCE_PX``-level agreement with the kernel's."""
     rays, ok = camera.ray_grid(device)  # unit rays, optical frame, float64
     rz = rays[..., 2] * camera.lens_sign(rays.device)  # along the pixel's own lens axis (a dual fisheye's rear: -z)
-    ok = ok & (rz > COS_MAX_INCIDENCE)
+    ok = ok & (rz > incidence_cos(max_incidence_deg))
     z1 = rays / torch.where(ok, rz, torch.ones_like(rz))[..., None]
     T = camera.mount.to(device=rays.device, dtype=torch.float64)
     dirs = (z1 @ T[:3, :3].T).to(torch.float32)
@@ -128,34 +142,36 @@ def _torch_rays(camera: Camera, device=None) -> tuple:
     return dirs, T[:3, 3].to(torch.float32), ok, sky
 
 
-def robot_rays(camera: Camera, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def robot_rays(camera: Camera, device=None, max_incidence_deg: float | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per pixel, the robot-frame direction of a unit z-depth step, (H, W, 3) float32, the
-    mount origin (3,) float32 and whether the pixel has a z-depth ray (H, W) bool; cached
-    per camera (by content, see ``_camera_key``) and device.  A pixel at z-depth d is at
+    mount origin (3,) float32 and whether the pixel has a z-depth ray (H, W) bool: within
+    ``max_incidence_deg`` (default :data:`MAX_INCIDENCE_DEG`) of its lens's axis; cached per
+    camera (by content, see ``_camera_key``), device and limit.  A pixel at z-depth d is at
     ``origin + d * dirs``."""
-    return _rays(camera, device)[:3]
+    return _rays(camera, device, max_incidence_deg)[:3]
 
 
-def sky_rays(camera: Camera, device=None) -> torch.Tensor:
+def sky_rays(camera: Camera, device=None, max_incidence_deg: float | None = None) -> torch.Tensor:
     """(H, W) bool: the pixels of :func:`colored_cloud`'s sky (a z-depth ray, inside the lens)."""
-    return _rays(camera, device)[3]
+    return _rays(camera, device, max_incidence_deg)[3]
 
 
 def robot_points(depth, camera: Camera, *, remove_flying: bool = True, rel_jump: float = 0.05,
-                 ratio: float = 3.0) -> tuple[torch.Tensor, torch.Tensor]:
+                 ratio: float = 3.0, max_incidence_deg: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Back-project z-depth (..., H, W) [m] through ``camera`` into its robot frame.
 
     Returns points (..., H, W, 3) float32 robot frame [m] (NaN where invalid) and
-    valid (..., H, W) bool (lens, z-depth exists, depth finite and > 0, not flying).
-    Same points as ``cameras.backproject`` followed by the mount, from cached
-    robot-frame ray directions.
+    valid (..., H, W) bool (lens, z-depth exists within ``max_incidence_deg`` of the lens's
+    axis, depth finite and > 0, not flying).  Same points as ``cameras.backproject``
+    followed by the mount, from cached robot-frame ray directions.
     """
     d = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.asarray(depth))
     d = d.float()
     if tuple(d.shape[-2:]) != (camera.height, camera.width):
         raise ValueError(f"depth images are {tuple(d.shape[-2:])} (H, W) but the camera is "
                          f"{camera.height}x{camera.width}")
-    dirs, origin, ray_ok = robot_rays(camera, d.device)
+    dirs, origin, ray_ok = robot_rays(camera, d.device, max_incidence_deg)
     valid = ray_ok & torch.isfinite(d) & (d > 0)
     if remove_flying:
         valid &= ~flying_pixels(d, rel_jump, ratio)
@@ -182,8 +198,9 @@ def colored_cloud(depth, rgb, camera: Camera, *, sky_depth: float | None = None,
     pts, valid = robot_points(depth, camera, **kw)
     if sky_depth is not None:
         d = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.asarray(depth))
-        dirs, origin, _ = robot_rays(camera, pts.device)
-        sky = sky_rays(camera, pts.device) & ~torch.isfinite(d.to(pts.device).float())
+        mi = kw.get("max_incidence_deg")
+        dirs, origin, _ = robot_rays(camera, pts.device, mi)
+        sky = sky_rays(camera, pts.device, mi) & ~torch.isfinite(d.to(pts.device).float())
         pts = torch.where(sky.unsqueeze(-1), dirs * torch.tensor(float(sky_depth)) + origin, pts)
         valid = valid | sky
     col = rgb if isinstance(rgb, torch.Tensor) else torch.as_tensor(np.asarray(rgb))

@@ -21,9 +21,23 @@ BACKPROJECT_PARAMS: dict[str, Field] = {
     # depth from a neighbour, ratio times more than on its other side, is a flying pixel
     "flying_rel_jump": Field("float", default=0.05),
     "flying_ratio": Field("float", default=3.0),
+    # degrees: rays further off their lens's axis give no point (z-depth is ill-conditioned near
+    # 90 deg); unset: backproject.MAX_INCIDENCE_DEG (80), and then absent from the stage's params,
+    # so the stages' fingerprints are those of runs made before the setting
+    "max_incidence_deg": Field("float", check=lambda x: None if 0 < x < 90 else f"degrees in (0, 90), got {x!r}"),
     # partitioning: frames per partition (= frames per zarr shard of the outputs)
     "block_frames": Field("int", default=256, check=lambda x: None if x > 0 else "a positive integer"),
 }
+
+
+#: Back-projection params that are left out of a stage's params (and fingerprint) when unset.
+ABSENT_UNLESS_SET = ("max_incidence_deg",)
+
+
+def drop_unset(params: dict) -> dict:
+    """``params`` without the :data:`ABSENT_UNLESS_SET` keys that are None (a stage's fingerprint is
+    then the one it had before the setting existed)."""
+    return {k: v for k, v in params.items() if not (k in ABSENT_UNLESS_SET and v is None)}
 
 
 def open_inputs(stage) -> tuple[EpisodeStore, DepthStore]:

@@ -305,7 +305,6 @@ int exaug_splat(const float *uv, const float *depth, const float *colors, int B,
 #define PI_D 0x1.921fb54442d18p+1
 #define PIO2_HI 0x1.921fb544p+0           /* pi/2, its first 33 bits: k * PIO2_HI is exact for |k| < 2^20 */
 #define PIO2_LO 0x1.0b4611a626331p-34     /* pi/2 - PIO2_HI */
-#define COS_MAX_INCIDENCE 0x1.63a1a7e0b738cp-3  /* cos(80 deg): backproject.MAX_INCIDENCE_DEG */
 
 /* atan2(y, x) for y >= 0 (or NaN), branch-free so that it vectorises: atan(y / |x|) reduced to
    |t| < 7/16 around atan(0.5), atan(1), atan(1.5) or pi/2 (hi + lo constants), an odd degree-23
@@ -512,18 +511,20 @@ static int unproject_pixel(const double *c, double u, double v, double *ray) {
 
 /* A source camera's rays (backproject.robot_rays): per pixel of the H x W grid, the robot-frame
    direction of a unit z-depth step, dirs = R (ray / ray_z) in float32 (R, t: the robot-from-
-   optical mount, 12 float64, rows), origin = t in float32, and ok: the pixel has a ray within
-   MAX_INCIDENCE_DEG of the optical axis.  ``owner`` (H*W, or NULL): pixels this lens owns (a dual
-   fisheye's front-lens pixels); the others get no ray.  rays (H*W*3) f64, lens_ok (H*W): the
-   unit optical-frame rays and the camera's own validity (Camera.ray_grid). */
-int exaug_rays(const double *c, const double *Rt, const uint8_t *owner, int H, int W, float *dirs,
+   optical mount, 12 float64, rows), origin = t in float32, and ok: the pixel has a ray with
+   ray_z > cos_max, i.e. within the incidence limit of the optical axis (cos_max: cos of
+   backproject.MAX_INCIDENCE_DEG, a literal, or of a set max_incidence_deg, from the portable cosine).
+   ``owner`` (H*W, or NULL): pixels this lens owns (one lens of a dual fisheye); the others get no
+   ray.  rays (H*W*3) f64, lens_ok (H*W): the unit optical-frame rays and the camera's own validity
+   (Camera.ray_grid). */
+int exaug_rays(const double *c, const double *Rt, const uint8_t *owner, int H, int W, double cos_max, float *dirs,
                float *origin, uint8_t *ok, double *rays, uint8_t *lens_ok) {
     for (int v = 0; v < H; v++) for (int u = 0; u < W; u++) {
         const size_t i = (size_t)v * W + u;
         double *ray = rays + 3 * i;
         int vis = unproject_pixel(c, (double)u, (double)v, ray);
         lens_ok[i] = (uint8_t)vis;
-        vis = vis & (owner == NULL || owner[i] != 0) & (ray[2] > COS_MAX_INCIDENCE);
+        vis = vis & (owner == NULL || owner[i] != 0) & (ray[2] > cos_max);
         const double rz = vis ? ray[2] : 1.0;
         const double zx = ray[0] / rz, zy = ray[1] / rz, zz = ray[2] / rz;
         dirs[3 * i] = (float)((Rt[0] * zx + Rt[1] * zy) + Rt[2] * zz);

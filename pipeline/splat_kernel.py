@@ -130,8 +130,8 @@ def _load(so: Path) -> ctypes.CDLL:
     sigs = {
         # uv depth colors, B N C H W, paper fill maxd minn visr, visf, img valid
         "exaug_splat": [ptr] * 3 + [i32] * 10 + [f32, ptr, ptr],
-        # desc Rt owner, H W, dirs origin ok rays lens_ok
-        "exaug_rays": [ptr] * 3 + [i32] * 2 + [ptr] * 5,
+        # desc Rt owner, H W, cos_max, dirs origin ok rays lens_ok
+        "exaug_rays": [ptr] * 3 + [i32] * 2 + [ctypes.c_double] + [ptr] * 5,
         # depth rgb dirs origin ray_ok, B H W flying, rj ratio, sky, sky_depth, pts col ok
         "exaug_cloud": [ptr] * 5 + [i32] * 4 + [f32, f32, i32, f32] + [ptr] * 3,
         "exaug_lens_keys": [ptr, ptr, i32, i32, ptr, ptr, ptr, ptr],
@@ -240,12 +240,20 @@ _RAYS_MAX = 16
 _RAYS_LOCK = threading.Lock()
 
 
-def _rays(camera, variant: str | None = None):
+def _cos_max(max_incidence_deg: float | None) -> float:
+    """The kernel's incidence limit: backproject's (the cos(80 deg) literal) or its own setting."""
+    from exaug.pipeline.backproject import incidence_cos
+
+    return incidence_cos(max_incidence_deg)
+
+
+def _rays(camera, variant: str | None = None, max_incidence_deg: float | None = None):
     """``_rays_uncached``, cached: the render stage calls the kernel once per batch of frames with
     the same source camera, and its rays cost a tenth of a 16-frame batch's synthesis.  The
     arrays are shared between callers: read them, never write them."""
     parts = [camera] if camera.model != "dual_fisheye" else [camera.lens("front"), camera.lens("rear")]
-    h = hashlib.sha256(repr((variant, camera.model, camera.height, camera.width)).encode())
+    cos_max = _cos_max(max_incidence_deg)
+    h = hashlib.sha256(repr((variant, camera.model, camera.height, camera.width, cos_max.hex())).encode())
     for lens in parts:
         c, T = describe(lens)
         h.update(c.tobytes())
@@ -257,7 +265,7 @@ def _rays(camera, variant: str | None = None):
     with _RAYS_LOCK:
         hit = _RAYS.get(key)
     if hit is None:
-        hit = _rays_uncached(camera, variant)
+        hit = _rays_uncached(camera, variant, cos_max)
         with _RAYS_LOCK:
             _RAYS[key] = hit
             while len(_RAYS) > _RAYS_MAX:
@@ -265,7 +273,7 @@ def _rays(camera, variant: str | None = None):
     return hit
 
 
-def _rays_uncached(camera, variant: str | None = None):
+def _rays_uncached(camera, variant: str | None, cos_max: float):
     lib = _lib(variant)
     H, W = camera.height, camera.width
     dirs = np.empty((H, W, 3), np.float32)
@@ -286,7 +294,7 @@ def _rays_uncached(camera, variant: str | None = None):
         r, lk = np.empty_like(rays), np.empty_like(lens_ok)
         owner = None if own is None else np.ascontiguousarray(own, np.uint8)
         lib.exaug_rays(c.ctypes.data, Rt.ctypes.data, None if owner is None else owner.ctypes.data, H, W,
-                       d.ctypes.data, o.ctypes.data, k.ctypes.data, r.ctypes.data, lk.ctypes.data)
+                       float(cos_max), d.ctypes.data, o.ctypes.data, k.ctypes.data, r.ctypes.data, lk.ctypes.data)
         if own is None:
             dirs, origin, ok, rays, lens_ok = d, o, k, r, lk
         elif i == 0:
@@ -302,12 +310,13 @@ def _rays_uncached(camera, variant: str | None = None):
     return dirs, origin, ok.astype(bool), rays, lens_ok.astype(bool)
 
 
-def rays_cpu(camera, variant: str | None = None):
+def rays_cpu(camera, variant: str | None = None, max_incidence_deg: float | None = None):
     """Kernel version of ``backproject.robot_rays`` for any camera: dirs (H, W, 3) float32 (robot
     frame, per unit z-depth along the pixel's own lens axis), origin (3,) float32 and ok (H, W)
-    bool (a ray within MAX_INCIDENCE_DEG of its lens's axis; a dual fisheye: of either lens), and
-    the camera's own validity (H, W) bool (``Camera.valid_mask``), numpy."""
-    dirs, origin, ok, _rays_f64, lens_ok = _rays(camera, variant)
+    bool (a ray within ``max_incidence_deg``, default backproject.MAX_INCIDENCE_DEG, of its lens's
+    axis; a dual fisheye: of either lens), and the camera's own validity (H, W) bool
+    (``Camera.valid_mask``), numpy."""
+    dirs, origin, ok, _rays_f64, lens_ok = _rays(camera, variant, max_incidence_deg)
     return dirs, origin, ok, lens_ok
 
 
@@ -420,19 +429,19 @@ def lens_keys_cpu(points, ok, lens, variant: str | None = None):
 def synth_cpu(depth, rgb, source, lenses, height: int, width: int, paper: bool, fill: bool, max_fill_distance: int,
               fill_min_neighbours: int, visibility_radius: int = 0, visibility_factor: float = 1.0, *,
               flying: bool = True, rel_jump: float = 0.05, ratio: float = 3.0, sky_depth: float | None = None,
-              variant: str | None = None):
+              max_incidence_deg: float | None = None, variant: str | None = None):
     """The render stage's whole synthesis, one frame at a time while it is in cache: the source
-    camera's rays (:func:`rays_cpu`), the back-projection, then per target lens its projection,
-    the splat and its mask, the lenses summed, rounded and clamped.  depth (B, H, W) float32 [m],
-    rgb (B, H, W, 3) uint8; ``lenses`` [(single-lens ``Camera``, (height, width) bool mask)]
-    (``viewsynth.target_lenses``).  Returns images (B, height, width, 3) uint8 and valid
-    (B, height, width) bool, numpy."""
+    camera's rays (:func:`rays_cpu`, with ``max_incidence_deg``), the back-projection, then per
+    target lens its projection, the splat and its mask, the lenses summed, rounded and clamped.
+    depth (B, H, W) float32 [m], rgb (B, H, W, 3) uint8; ``lenses`` [(single-lens ``Camera``,
+    (height, width) bool mask)] (``viewsynth.target_lenses``).  Returns images (B, height, width,
+    3) uint8 and valid (B, height, width) bool, numpy."""
     lib = _lib(variant)
     depth, rgb = _f32(depth), _u8(rgb)
     B, H, W = depth.shape
     if H * W * 3 >= 1 << 31:
         raise ValueError(f"render kernel: {H}x{W} source pixels per frame is too many")
-    dirs, origin, ray_ok, _ = rays_cpu(source, variant)
+    dirs, origin, ray_ok, _ = rays_cpu(source, variant, max_incidence_deg)
     dirs, origin, ray_ok = _f32(dirs), _f32(origin), _u8(ray_ok)
     h, w = int(height), int(width)
     packed = [describe(lens) for lens, _ in lenses]

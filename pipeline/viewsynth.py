@@ -110,11 +110,12 @@ def render_frames(points, colors, valid, camera, method: str = "paper", fill_hol
 def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bool = True,
                max_fill_distance: int = 8, fill_min_neighbours: int = 2, lenses=None, visibility_radius: int = 3,
                visibility_tol: float = 0.2, *, sky_depth: float | None = None, remove_flying: bool = True,
-               rel_jump: float = 0.05, ratio: float = 3.0, backend: str = "auto"):
+               rel_jump: float = 0.05, ratio: float = 3.0, max_incidence_deg: float | None = None,
+               backend: str = "auto"):
     """The render stage's per-frame work: source depth and image -> target images.
 
-    ``backproject.colored_cloud`` (flying-pixel mask, ``sky_depth``) through the ``source`` camera,
-    then :func:`render_frames` into ``camera``; the same arguments as those two.
+    ``backproject.colored_cloud`` (flying-pixel mask, ``sky_depth``, ``max_incidence_deg``) through
+    the ``source`` camera, then :func:`render_frames` into ``camera``; the same arguments as those two.
 
     Args:
         depth: (B, H, W) z-depth of the source camera [m], tensor (its device is where torch runs).
@@ -149,13 +150,13 @@ def synthesize(depth, rgb, source, camera, method: str = "paper", fill_holes: bo
             return splat_kernel.synth_cpu(
                 d, c, source, lenses, camera.height, camera.width, method == "paper", fill_holes, max_fill_distance,
                 fill_min_neighbours, int(visibility_radius), _vis_factor(visibility_tol), flying=remove_flying,
-                rel_jump=rel_jump, ratio=ratio, sky_depth=sky_depth)
+                rel_jump=rel_jump, ratio=ratio, sky_depth=sky_depth, max_incidence_deg=max_incidence_deg)
         if backend == "kernel":
             raise ValueError(f"backend='kernel': {why}")
     from exaug.pipeline.backproject import colored_cloud
 
     pts, col, ok = colored_cloud(depth, rgb, source, sky_depth=sky_depth, remove_flying=remove_flying,
-                                 rel_jump=rel_jump, ratio=ratio)
+                                 rel_jump=rel_jump, ratio=ratio, max_incidence_deg=max_incidence_deg)
     return render_frames(pts, col, ok, camera, method, fill_holes, max_fill_distance, fill_min_neighbours,
                          lenses=lenses, visibility_radius=visibility_radius, visibility_tol=visibility_tol)
 
@@ -218,14 +219,16 @@ def source_rgb(es, a: int, b: int, size_hw) -> np.ndarray:
 def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, method: str = "paper",
                  max_fill_distance: int = 8, fill_min_neighbours: int = 2, visibility_radius: int = 3,
                  visibility_tol: float = 0.2, sky: bool = True, rel_jump: float = 0.05, ratio: float = 3.0,
-                 batch: int = 16, device: str = "cpu", offsets: np.ndarray | None = None):
+                 batch: int = 16, device: str = "cpu", offsets: np.ndarray | None = None,
+                 max_incidence_deg: float | None = None):
     """Frames [a, b) of episode store ``es`` rendered into ``target`` from depth store ``ds``
     (metres = stored value * ``scale``): the render stage's work on a partition.
 
     Reads the depth once and the images ``batch`` frames at a time, back-projects each episode's
     frames through its own source camera (``ds.backprojection_camera``) and runs :func:`synthesize`
-    (hole filling on; ``sky``: NaN depth inside the lens at ``backproject.SKY_DEPTH``) on
-    ``device``.  Returns images (b - a, h, w, 3) uint8 and valid (b - a, h, w) bool, numpy.
+    (hole filling on; ``sky``: NaN depth inside the lens at ``backproject.SKY_DEPTH``;
+    ``max_incidence_deg``: the back-projection's incidence limit, None its default) on ``device``.
+    Returns images (b - a, h, w, 3) uint8 and valid (b - a, h, w) bool, numpy.
 
     ``offsets`` (b - a, 3) [dx, dy, dyaw]: render frame i from a robot at ``offsets[i]`` in its
     recorded robot frame instead (the off-path views, :func:`offpath_offsets`; one frame a call)."""
@@ -249,7 +252,8 @@ def render_range(es, ds, a: int, b: int, scale: float, target, lenses=None, *, m
                 d = torch.from_numpy(depth).to(device)
                 # on the CPU: back-projection, projection and splat in one compiled pass per frame
                 # (the render kernel; torch's colored_cloud + render_frames elsewhere)
-                kw = dict(sky_depth=SKY_DEPTH if sky else None, rel_jump=rel_jump, ratio=ratio)
+                kw = dict(sky_depth=SKY_DEPTH if sky else None, rel_jump=rel_jump, ratio=ratio,
+                          max_incidence_deg=max_incidence_deg)
                 if offsets is None:
                     im, v = synthesize(d, rgb, cam, target, method, True, max_fill_distance, fill_min_neighbours,
                                        lenses, visibility_radius, visibility_tol, **kw)

@@ -33,6 +33,7 @@ import numpy as np
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
     depth_scale,
+    drop_unset,
     episode_segments,
     frame_partitions,
     open_inputs,
@@ -87,6 +88,10 @@ class CloudStage(Stage):
     version = "3"  # 3: rays from the render kernel, area weights in a fixed order (the same bits on every CPU)
     PARAMS = CLOUD_PARAMS
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.params = drop_unset(self.params)
+
     def _n_frames(self) -> int:
         es = EpisodeStore(self.inputs["episodes"].path)
         return es.n_frames
@@ -113,7 +118,8 @@ class CloudStage(Stage):
                     c1 = min(t, c0 + 64)
                     pts, valid = robot_points(torch.from_numpy(depth[c0 - a:c1 - a]), cam,
                                               rel_jump=self.params["flying_rel_jump"],
-                                              ratio=self.params["flying_ratio"])
+                                              ratio=self.params["flying_ratio"],
+                                              max_incidence_deg=self.params.get("max_incidence_deg"))
                     for p, w in jgeo_cloud(pts, valid, radius, band, self.params["area_max_step"]):
                         pts_all.append(p)
                         w_all.append(w)

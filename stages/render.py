@@ -42,6 +42,7 @@ from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_opt
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
     depth_scale,
+    drop_unset,
     frame_partitions,
     open_inputs,
     partition_range,
@@ -99,6 +100,7 @@ class RenderStage(Stage):
 
     def __init__(self, out, inputs=None, params=None, config=None, label=None, device: str = "cpu"):
         super().__init__(out, inputs, params, config, label)
+        self.params = drop_unset(self.params)
         # Where back-projection, projection and splat run.  Not fingerprinted, like the depth
         # stage's device: a CUDA render is the same shard (the splat is the same bits; the float64
         # projection may round differently in the last bits).
@@ -138,6 +140,7 @@ class RenderStage(Stage):
                                      fill_min_neighbours=p["fill_min_neighbours"],
                                      visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
                                      sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                     max_incidence_deg=p.get("max_incidence_deg"),
                                      batch=p["batch"], device=self.device)
         extra = {}
         off = self.config.get("offpath")
@@ -147,6 +150,7 @@ class RenderStage(Stage):
                                   max_fill_distance=p["max_fill_distance"], fill_min_neighbours=p["fill_min_neighbours"],
                                   visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
                                   sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                  max_incidence_deg=p.get("max_incidence_deg"),
                                   batch=p["batch"], device=self.device, offsets=offsets)
             extra = {"offpath_image": oi, "offpath_valid": ov, "offpath": offsets}
         np.savez(work / "render.npz", image=images, valid=valid, **extra)

@@ -48,13 +48,14 @@ def stages_named(plan, name):
 
 def test_render_params_reach_the_clouds_stage_and_only_the_keys_each_stage_uses(tmp_path):
     run = write_run(tmp_path, "  render: {height_band: [0.1, 0.5], cloud_radius: 3.0, flying_ratio: 4.0, "
-                              "method: nearest}")
+                              "method: nearest, max_incidence_deg: 82.0}")
     plan = build_plan(load_run(run))
     (clouds,) = stages_named(plan, "clouds")
     (render,) = stages_named(plan, "render")
     assert clouds.params["height_band"] == [0.1, 0.5] and clouds.params["cloud_radius"] == 3.0
     # back-projection params reach both stages, so both back-project alike
     assert clouds.params["flying_ratio"] == render.params["flying_ratio"] == 4.0
+    assert clouds.params["max_incidence_deg"] == render.params["max_incidence_deg"] == 82.0
     assert render.params["method"] == "nearest"
     assert "height_band" not in render.params and "method" not in clouds.params
 

@@ -446,6 +446,33 @@ def test_a_dual_fisheye_source_back_projects_both_lenses_each_along_its_own_axis
     assert (x_robot > 0.5).sum() > 50 and (x_robot < -0.5).sum() > 50 and (w > 0).all()
 
 
+@pytest.mark.usefixtures("render_kernel")
+def test_the_incidence_limit_is_a_setting_that_keeps_old_fingerprints_unset_and_agrees_on_both_paths(tmp_path):
+    """params.render.max_incidence_deg: unset, the stages' params (so their fingerprints) are the
+    ones they had before it existed and the limit is 80 deg; set, more of a wide lens's rim gives
+    points, the same ones on torch and the kernel."""
+    from exaug.pipeline import splat_kernel
+    from exaug.pipeline.backproject import MAX_INCIDENCE_DEG, _torch_rays, incidence_cos
+    from exaug.pipeline.manifests import ManifestError
+
+    ep, dp, _ = make_stores(tmp_path)
+    cs, rs = stages(tmp_path, ep, dp, SRC)
+    assert "max_incidence_deg" not in cs.params and "max_incidence_deg" not in rs.params
+    cs85, rs85 = stages(tmp_path, ep, dp, SRC, params={"max_incidence_deg": 85.0})
+    assert cs85.params["max_incidence_deg"] == rs85.params["max_incidence_deg"] == 85.0
+    assert cs85.fingerprint() != cs.fingerprint() and rs85.fingerprint() != rs.fingerprint()
+    with pytest.raises(ManifestError, match="max_incidence_deg"):
+        stages(tmp_path, ep, dp, SRC, params={"max_incidence_deg": 90.0})
+    assert incidence_cos(None) == incidence_cos(MAX_INCIDENCE_DEG)  # the kernel's literal is cos(80 deg)
+    cam = Camera.from_manifest(SYNTH_TARGETS["dual_fisheye"])  # 95 deg lenses
+    n80 = splat_kernel.rays_cpu(cam)[2].sum()
+    k = splat_kernel.rays_cpu(cam, max_incidence_deg=88.0)
+    t = _torch_rays(cam, max_incidence_deg=88.0)
+    assert k[2].sum() > n80 and (t[2].numpy() != k[2]).sum() <= 2
+    both = t[2].numpy() & k[2]
+    assert np.abs(t[0].numpy() - k[0])[both].max() < 1e-4 * np.abs(k[0][both]).max()
+
+
 def test_synthesis_refuses_a_forced_kernel_for_inputs_it_does_not_take():
     from exaug.pipeline.viewsynth import synthesize
 
