@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from exaug.pipeline.render_defaults import FLYING_RATIO, FLYING_REL_JUMP
+from exaug.pipeline.geometry import portable_sincos
+from exaug.pipeline.render_defaults import COS_MAX_INCIDENCE, FLYING_RATIO, FLYING_REL_JUMP
 
 SOURCE = Path(__file__).with_name("splat_kernel.c")
 #: Every flag of every build.  -ffp-contract=off: no fused multiply-add anywhere (the definition's
@@ -132,8 +133,8 @@ def _load(so: Path) -> ctypes.CDLL:
     sigs = {
         # uv depth colors, B N C H W, paper fill maxd minn visr, visf, img valid
         "exaug_splat": [ptr] * 3 + [i32] * 10 + [f32, ptr, ptr],
-        # desc Rt owner, H W, dirs origin ok rays lens_ok
-        "exaug_rays": [ptr] * 3 + [i32] * 2 + [ptr] * 5,
+        # desc Rt owner, H W, cos_max, dirs origin ok rays lens_ok
+        "exaug_rays": [ptr] * 3 + [i32] * 2 + [ctypes.c_double] + [ptr] * 5,
         # depth rgb dirs origin ray_ok, B H W flying, rj ratio, sky, sky_depth, pts col ok
         "exaug_cloud": [ptr] * 5 + [i32] * 4 + [f32, f32, i32, f32] + [ptr] * 3,
         "exaug_lens_keys": [ptr, ptr, i32, i32, ptr, ptr, ptr, ptr],
@@ -242,12 +243,26 @@ _RAYS_MAX = 16
 _RAYS_LOCK = threading.Lock()
 
 
-def _rays(camera, variant: str | None = None):
+def incidence_cos(max_incidence_deg: float | None = None) -> float:
+    """cos of the incidence limit of back-projection, the kernel's ``cos_max`` (and the torch
+    path's, ``backproject._torch_rays``): :data:`~exaug.pipeline.render_defaults.COS_MAX_INCIDENCE`
+    (None, the default ``MAX_INCIDENCE_DEG``), else of ``max_incidence_deg`` (params
+    ``max_incidence_deg``), from the portable cosine: the same bits on every CPU, as the kernel's
+    rays need."""
+    if max_incidence_deg is None:
+        return COS_MAX_INCIDENCE
+    if not 0.0 < float(max_incidence_deg) < 90.0:
+        raise ValueError(f"max_incidence_deg must lie in (0, 90): z-depth has no ray beyond, got {max_incidence_deg}")
+    return portable_sincos(float(max_incidence_deg) * (np.pi / 180.0))[1]
+
+
+def _rays(camera, variant: str | None = None, max_incidence_deg: float | None = None):
     """``_rays_uncached``, cached: the render stage calls the kernel once per batch of frames with
     the same source camera, and its rays cost a tenth of a 16-frame batch's synthesis.  The
     arrays are shared between callers: read them, never write them."""
     parts = [camera] if camera.model != "dual_fisheye" else [camera.lens("front"), camera.lens("rear")]
-    h = hashlib.sha256(repr((variant, camera.model, camera.height, camera.width)).encode())
+    cos_max = incidence_cos(max_incidence_deg)
+    h = hashlib.sha256(repr((variant, camera.model, camera.height, camera.width, cos_max.hex())).encode())
     for lens in parts:
         c, T = describe(lens)
         h.update(c.tobytes())
@@ -259,7 +274,7 @@ def _rays(camera, variant: str | None = None):
     with _RAYS_LOCK:
         hit = _RAYS.get(key)
     if hit is None:
-        hit = _rays_uncached(camera, variant)
+        hit = _rays_uncached(camera, variant, cos_max)
         with _RAYS_LOCK:
             _RAYS[key] = hit
             while len(_RAYS) > _RAYS_MAX:
@@ -267,7 +282,7 @@ def _rays(camera, variant: str | None = None):
     return hit
 
 
-def _rays_uncached(camera, variant: str | None = None):
+def _rays_uncached(camera, variant: str | None, cos_max: float):
     lib = _lib(variant)
     H, W = camera.height, camera.width
     dirs = np.empty((H, W, 3), np.float32)
@@ -278,7 +293,8 @@ def _rays_uncached(camera, variant: str | None = None):
     parts = [(camera, None)]
     if camera.model == "dual_fisheye":
         front = camera.front_pixels()
-        # the front lens's pixels back-project (its z-depth); the rear lens's only for the mask
+        # each lens's own pixels back-project, each pixel's z-depth along its own lens's axis
+        # (Camera.lens_sign); both lenses share the optical centre, so one origin serves both
         parts = [(camera.lens("front"), front), (camera.lens("rear"), ~front)]
     for i, (lens, own) in enumerate(parts):
         c, _ = describe(lens)
@@ -287,25 +303,29 @@ def _rays_uncached(camera, variant: str | None = None):
         r, lk = np.empty_like(rays), np.empty_like(lens_ok)
         owner = None if own is None else np.ascontiguousarray(own, np.uint8)
         lib.exaug_rays(c.ctypes.data, Rt.ctypes.data, None if owner is None else owner.ctypes.data, H, W,
-                       d.ctypes.data, o.ctypes.data, k.ctypes.data, r.ctypes.data, lk.ctypes.data)
+                       float(cos_max), d.ctypes.data, o.ctypes.data, k.ctypes.data, r.ctypes.data, lk.ctypes.data)
         if own is None:
             dirs, origin, ok, rays, lens_ok = d, o, k, r, lk
         elif i == 0:
             dirs, origin, ok = d, o, k
             rays[own], lens_ok[own] = r[own], lk[own]
         else:
-            # the rear lens's rays in the dual camera's optical frame: turned by pi about y (_RY180)
-            # and its roll; Camera.unproject gives them, the kernel needs only its validity
+            if not np.array_equal(o, origin):  # Camera.lens keeps the mount's translation exactly
+                raise ValueError(f"{camera.name}: the lenses of a dual fisheye must share the optical centre")
+            dirs[own], ok[own] = d[own], k[own]
+            # the rear lens's unit rays in the dual camera's optical frame are turned by pi about y
+            # (_RY180) and its roll; Camera.unproject gives them, the kernel needs only its validity
             lens_ok[own] = lk[own]
     return dirs, origin, ok.astype(bool), rays, lens_ok.astype(bool)
 
 
-def rays_cpu(camera, variant: str | None = None):
+def rays_cpu(camera, variant: str | None = None, max_incidence_deg: float | None = None):
     """Kernel version of ``backproject.robot_rays`` for any camera: dirs (H, W, 3) float32 (robot
-    frame, per unit z-depth), origin (3,) float32 and ok (H, W) bool (a ray within
-    MAX_INCIDENCE_DEG of the axis; a dual fisheye's front lens only), and the camera's own
-    validity (H, W) bool (``Camera.valid_mask``), numpy."""
-    dirs, origin, ok, _rays_f64, lens_ok = _rays(camera, variant)
+    frame, per unit z-depth along the pixel's own lens axis), origin (3,) float32 and ok (H, W)
+    bool (a ray within ``max_incidence_deg``, default render_defaults.MAX_INCIDENCE_DEG, of its lens's
+    axis; a dual fisheye: of either lens), and the camera's own validity (H, W) bool
+    (``Camera.valid_mask``), numpy."""
+    dirs, origin, ok, _rays_f64, lens_ok = _rays(camera, variant, max_incidence_deg)
     return dirs, origin, ok, lens_ok
 
 
@@ -418,19 +438,19 @@ def lens_keys_cpu(points, ok, lens, variant: str | None = None):
 def synth_cpu(depth, rgb, source, lenses, height: int, width: int, paper: bool, fill: bool, max_fill_distance: int,
               fill_min_neighbours: int, visibility_radius: int = 0, visibility_factor: float = 1.0, *,
               flying: bool = True, rel_jump: float = FLYING_REL_JUMP, ratio: float = FLYING_RATIO, sky_depth: float | None = None,
-              variant: str | None = None):
+              max_incidence_deg: float | None = None, variant: str | None = None):
     """The render stage's whole synthesis, one frame at a time while it is in cache: the source
-    camera's rays (:func:`rays_cpu`), the back-projection, then per target lens its projection,
-    the splat and its mask, the lenses summed, rounded and clamped.  depth (B, H, W) float32 [m],
-    rgb (B, H, W, 3) uint8; ``lenses`` [(single-lens ``Camera``, (height, width) bool mask)]
-    (``viewsynth.target_lenses``).  Returns images (B, height, width, 3) uint8 and valid
-    (B, height, width) bool, numpy."""
+    camera's rays (:func:`rays_cpu`, with ``max_incidence_deg``), the back-projection, then per
+    target lens its projection, the splat and its mask, the lenses summed, rounded and clamped.
+    depth (B, H, W) float32 [m], rgb (B, H, W, 3) uint8; ``lenses`` [(single-lens ``Camera``,
+    (height, width) bool mask)] (``viewsynth.target_lenses``).  Returns images (B, height, width,
+    3) uint8 and valid (B, height, width) bool, numpy."""
     lib = _lib(variant)
     depth, rgb = _f32(depth), _u8(rgb)
     B, H, W = depth.shape
     if H * W * 3 >= 1 << 31:
         raise ValueError(f"render kernel: {H}x{W} source pixels per frame is too many")
-    dirs, origin, ray_ok, _ = rays_cpu(source, variant)
+    dirs, origin, ray_ok, _ = rays_cpu(source, variant, max_incidence_deg)
     dirs, origin, ray_ok = _f32(dirs), _f32(origin), _u8(ray_ok)
     h, w = int(height), int(width)
     packed = [describe(lens) for lens, _ in lenses]

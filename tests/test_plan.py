@@ -49,13 +49,14 @@ def stages_named(plan, name):
 
 def test_render_params_reach_the_clouds_stage_and_only_the_keys_each_stage_uses(tmp_path):
     run = write_run(tmp_path, "  render: {height_band: [0.1, 0.5], cloud_radius: 3.0, flying_ratio: 4.0, "
-                              "method: nearest}")
+                              "method: nearest, max_incidence_deg: 82.0}")
     plan = build_plan(load_run_manifest(run))
     (clouds,) = stages_named(plan, "clouds")
     (render,) = stages_named(plan, "render")
     assert clouds.params["height_band"] == [0.1, 0.5] and clouds.params["cloud_radius"] == 3.0
     # back-projection params reach both stages, so both back-project alike
     assert clouds.params["flying_ratio"] == render.params["flying_ratio"] == 4.0
+    assert clouds.params["max_incidence_deg"] == render.params["max_incidence_deg"] == 82.0
     assert render.params["method"] == "nearest"
     assert "height_band" not in render.params and "method" not in clouds.params
 
@@ -274,3 +275,26 @@ def test_exaug_train_on_a_run_manifest_trains_its_first_target_cameras_shards(tm
     cfg = load_train_config(run_file)
     assert [s["path"] for s in cfg["shards"]] == [str(shard_path(run.out, "realsense_d435i", "recon"))]
     assert cfg["out"] == str(train_path(run.out, "quick")) and cfg["steps"] == 3
+
+
+@pytest.mark.parametrize("run_lens, want", [(None, "both"), ("front", "front"), ("rear", "rear")])
+def test_a_runs_lens_sets_every_gs_datasets_lens_and_no_other_datasets_config(tmp_path, run_lens, want):
+    """The embedded GS keeps both lenses; a run's ``lens`` (the front-lens ablation) replaces it for
+    the GS ingest only: the other datasets' stages keep their fingerprints."""
+    write_recon_dataset(tmp_path / "m")
+    run = tmp_path / "m" / "run.yaml"
+    run.write_text(f"""\
+out: ../out
+datasets: [recon.yaml, {MANIFESTS}/datasets/gs_synth.yaml]
+target_cameras: [{MANIFESTS}/cameras/vizbot_spherical.yaml]
+{f"lens: {run_lens}" if run_lens else ""}
+""")
+    plan = build_plan(load_run_manifest(run))
+    ingests = {st.config["name"]: st for st in stages_named(plan, "ingest")}
+    assert ingests["gs"].config["options"]["lens"] == want
+    base = {st.config["name"]: st for st in stages_named(build_plan(load_run_manifest(write_run(tmp_path / "base"))),
+                                                          "ingest")}
+    assert ingests["recon"].config == base["recon"].config
+    with pytest.raises(ManifestError, match="lens"):
+        run.write_text(run.read_text().replace(f"lens: {run_lens}" if run_lens else "out:", "lens: left\nout:"))
+        load_run_manifest(run)
