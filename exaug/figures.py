@@ -45,6 +45,7 @@ HEADLINE: list[tuple[str, str, str, str]] = [
     (r"render\.shard_(.+)_image_bytes_per_frame", "shard bytes per frame, images + masks", "bytes", ""),
     (r"render\.shard_(.+)_cloud_bytes_per_frame", "shard bytes per frame, J_geo clouds", "bytes", ""),
     (r"render\.shard_(.+)_random_read_fps", "shard random access (image + mask + cloud)", "frames/s", ""),
+    (r"render\.shard_(.+)_lens_coverage", "shard coverage: its renders' share of the camera's lens pixels", "share", ""),
     ("trainer.reader_samples_per_s", "trainer reader (its own shard-file reader)", "samples/s", ">= 500"),
     ("trainer.reader_cached_samples_per_s", "trainer reader, images cached", "samples/s", ""),
     ("trainer.train_steps_per_s", "policy training", "steps/s", ""),

@@ -21,3 +21,13 @@ VISIBILITY_TOL = 0.2
 #: other side.
 FLYING_REL_JUMP = 0.05
 FLYING_RATIO = 3.0
+#: Back-projection's incidence limit [deg]: rays further off their lens's axis give no point.  A
+#: z-depth d at incidence theta is the range d / cos(theta): near 90 deg a depth value resampled
+#: from a neighbouring pixel (the working-size images are resized from the raw frames) lands the
+#: point far from where it was; seen on the 183-deg GS lens as points inside the robot's own body.
+#: At 80 deg the range amplifies z-depth errors 5.8x; beyond, clouds were unusable.  Unlike the
+#: numbers above it is not in a stage's params unless a run sets ``max_incidence_deg``
+#: (``depth_inputs.drop_unset``): changing it here must bump the clouds and render stages' versions.
+MAX_INCIDENCE_DEG = 80.0
+#: cos(MAX_INCIDENCE_DEG), the literal the render kernel is handed (splat_kernel.c's exaug_rays).
+COS_MAX_INCIDENCE = float.fromhex("0x1.63a1a7e0b738cp-3")

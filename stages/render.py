@@ -39,6 +39,7 @@ from exaug.pipeline.cameras import Camera
 from exaug.pipeline.depth_inputs import (
     BACKPROJECT_PARAMS,
     depth_scale,
+    drop_unset,
     frame_partitions,
     open_inputs,
     partition_range,
@@ -103,6 +104,7 @@ class RenderStage(Stage):
 
     def __init__(self, out, inputs=None, params=None, config=None, label=None, device: str = "cpu"):
         super().__init__(out, inputs, params, config, label)
+        self.params = drop_unset(self.params)
         # Where back-projection, projection and splat run.  Not fingerprinted, like the depth
         # stage's device: a CUDA render is the same shard (the splat is the same bits; the float64
         # projection may round differently in the last bits).
@@ -138,6 +140,7 @@ class RenderStage(Stage):
                                      fill_min_neighbours=p["fill_min_neighbours"],
                                      visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
                                      sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                     max_incidence_deg=p.get("max_incidence_deg"),
                                      batch=p["batch"], device=self.device)
         extra = {}
         off = self.config.get("offpath")
@@ -147,6 +150,7 @@ class RenderStage(Stage):
                                   max_fill_distance=p["max_fill_distance"], fill_min_neighbours=p["fill_min_neighbours"],
                                   visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
                                   sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
+                                  max_incidence_deg=p.get("max_incidence_deg"),
                                   batch=p["batch"], device=self.device, offsets=offsets)
             extra = {"offpath_image": oi, "offpath_valid": ov, "offpath": offsets}
         np.savez(work / "render.npz", image=images, valid=valid, **extra)
@@ -227,16 +231,32 @@ def _dir_bytes(p: Path) -> int:
     return sum(f.stat().st_size for f in Path(p).rglob("*") if f.is_file()) if Path(p).exists() else 0
 
 
+def shard_coverage(path) -> dict:
+    """How much of its camera a shard's renders fill, over all its frames: ``coverage`` (the
+    share of the image's pixels that received colour), ``lens_pixels`` (the share inside the
+    camera's lens, the most a render can fill: a true view's coverage) and ``lens_coverage``
+    (coverage / lens_pixels)."""
+    sh = ShardStore(path)
+    filled, n = 0, sh.n_frames
+    for a in range(0, n, 256):
+        filled += int(np.count_nonzero(sh.read_frames("valid", a, min(n, a + 256))))
+    h, w = sh.data["valid"].shape[1:]
+    cov = filled / max(1, n * h * w)
+    lens = float(np.mean(Camera.from_manifest(sh.attrs["camera"]).valid_mask().numpy()))
+    return {"coverage": cov, "lens_pixels": lens, "lens_coverage": cov / lens if lens else 0.0}
+
+
 def shard_figures(path, reads: int = 200, seed: int = 0) -> dict:
-    """Bytes per frame of a shard store (images + masks, clouds) and its random-access
-    read rate (frames/s: one image, mask and J_geo cloud per read, fresh store handle)."""
+    """Bytes per frame of a shard store (images + masks, clouds), its random-access read rate
+    (frames/s: one image, mask and J_geo cloud per read, fresh store handle) and its coverage
+    (:func:`shard_coverage`)."""
     path = Path(path)
     sh = ShardStore(path)
     n = max(1, sh.n_frames)
     out = {"frames": sh.n_frames,
            "image_bytes_per_frame": (_dir_bytes(path / "data" / "image") + _dir_bytes(path / "data" / "valid")) / n,
            "cloud_bytes_per_frame": _dir_bytes(path / "clouds") / n,
-           "cloud_points_per_frame": float(sh.cloud_offsets[-1]) / n}
+           "cloud_points_per_frame": float(sh.cloud_offsets[-1]) / n, **shard_coverage(path)}
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, sh.n_frames, reads)
     sh = ShardStore(path)
@@ -250,18 +270,19 @@ def shard_figures(path, reads: int = 200, seed: int = 0) -> dict:
 
 
 def bench(run_out: str | Path = "out/demo") -> dict:
-    """Per shard of a finished run: bytes per frame (images vs clouds) and random-access read rate.
+    """Per shard of a finished run: bytes per frame (images vs clouds), random-access read rate and
+    coverage (the share of the camera's pixels its renders fill, and of its lens's pixels).
     (The per-frame synthesis rate is pipeline.viewsynth.bench; the fidelity table stages.fidelity.bench.)"""
     out = {}
     shards = sorted(p for p in (Path(run_out) / SHARDS_DIR).glob("*/*.zarr") if (p / "_stage.json").is_file())
     for p in shards:
         f = shard_figures(p)
         key = f"shard_{p.parent.name}_{p.stem}"
-        for k in ("image_bytes_per_frame", "cloud_bytes_per_frame", "random_read_fps"):
+        for k in ("image_bytes_per_frame", "cloud_bytes_per_frame", "random_read_fps", "coverage", "lens_coverage"):
             out[f"{key}_{k}"] = f[k]
     if not shards:
         out["shards_skipped"] = f"no finished shards under {Path(run_out) / SHARDS_DIR}"
     return out
 
 
-__all__ = ["RenderStage", "bench", "shard_figures"]
+__all__ = ["RenderStage", "bench", "shard_coverage", "shard_figures"]

@@ -22,7 +22,7 @@ from exaug.pipeline.runner import Input, run_stage
 from exaug.pipeline.schemas import jgeo_reach
 from exaug.pipeline.stores import DEPTH_SCHEMA, EPISODES_SCHEMA, CloudStore, ShardStore, StoreWriter
 from exaug.stages.clouds import CLOUD_PARAMS, CloudStage
-from exaug.stages.render import RenderStage
+from exaug.stages.render import RenderStage, shard_coverage
 
 H, W = 24, 40
 SRC = validate_camera({"model": "pinhole", "width": W, "height": H, "fx": 20.0, "fy": 20.0, "cx": 19.5,
@@ -42,7 +42,10 @@ def scene_depth(n: int) -> np.ndarray:
     return d
 
 
-def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2), depth=None):
+def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2), camera: dict = SRC, depth=None):
+    """Episode and depth stores of ``n`` random-colour frames seen by ``camera`` (default SRC, with
+    :func:`scene_depth`; another camera needs its ``depth`` (n, h, w))."""
+    H, W = camera["height"], camera["width"]
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
     ends = np.cumsum(episodes).astype(np.int64)
@@ -51,7 +54,7 @@ def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2), dep
     w = StoreWriter(ep, EPISODES_SCHEMA, attrs={
         "dataset": "toy", "format": "gnm", "rate": 4.0, "robot": {"name": "r", "radius": 0.3, "v_max": 0.5,
                                                                   "w_max": 1.0},
-        "camera": SRC, "working_size": [W, H], "pair_window": 12,
+        "camera": camera, "working_size": [W, H], "pair_window": 12,
         "episodes": [{"source": f"e{i}", "split": "train", "truth_id": None, "first_source_frame": 0}
                      for i in range(len(episodes))], "truth": None})
     w.appender("data/rgb", (n, H, W, 3), np.uint8).append(rgb)
@@ -66,7 +69,7 @@ def make_stores(tmp: Path, n: int = 6, metric: bool = True, episodes=(4, 2), dep
     _finish(ep)
     dp = tmp / "depth.zarr"
     w = StoreWriter(dp, DEPTH_SCHEMA, attrs={"estimator": "gt", "metric": metric, "scale_source": "test",
-                                             "camera": SRC, "episodes_fingerprint": "x"})
+                                             "camera": camera, "episodes_fingerprint": "x"})
     w.appender("data/depth", (n, H, W), np.float16).append(scene_depth(n) if depth is None else depth)
     w.write("meta/episode_ends", ends)
     w.close()
@@ -79,7 +82,8 @@ def stages(tmp, ep, dp, camera: dict, params=None, name="shard.zarr"):
     params = params or {}
     cloud_params = {k: v for k, v in params.items() if k in CLOUD_PARAMS}
     cs = CloudStage(tmp / "clouds.zarr", inputs=dict(inputs), params=cloud_params)
-    rs = RenderStage(tmp / name, inputs={**inputs, "clouds": Input(cs.out, producer=cs)}, params=params or {},
+    rs = RenderStage(tmp / name, inputs={**inputs, "clouds": Input(cs.out, producer=cs)},
+                     params={k: v for k, v in params.items() if k in RenderStage.PARAMS},
                      config={"camera": camera, "camera_name": camera["name"]})
     return cs, rs
 
@@ -151,6 +155,7 @@ def test_identity_render_reproduces_the_source(tmp_path):
         assert val.all()
         # Projection round-off is far below the 1/256 px grid of the splat: exact for both.
         assert np.array_equal(img, rgb), method
+        assert shard_coverage(rs.out) == {"coverage": 1.0, "lens_pixels": 1.0, "lens_coverage": 1.0}
 
 
 def test_shard_round_trip(tmp_path):
@@ -182,6 +187,36 @@ def test_shard_round_trip(tmp_path):
     assert a["pair_window"] == r["pair_window"] == 12 and r["v_max"] >= 0.5 and r["max_robot_radius"] == 1.0
     assert a["cloud_radius"] == pytest.approx(12 * r["v_max"] / 4.0 + 1.0)
     assert out.report["counts"]["frames_out"] == n
+
+
+#: Two 24x24 upright lenses side by side (GS lens: both, at a test's size), on a robot.
+DUAL_SRC = validate_camera({"model": "dual_fisheye", "width": 48, "height": 24, "fx": 8.5, "fy": 8.5, "cx": 11.5,
+                            "cy": 11.5, "cx_rear": 35.5, "cy_rear": 11.5, "lens_roll": 0.0, "lens_roll_rear": 0.0,
+                            "max_theta": 1.658, "lens_radius": 14.0, "name": "dual_src",
+                            "mount": {"xyz": [0.0, 0.0, 0.46], "rpy": [0.0, 0.0, 0.0]}})
+
+
+def test_a_two_lens_source_fills_both_lenses_of_a_spherical_target_and_its_clouds_hold_both(tmp_path):
+    """GS with both lenses into the Vizbot's spherical camera: the rear lens of the target is filled
+    from the source's rear lens (it was empty with the front lens alone), and each frame's J_geo
+    cloud holds points ahead of the robot and behind it."""
+    n = 4
+    depth = np.full((n, 24, 48), 1.5, np.float32)  # within the J_geo cloud radius (2.5 m here)
+    target = validate_camera(dict(DUAL_SRC, name="sphere", mount={"xyz": [0.1, 0.0, 0.55], "rpy": [0.0, 0.0, 0.0]}))
+    ep, dp, rgb = make_stores(tmp_path, n=n, episodes=(n,), camera=DUAL_SRC, depth=depth)
+    cs, rs = stages(tmp_path, ep, dp, target, params={"height_band": [-10.0, 10.0]})
+    run_stage(cs, progress=False)
+    run_stage(rs, progress=False)
+    sh = ShardStore(rs.out)
+    valid = np.asarray(sh.data["valid"][:])
+    lens = Camera.from_manifest(target).valid_mask().numpy()
+    for half in (slice(0, 24), slice(24, 48)):  # both lenses of the target, each mostly filled
+        assert valid[:, :, half].sum() > 0.6 * n * lens[:, half].sum()
+    cov = shard_coverage(rs.out)
+    assert cov["lens_pixels"] == pytest.approx(lens.mean()) and cov["lens_coverage"] > 0.6
+    for i in range(n):
+        p, _w = sh.cloud(i)
+        assert (p[:, 0] > 0.5).sum() > 20 and (p[:, 0] < -0.5).sum() > 20
 
 
 def test_render_refuses_non_metric_depth(tmp_path):
@@ -435,6 +470,76 @@ def test_torch_back_projection_and_projection_agree_with_the_kernel_within_toler
             assert float((uv - uv2)[both].abs().max()) <= splat_kernel.TORCH_UV_TOLERANCE_PX, name
             assert float(((key - key2) / key2)[both].abs().max()) < 1e-6, name
     assert n_seen > 1000
+
+
+@pytest.mark.usefixtures("render_kernel")
+@pytest.mark.parametrize("name", list(SYNTH_TARGETS))
+def test_every_camera_model_as_a_source_has_the_same_rays_on_torch_and_the_kernel(name):
+    from exaug.pipeline import splat_kernel
+    from exaug.pipeline.backproject import _torch_rays
+
+    src = Camera.from_manifest(SYNTH_TARGETS[name])
+    kd, ko, kok, klens = splat_kernel.rays_cpu(src)
+    td, to, tok, tsky = _torch_rays(src)
+    assert kok.mean() > 0.3, name
+    # a ray's validity may differ only where it is at the edge of the incidence limit
+    assert (tok.numpy() != kok).sum() <= 2 and (tsky.numpy() != (kok & klens)).sum() <= 2, name
+    both = tok.numpy() & kok
+    assert np.abs(td.numpy() - kd)[both].max() < 1e-5 * max(1.0, float(np.abs(kd[both]).max())), name
+    assert np.array_equal(to.numpy(), ko), name
+
+
+@pytest.mark.usefixtures("render_kernel")
+def test_a_dual_fisheye_source_back_projects_both_lenses_each_along_its_own_axis():
+    """GS with both lenses: every pixel within MAX_INCIDENCE_DEG of its own lens's axis gives a
+    point, z-depth along that axis (the rear lens's: -z of the camera), and the point lands back
+    on its pixel; no pixel of one lens gives a point the other lens owns."""
+    from exaug.pipeline.backproject import COS_MAX_INCIDENCE, jgeo_cloud, robot_points
+
+    cam = Camera.from_manifest(SYNTH_TARGETS["dual_fisheye"])
+    depth = torch.full((1, cam.height, cam.width), 2.0)
+    pts, valid = robot_points(depth, cam, remove_flying=False)
+    front = torch.from_numpy(cam.front_pixels())
+    rays, lens_ok = cam.ray_grid()
+    along = rays[..., 2] * cam.lens_sign()
+    assert torch.equal(valid[0], lens_ok & (along > COS_MAX_INCIDENCE))
+    assert valid[0][front].sum() > 100 and valid[0][~front].sum() == valid[0][front].sum()  # mirror images
+    opt = (cam.optical_from_robot[:3, :3].float() @ pts[0][valid[0]].T).T + cam.optical_from_robot[:3, 3].float()
+    z_expected = torch.where(front[valid[0]], 2.0, -2.0)
+    assert torch.allclose(opt[:, 2], z_expected, atol=1e-5)
+    uv, ok = cam.project_robot(pts[0][valid[0]].double())
+    assert ok.all() and (uv - cam.pixel_grid()[valid[0]]).abs().max() < 1e-3
+    # the J_geo cloud holds both lenses' points: ahead of the robot and behind it
+    (p, w), = jgeo_cloud(pts, valid, 10.0, band=(-10.0, 10.0))
+    x_robot = p[:, 0] - float(cam.mount[0, 3])
+    assert (x_robot > 0.5).sum() > 50 and (x_robot < -0.5).sum() > 50 and (w > 0).all()
+
+
+@pytest.mark.usefixtures("render_kernel")
+def test_the_incidence_limit_is_a_setting_that_keeps_old_fingerprints_unset_and_agrees_on_both_paths(tmp_path):
+    """params.render.max_incidence_deg: unset, the stages' params (so their fingerprints) are the
+    ones they had before it existed and the limit is 80 deg; set, more of a wide lens's rim gives
+    points, the same ones on torch and the kernel."""
+    from exaug.pipeline import splat_kernel
+    from exaug.pipeline.backproject import MAX_INCIDENCE_DEG, _torch_rays, incidence_cos
+    from exaug.pipeline.manifests import ManifestError
+
+    ep, dp, _ = make_stores(tmp_path)
+    cs, rs = stages(tmp_path, ep, dp, SRC)
+    assert "max_incidence_deg" not in cs.params and "max_incidence_deg" not in rs.params
+    cs85, rs85 = stages(tmp_path, ep, dp, SRC, params={"max_incidence_deg": 85.0})
+    assert cs85.params["max_incidence_deg"] == rs85.params["max_incidence_deg"] == 85.0
+    assert cs85.fingerprint() != cs.fingerprint() and rs85.fingerprint() != rs.fingerprint()
+    with pytest.raises(ManifestError, match="max_incidence_deg"):
+        stages(tmp_path, ep, dp, SRC, params={"max_incidence_deg": 90.0})
+    assert incidence_cos(None) == incidence_cos(MAX_INCIDENCE_DEG)  # the kernel's literal is cos(80 deg)
+    cam = Camera.from_manifest(SYNTH_TARGETS["dual_fisheye"])  # 95 deg lenses
+    n80 = splat_kernel.rays_cpu(cam)[2].sum()
+    k = splat_kernel.rays_cpu(cam, max_incidence_deg=88.0)
+    t = _torch_rays(cam, max_incidence_deg=88.0)
+    assert k[2].sum() > n80 and (t[2].numpy() != k[2]).sum() <= 2
+    both = t[2].numpy() & k[2]
+    assert np.abs(t[0].numpy() - k[0])[both].max() < 1e-4 * np.abs(k[0][both]).max()
 
 
 def test_synthesis_refuses_a_forced_kernel_for_inputs_it_does_not_take():
