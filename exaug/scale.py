@@ -5,7 +5,9 @@ first where a dataset is synthetic, not measured) once per worker count into its
 ``OUT/workers-N/``, and reads what each stage's ``_stage.json`` recorded:
 
 - ``partitions_s``: seconds of partition work summed over the workers (the compute a frame costs);
-- ``finalize_s``: the serial assembly in the driver (every stage's finalize runs there);
+- ``finalize_s`` + ``publish_s``: the driver's serial time (every stage's finalize runs there, then
+  the file manifest and the report); partitions that cover whole zarr shards encode them themselves,
+  so what is left there is linking their files, the partly covered shards, the small arrays, metadata;
 - ``total_s``: the stage's wall time with N workers;
 - ``file_manifest.bytes``: what its output store holds.
 
@@ -51,7 +53,9 @@ def stage_row(report: dict) -> dict:
         "camera": (report.get("config") or {}).get("camera_name") if report.get("stage") == "render" else None,
         "frames": int(counts.get("frames_out") or counts.get("frames_in") or 0),
         "partitions": int(report.get("partitions") or 0),
-        "partitions_s": float(t.get("partitions_s") or 0.0), "finalize_s": float(t.get("finalize_s") or 0.0),
+        "partitions_s": float(t.get("partitions_s") or 0.0),
+        # serial in the driver: finalize, then the file manifest (publish_s; absent in older reports)
+        "finalize_s": float(t.get("finalize_s") or 0.0) + float(t.get("publish_s") or 0.0),
         "total_s": float(t.get("total_s") or 0.0),
         "bytes": int((report.get("file_manifest") or {}).get("bytes") or 0),
     }
@@ -140,7 +144,7 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
     top = ns[-1] if ns else 1
     lines = [f"Measured on {meta['cpu']} ({meta['executor']} executor), {meta['measured_frames']} frames of "
              f"{meta['manifest']}, device {meta['device']}; work per frame at {top} worker(s).", "",
-             "| stage | frames | partitions | work ms/frame | finalize ms/frame | "
+             "| stage | frames | partitions | work ms/frame | driver ms/frame (serial: finalize + manifest) | "
              + " | ".join(f"wall ms/frame, {n} worker{'s' if n > 1 else ''}" for n in ns)
              + f" | efficiency at {top} | KiB/frame |",
              "|---" * (6 + len(ns)) + "|"]
@@ -153,9 +157,13 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
     cams = [r["stage"] for r in summary if r["stage"].startswith("render")]
     lines += ["", f"Extrapolated to {ex['frames']:,} frames ({', '.join(f'{k} {v:,}' for k, v in meta['corpus'].items())})"
               f" x {len(cams)} camera(s), {ex['cores_per_machine']} cores per machine:", "",
-              "| machines | partitions (h) | finalize, serial (h) | total (h) |", "|---|---|---|---|"]
+              "| machines | partitions (h) | driver, serial (h) | total (h) | serial share | parallel efficiency |",
+              "|---|---|---|---|---|---|"]
+    one = ex["hours"].get(1, ex["hours"].get("1"))
     for m, h in ex["hours"].items():
-        lines.append(f"| {m} | {h['partitions_h']:.1f} | {h['finalize_h']:.1f} | {h['total_h']:.1f} |")
+        eff = f"{one['total_h'] / (int(m) * h['total_h']):.2f}" if one and h["total_h"] else "–"
+        share = f"{h['finalize_h'] / h['total_h']:.2f}" if h["total_h"] else "–"
+        lines.append(f"| {m} | {h['partitions_h']:.2f} | {h['finalize_h']:.2f} | {h['total_h']:.2f} | {share} | {eff} |")
     lines += ["", f"Stores: {ex['bytes'] / 1e9:.0f} GB in all ("
               + ", ".join(f"{k} {v / 1e9:.0f} GB" for k, v in ex["per_stage_bytes"].items()) + ")."]
     return "\n".join(lines) + "\n"

@@ -101,6 +101,11 @@ def _hash_file(path: Path, fsync: bool = False) -> tuple[int, str]:
     return size, h.hexdigest()
 
 
+def hash_file(path: str | Path, fsync: bool = False) -> tuple[int, str]:
+    """(size, sha256 hex) of the regular file ``path``; ``fsync`` flushes it to disk first."""
+    return _hash_file(Path(path), fsync=fsync)
+
+
 def load_manifest(root: str | Path) -> dict | None:
     """The ``files`` table of ``root``'s manifest, or None when it has none (or an unreadable one)."""
     body = read_regular(Path(root) / FILES_MANIFEST)
@@ -119,7 +124,7 @@ def manifest_digest(root: str | Path) -> str | None:
     return hashlib.sha256(body).hexdigest() if body is not None else None
 
 
-def write_manifest(root: str | Path, fsync: bool = False, reuse: bool = False) -> dict:
+def write_manifest(root: str | Path, fsync: bool = False, reuse: bool = False, known: dict | None = None) -> dict:
     """Record every file under ``root``: size and sha256.  Returns ``{"files": n, "bytes": total,
     "sha256": the manifest's own digest}``, which the runner records in ``_stage.json`` (so an edited
     or swapped ``_files.json`` fails ``exaug verify``).
@@ -128,9 +133,13 @@ def write_manifest(root: str | Path, fsync: bool = False, reuse: bool = False) -
     size (the runner completes the manifest ``StoreWriter.close`` wrote without hashing the
     store twice); a recorded file that has gone raises :class:`StoreError`, so an output
     that lost a file between its writer and its publication is never published.
+
+    ``known``: {REL: {"size", "sha256"}} of files hashed where they were written (a partition's
+    shard files, a copied store's files), taken when the file has that size.
     """
     root = Path(root)
     old = (load_manifest(root) or {}) if reuse else {}
+    given = dict(known or {})
     names = _walk(root)
     gone = sorted(set(old) - set(names))
     if gone:
@@ -139,8 +148,9 @@ def write_manifest(root: str | Path, fsync: bool = False, reuse: bool = False) -
     total = 0
     for rel in names:
         p = root / rel
-        ent = old.get(rel)
+        ent = old.get(rel) or given.get(rel)
         if ent is not None and p.stat().st_size == ent["size"]:
+            ent = {"size": int(ent["size"]), "sha256": ent["sha256"]}
             files[rel] = ent
             if fsync:
                 _fsync(p)
@@ -367,4 +377,4 @@ def verify_cmd(stores):
 
 
 __all__ = ["FILES_MANIFEST", "binding_problems", "check_files", "intact", "load_manifest", "manifest_digest",
-           "problems", "read_regular", "verify_cmd", "write_manifest"]
+           "hash_file", "problems", "read_regular", "verify_cmd", "write_manifest"]

@@ -15,7 +15,9 @@ work folder.  The runner does the rest:
   is written.  A kill at any moment loses at most the partitions in flight.
 * **Finalize** assembles the parts into ``.OUT.partial-<fp>/final/``, records its
   files (``_files.json``, see :mod:`exaug.pipeline.integrity`), writes ``_stage.json``
-  there last, and renames it to ``OUT``.  ``OUT`` without ``_stage.json`` never exists,
+  there last, and renames it to ``OUT``.  It runs in the driver, serially: partitions that
+  cover whole zarr shards encode those shard files themselves
+  (:class:`~exaug.pipeline.stores.PartShards`), so that finalize links them into place.  ``OUT`` without ``_stage.json`` never exists,
   so a later stage can never read half an output; a cache hit also needs every recorded
   file present with its size, so a damaged output is rebuilt, never reused.
 * **Ownership**: an existing ``OUT`` is replaced only when its ``_stage.json`` says this
@@ -592,6 +594,9 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
     }
     # Every file, hashed and flushed, before the report that marks the output finished.
     report["file_manifest"] = write_manifest(final, fsync=True, reuse=True)
+    # The driver's serial time after the partitions: finalize, then this manifest and the publication
+    # below (the rename and the removal of the partial folder are not in it: they follow the report).
+    report["timings"]["publish_s"] = round(time.perf_counter() - t2, 3)
     _write_json_atomic(final / STAGE_REPORT, report)
     # Publish: the old output (other fingerprint) moves aside, the new one takes its place.
     if stage.out.exists():

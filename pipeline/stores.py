@@ -34,7 +34,7 @@ from zarr.codecs import BloscCodec
 
 from exaug.pipeline import zarr_decode
 from exaug.pipeline.errors import StoreError
-from exaug.pipeline.integrity import check_files, write_manifest
+from exaug.pipeline.integrity import check_files, hash_file, write_manifest
 from exaug.pipeline.schemas import (  # noqa: F401 - re-exported: writers name schemas through stores
     CLOUD_CHUNK_POINTS,
     CLOUD_OFFSETS,
@@ -174,12 +174,18 @@ if hasattr(os, "register_at_fork"):
 
 
 def _encode_pool():
-    """The threads that compress shard files' chunks (one per core, made once per process)."""
+    """The threads that compress shard files' chunks (one per core, made once per process; in a
+    partition's worker, its share of the cores: ``OMP_NUM_THREADS``, which the executors set)."""
     global _POOL
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="exaug-encode")
+        n = os.cpu_count() or 1
+        try:
+            n = min(n, int(os.environ.get("OMP_NUM_THREADS") or n))
+        except ValueError:
+            pass
+        _POOL = ThreadPoolExecutor(max(1, min(8, n)), thread_name_prefix="exaug-encode")
     return _POOL
 
 
@@ -305,17 +311,159 @@ class ShardFileReader:
             row[...] = np.frombuffer(chunk, self.dtype).reshape(row.shape)
 
 
+def array_spec(shape: tuple, dtype, per_frame: bool = False, shard_frames: int = DEFAULT_SHARD_FRAMES,
+               chunk_frames: int | None = None) -> dict:
+    """The arguments of zarr's ``create_array`` for every array StoreWriter writes: ``per_frame``
+    arrays (images, depth) get chunks of ``chunk_frames`` (default one) frames inside shards of
+    ``shard_frames``; small arrays get a single chunk."""
+    shape = tuple(int(s) for s in shape)
+    n = shape[0] if shape else 1
+    if per_frame:
+        cf = chunk_frames or 1
+        chunks = (cf,) + shape[1:]
+        sf = max(cf, (min(shard_frames, max(n, 1)) // cf) * cf)
+        shards = (sf,) + shape[1:]
+    else:
+        chunks = (max(n, 1),) + shape[1:] if shape else ()
+        shards = None
+    return {"shape": shape, "dtype": dtype, "chunks": chunks, "shards": shards,
+            "compressors": default_compressor(dtype), "fill_value": 0 if np.dtype(dtype).kind != "f" else np.nan}
+
+
+def _metadata_key(array: zarr.Array) -> str:
+    """The array's zarr metadata as canonical JSON: two arrays with the same one have the same shard bytes for
+    the same values."""
+    return json.dumps(array.metadata.to_dict(), sort_keys=True, default=str)
+
+
+def _link_or_copy(src: Path, dest: Path) -> None:
+    """``dest`` as a second name of ``src`` (a hard link: no bytes move, and ``src`` stays for a
+    resumed finalize), or a copy where the filesystem has no hard links."""
+    import shutil
+
+    try:
+        os.link(src, dest)
+    except OSError:
+        shutil.copyfile(src, dest)
+
+
+PART_SHARDS = "_shards.json"
+
+
+class PartShards:
+    """The zarr shards a partition encodes itself: the shards of per-frame arrays that lie wholly
+    inside its frames [a, b) of an n-frame store, written by :class:`ShardFileWriter` into its own
+    folder (``FOLDER/<array>/c/...``, the store's own names) with their sizes and sha256s in
+    ``FOLDER/_shards.json``, so that the store's finalize only links the files into place
+    (:meth:`ArrayAppender.append_part`) and hashes nothing.  The bytes are the driver's: the
+    same writer, on an array of the same metadata (:func:`array_spec` of the store's full shape).
+
+    >>> ps = PartShards(work, a, b, n)
+    >>> left = ps.encode("data/depth", depth_rows, np.float16)   # rows of the partly covered shards
+    >>> np.save(work / "depth.npy", left); ps.close()
+    """
+
+    def __init__(self, folder: Path, a: int, b: int, n: int):
+        self.folder, self.a, self.b, self.n = Path(folder), int(a), int(b), int(n)
+        self.info: dict[str, dict] = {}
+
+    def encode(self, name: str, rows: np.ndarray, dtype=None, shard_frames: int = DEFAULT_SHARD_FRAMES,
+               chunk_frames: int | None = None) -> np.ndarray:
+        """Encode the whole shards among ``rows`` (frames [a, b) of per-frame array ``name``); returns
+        the rows left to the driver: those before the first whole shard, then those after the last."""
+        rows = np.asarray(rows, dtype=dtype)
+        a, b, n = self.a, self.b, self.n
+        if len(rows) != b - a:
+            raise ValueError(f"{name}: {len(rows)} rows for frames [{a}, {b})")
+        arr = zarr.create_array(zarr.storage.MemoryStore(), name="x",
+                                **array_spec((n,) + rows.shape[1:], rows.dtype, True, shard_frames, chunk_frames))
+        per = arr.shards[0] if arr.shards else 0
+        first = -(-a // per) if per else 0
+        shards = [s for s in range(first, -(-n // per) if per else 0) if min((s + 1) * per, n) <= b]
+        folder = self.folder / name
+        writer = None
+        if shards:
+            folder.mkdir(parents=True, exist_ok=True)
+            writer = ShardFileWriter.for_array(arr, folder)
+        if writer is None:
+            return rows
+        files = {}
+        for s in shards:
+            writer.write(s, rows[s * per - a:min((s + 1) * per, n) - a])
+            rel = f"c{writer.sep}{s}{writer.tail}"
+            if (folder / rel).is_file():
+                size, digest = hash_file(folder / rel, fsync=True)
+                files[rel] = {"size": size, "sha256": digest}
+        lo, hi = shards[0] * per, min((shards[-1] + 1) * per, n)
+        self.info[name] = {"shards": shards, "head": lo - a, "tail": b - hi, "files": files,
+                           "metadata": _metadata_key(arr)}
+        return np.concatenate([rows[:lo - a], rows[hi - a:]])
+
+    def close(self) -> None:
+        """Write ``_shards.json`` (nothing when no shard was encoded)."""
+        if self.info:
+            tmp = self.folder / f"{PART_SHARDS}.tmp"
+            tmp.write_text(json.dumps(self.info, sort_keys=True))
+            os.replace(tmp, self.folder / PART_SHARDS)
+
+    @staticmethod
+    def read(folder: Path) -> dict:
+        """{array: what the partition encoded} of ``folder`` (empty: it encoded nothing)."""
+        p = Path(folder) / PART_SHARDS
+        return json.loads(p.read_text()) if p.is_file() else {}
+
+
 class ArrayAppender:
     """Appends rows to a pre-sized zarr array, writing whole shards only (per-frame arrays of
     StoreWriter's layout through :class:`ShardFileWriter`, others through zarr)."""
 
-    def __init__(self, array: zarr.Array, rows_per_write: int, folder: Path | None = None):
+    def __init__(self, array: zarr.Array, rows_per_write: int, folder: Path | None = None,
+                 known: dict | None = None, name: str | None = None):
         self.array = array
         self.rows_per_write = rows_per_write
         self.buf: list[np.ndarray] = []
         self.buffered = 0
         self.written = 0
         self.direct = ShardFileWriter.for_array(array, folder) if folder is not None else None
+        self.known = known if known is not None else {}
+        self.name = name or array.path
+
+    def append_part(self, folder: Path, rows: np.ndarray) -> None:
+        """Append a partition's rows: those of the zarr shards it encoded itself
+        (:class:`PartShards`, recorded in ``folder``'s ``_shards.json``) by taking its shard files,
+        and ``rows``, the ones it left (the shards its frame range covers in part: its head, then
+        its tail), as :meth:`append` does.  A partition that encoded nothing: ``append(rows)``."""
+        info = PartShards.read(folder).get(self.name)
+        if info is None:
+            self.append(rows)
+            return
+        if info["metadata"] != _metadata_key(self.array):
+            raise StoreError(f"{folder}: its shards of {self.name} were encoded for another layout of the array; "
+                             "remove the partial folder and run again")
+        rows = np.asarray(rows)
+        head = int(info["head"])
+        if len(rows) != head + int(info["tail"]):
+            raise StoreError(f"{folder}: {len(rows)} rows of {self.name} left, its _shards.json says "
+                             f"{head} + {info['tail']}")
+        self.append(rows[:head])
+        for shard in info["shards"]:
+            self._adopt(folder, int(shard), info["files"])
+        self.append(rows[head:])
+
+    def _adopt(self, folder: Path, shard: int, files: dict) -> None:
+        d = self.direct
+        if d is None or self.buffered or self.written != shard * d.per:
+            raise StoreError(f"{folder}: shard {shard} of {self.name} does not follow the rows before it "
+                             f"({self.written} written, {self.buffered} buffered)")
+        rel = f"c{d.sep}{shard}{d.tail}"
+        dest = d.folder / rel
+        ent = files.get(rel)
+        dest.unlink(missing_ok=True)
+        if ent is not None:  # None: every chunk was fill values, and zarr writes no file
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            _link_or_copy(Path(folder) / self.name / rel, dest)
+            self.known[f"{self.name}/{rel}"] = ent
+        self.written = min(self.array.shape[0], (shard + 1) * d.per)
 
     def append(self, rows: np.ndarray) -> None:
         rows = np.asarray(rows, dtype=self.array.dtype)
@@ -362,32 +510,45 @@ class StoreWriter:
         self.root.attrs.update(json.loads(json.dumps({"schema": schema, **(attrs or {})}, default=_jsonable,
                                                      sort_keys=True)))
         self.appenders: list[ArrayAppender] = []
+        #: size and sha256 of files hashed where they were written (adopted, copied): not hashed again
+        self.known: dict[str, dict] = {}
 
     def create(self, name: str, shape: tuple, dtype, per_frame: bool = False,
                shard_frames: int = DEFAULT_SHARD_FRAMES, chunk_frames: int | None = None) -> zarr.Array:
-        """Create an array.  ``per_frame`` arrays (images, depth) get one-frame chunks inside
-        shards of ``shard_frames``; small arrays get a single chunk."""
-        shape = tuple(int(s) for s in shape)
-        n = shape[0] if shape else 1
-        if per_frame:
-            cf = chunk_frames or 1
-            chunks = (cf,) + shape[1:]
-            sf = max(cf, (min(shard_frames, max(n, 1)) // cf) * cf)
-            shards = (sf,) + shape[1:]
-        else:
-            chunks = (max(n, 1),) + shape[1:] if shape else ()
-            shards = None
-        return self.root.create_array(
-            name, shape=shape, dtype=dtype, chunks=chunks, shards=shards,
-            compressors=default_compressor(dtype), fill_value=0 if np.dtype(dtype).kind != "f" else np.nan,
-        )
+        """Create an array (see :func:`array_spec`)."""
+        return self.root.create_array(name, **array_spec(shape, dtype, per_frame, shard_frames, chunk_frames))
 
     def appender(self, name: str, shape: tuple, dtype, per_frame: bool = True, **kw) -> ArrayAppender:
         arr = self.create(name, shape, dtype, per_frame=per_frame, **kw)
         rows = arr.shards[0] if arr.shards else max(shape[0], 1)
-        ap = ArrayAppender(arr, rows, self.path / name)
+        ap = ArrayAppender(arr, rows, self.path / name, known=self.known, name=name)
         self.appenders.append(ap)
         return ap
+
+    def copy_array(self, name: str, src: "ReplayStore", src_name: str | None = None) -> bool:
+        """Array ``name`` as a file-for-file copy of ``src``'s array ``src_name`` (default ``name``),
+        already created here with :meth:`create`: its chunk files copied, their sizes and sha256s
+        taken from ``src``'s manifest.  True when done; False (nothing copied: the caller writes the
+        values) unless both arrays have the same metadata, so that the files are the bytes the
+        writer would encode from the same values, and ``src`` lists every file of the array."""
+        import shutil
+
+        src_name = src_name or name
+        mine = self.root[name]
+        theirs = src.root[src_name]
+        if mine.metadata.to_dict() != theirs.metadata.to_dict() or src.files is None:
+            return False
+        prefix = f"{src_name}/"
+        files = {rel[len(prefix):]: ent for rel, ent in src.files.items()
+                 if rel.startswith(prefix) and rel[len(prefix):] != "zarr.json"}
+        if any("/zarr.json" in rel for rel in files):
+            return False  # a group, not one array
+        for rel, ent in sorted(files.items()):
+            dest = self.path / name / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src.path / src_name / rel, dest)
+            self.known[f"{name}/{rel}"] = ent
+        return True
 
     def write(self, name: str, values: np.ndarray) -> None:
         """Write a small array in one go (a single chunk)."""
@@ -395,6 +556,22 @@ class StoreWriter:
         arr = self.create(name, values.shape, values.dtype, per_frame=False)
         if values.size:
             arr[...] = values
+
+    def copy_ragged(self, n_points: int, src: "ReplayStore") -> bool:
+        """The ragged cloud arrays of ``n_points`` points (:meth:`write_ragged`'s) as file-for-file
+        copies of ``src``'s (a clouds store, whose :meth:`write_ragged` wrote them from the same
+        values); False, and nothing left here, where its arrays have another layout (the caller then
+        writes them with :meth:`write_ragged`)."""
+        made = []
+        for name, shape in ((CLOUD_POINTS, (n_points, 3)), (CLOUD_WEIGHTS, (n_points,))):
+            self.create(name, shape, np.float32, per_frame=True, chunk_frames=CLOUD_CHUNK_POINTS,
+                        shard_frames=CLOUD_SHARD_POINTS)
+            made.append(name)
+            if name not in src.root or not self.copy_array(name, src):
+                for m in made:
+                    del self.root[m]
+                return False
+        return True
 
     def write_ragged(self, n_points: int, blocks) -> None:
         """The ragged cloud arrays ``clouds/points`` (P, 3) and ``clouds/weights`` (P,), float32,
@@ -417,7 +594,7 @@ class StoreWriter:
             warnings.simplefilter("ignore")
             zarr.consolidate_metadata(str(self.path))
         # The record readers check on open (a missing chunk would otherwise read as fill values).
-        write_manifest(self.path)
+        write_manifest(self.path, known=self.known)
 
 
 def _jsonable(o):

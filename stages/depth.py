@@ -36,7 +36,7 @@ from exaug.pipeline.depth_inputs import frame_partitions, partition_range
 from exaug.pipeline.errors import InputError, StageError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage
-from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DEPTH_SCHEMA, EpisodeStore, StoreWriter
+from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DEPTH_SCHEMA, EpisodeStore, PartShards, StoreWriter
 
 ESTIMATORS = ("gt", "selfsup", "exaug-official")
 
@@ -143,7 +143,7 @@ class DepthStage(Stage):
         a, b = partition_range(key)
         if self.estimator == "gt":
             depth, extra = self._truth(es, a, b)
-            np.save(work / "depth.npy", depth)
+            self._save(work, depth, a, b, es.n_frames)
         else:
             pred = self._predictor()
             if self.estimator == "exaug-official":
@@ -163,10 +163,18 @@ class DepthStage(Stage):
                 out[i - a:i - a + len(d)] = np.clip(d, 0, 65000).astype(np.float16)
                 for k in cams:
                     cams[k].append(cam[k])
-            np.save(work / "depth.npy", out)
+            self._save(work, out, a, b, es.n_frames)
             np.savez(work / "camera.npz", **{k: np.concatenate(v) for k, v in cams.items()})
             extra = {}
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a}, extra=extra)
+
+    @staticmethod
+    def _save(work: Path, depth: np.ndarray, a: int, b: int, n: int) -> None:
+        """The partition's depth: the store's zarr shards that lie wholly inside [a, b) encoded here
+        (:class:`PartShards`), the rows of the others in ``depth.npy`` for finalize."""
+        ps = PartShards(work, a, b, n)
+        np.save(work / "depth.npy", ps.encode("data/depth", depth, np.float16))
+        ps.close()
 
     def _truth(self, es: EpisodeStore, a: int, b: int):
         if "depth_true" in es.data:
@@ -191,8 +199,8 @@ class DepthStage(Stage):
         attrs = self._attrs(es, results, parts)
         wr = StoreWriter(final, DEPTH_SCHEMA, attrs=attrs)
         ap = wr.appender("data/depth", (n, h, w), np.float16, per_frame=True)
-        for pdir in parts.values():
-            ap.append(np.load(pdir / "depth.npy"))
+        for pdir in parts.values():  # the shards a partition encoded are linked, its other rows appended
+            ap.append_part(pdir, np.load(pdir / "depth.npy"))
         wr.write("meta/episode_ends", es.episode_ends)
         wr.close()
         return {"depth": {k: attrs[k] for k in ("estimator", "metric", "scale_source", "sparse")}}

@@ -50,7 +50,7 @@ from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, summary_table
 from exaug.pipeline.schemas import SERIES
-from exaug.pipeline.stores import SHARD_SCHEMA, CloudStore, StoreWriter
+from exaug.pipeline.stores import SHARD_SCHEMA, CloudStore, PartShards, StoreWriter
 from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
 
 #: Params of the render stage (``params.render`` of a run manifest): view synthesis, and the
@@ -149,7 +149,7 @@ class RenderStage(Stage):
                                   sky=p["sky"], rel_jump=p["flying_rel_jump"], ratio=p["flying_ratio"],
                                   batch=p["batch"], device=self.device, offsets=offsets)
             extra = {"offpath_image": oi, "offpath_valid": ov, "offpath": offsets}
-        np.savez(work / "render.npz", image=images, valid=valid, **extra)
+        save_render_part(work, a, b, es.n_frames, p["block_frames"], image=images, valid=valid, **extra)
         kernel = self.device == "cpu" and splat_kernel.available()
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
                           extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0,
@@ -211,12 +211,31 @@ def shard_attrs(stage: Stage, es, ds, cs, camera: dict, camera_name: str | None,
     return json.loads(json.dumps(attrs, default=str))
 
 
+#: The per-frame image arrays of a shard store (the off-path pair only with ``attrs["offpath"]``).
+SHARD_IMAGE_ARRAYS = ("image", "valid", "offpath_image", "offpath_valid")
+
+
+def save_render_part(work: Path, a: int, b: int, n: int, block_frames: int, **arrays) -> None:
+    """A render partition's output, ``work/render.npz``: of each of :data:`SHARD_IMAGE_ARRAYS` in
+    ``arrays`` (frames [a, b) of an n-frame store), the zarr shards that lie wholly inside [a, b)
+    encoded here (:class:`~exaug.pipeline.stores.PartShards`, what :func:`write_shard` would write
+    from the same rows) and the rows of the others; any other array (``offpath``) whole."""
+    ps = PartShards(work, a, b, n)
+    left = {k: ps.encode(f"data/{k}", v, shard_frames=block_frames) if k in SHARD_IMAGE_ARRAYS else v
+            for k, v in arrays.items()}
+    np.savez(work / "render.npz", **left)
+    ps.close()
+
+
 def write_shard(final: Path, attrs: dict, es, cs, hw: tuple[int, int], block_frames: int, parts) -> None:
     """Write an ``exaug.shard/1`` store at ``final``: images and masks from ``parts`` (npz files with
     ``image`` (n, h, w, 3) uint8 and ``valid`` (n, h, w) bool, in frame order, together the N frames of
     ``es``), the per-frame series and episode index of ``es``, the J_geo clouds of ``cs``, ``attrs``.
     With ``attrs["offpath"]`` the parts also hold ``offpath_image``, ``offpath_valid`` and ``offpath``
-    (the off-path views and their offsets, see :class:`RenderStage`)."""
+    (the off-path views and their offsets, see :class:`RenderStage`).  The shards a part encoded
+    itself (:func:`save_render_part`) are linked into place, and the clouds are copied file for file
+    from ``cs`` (the same arrays): what this process encodes is the partly covered shards and the
+    small per-frame series."""
     N = es.n_frames
     wr = StoreWriter(final, SHARD_SCHEMA, attrs=attrs)
     h, w = hw
@@ -228,12 +247,13 @@ def write_shard(final: Path, attrs: dict, es, cs, hw: tuple[int, int], block_fra
         oval = wr.appender("data/offpath_valid", (N, h, w), bool, per_frame=True, shard_frames=block_frames)
         offs = []
     for f in parts:
+        folder = Path(f).parent
         with np.load(f) as z:
-            img.append(z["image"])
-            val.append(z["valid"])
+            img.append_part(folder, z["image"])
+            val.append_part(folder, z["valid"])
             if offpath:
-                oimg.append(z["offpath_image"])
-                oval.append(z["offpath_valid"])
+                oimg.append_part(folder, z["offpath_image"])
+                oval.append_part(folder, z["offpath_valid"])
                 offs.append(z["offpath"])
     if offpath:
         wr.write("data/offpath", np.concatenate(offs) if offs else np.zeros((0, 3)))
@@ -247,10 +267,11 @@ def write_shard(final: Path, attrs: dict, es, cs, hw: tuple[int, int], block_fra
     wr.write("data/episode", es.episode_of(np.arange(N)).astype(np.int64))
     wr.write("meta/episode_ends", es.episode_ends)
     P = int(cs.offsets[-1])
-    step = 1 << 20
-    wr_src = ({"points": cs.clouds["points"][i:min(P, i + step)], "weights": cs.clouds["weights"][i:min(P, i + step)]}
-              for i in range(0, P, step))
-    wr.write_ragged(P, wr_src)
+    if not wr.copy_ragged(P, cs):  # the clouds store's files where its arrays have the shard's layout
+        step = 1 << 20
+        wr_src = ({"points": cs.clouds["points"][i:min(P, i + step)],
+                   "weights": cs.clouds["weights"][i:min(P, i + step)]} for i in range(0, P, step))
+        wr.write_ragged(P, wr_src)
     wr.write("clouds/offsets", cs.offsets)
     wr.close()
 
@@ -356,4 +377,4 @@ def bench(run_out: str | Path = "out/demo") -> dict:
     return out
 
 
-__all__ = ["RenderStage", "render_cmd", "bench", "shard_attrs", "shard_figures", "write_shard"]
+__all__ = ["RenderStage", "render_cmd", "bench", "save_render_part", "shard_attrs", "shard_figures", "write_shard"]

@@ -133,7 +133,9 @@ class TruthViewStage(Stage):
                 if off:
                     oimages[i - a], _z = world.render(cam, offset_pose(pose, offsets[i - a]))
         extra = {"offpath_image": oimages, "offpath_valid": valid, "offpath": offsets} if off else {}
-        np.savez(work / "render.npz", image=images, valid=valid, **extra)
+        from exaug.stages.render import save_render_part
+
+        save_render_part(work, a, b, es.n_frames, self.params["block_frames"], image=images, valid=valid, **extra)
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
 
     def finalize(self, results, parts, final: Path) -> dict:

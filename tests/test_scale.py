@@ -3,6 +3,7 @@ losses of the plain single-process path."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -48,6 +49,50 @@ def test_any_partition_size_gives_the_same_bytes(tmp_path):
     assert runs[3][1] == {"depth": 7, "clouds": 7, "render": 7}  # 20 frames in 2 episodes
     for size in (3, 7):
         assert runs[size][0] == runs[None][0], size
+
+
+def test_partitions_encode_their_own_shards_to_the_drivers_bytes(tmp_path, monkeypatch):
+    """Depth and render partitions encode the zarr shards wholly inside their frames (PartShards) and
+    finalize links them into place: the stores are the bytes of a finalize that encodes every shard
+    itself (PartShards.encode patched to encode nothing), for partitions that cover whole shards (the
+    default, and 16 frames: two 8-frame render shards), none (3) and some, with a head or a tail of
+    rows left (12: [0, 12) is shard 0 and 4 rows, [12, 20) 4 rows and the last shard of 4)."""
+    import shutil
+
+    import tiny_chain
+
+    from exaug.pipeline import stores
+    from exaug.pipeline.runner import run_stage
+
+    def run(root, size):
+        if root.name != "driver":
+            for sub in ("raw", "episodes"):
+                shutil.copytree(tmp_path / "driver" / sub, root / sub)
+        stages = tiny_chain.chain(root)
+        for st in stages:
+            st.partition_frames = size
+            run_stage(st, progress=False)
+        return {st.name: _digest(st.out) for st in stages[2:]}
+
+    with monkeypatch.context() as m:
+        m.setattr(stores.PartShards, "encode", lambda self, name, rows, dtype=None, **kw: np.asarray(rows, dtype))
+        want = run(tmp_path / "driver", None)
+    encoded = {}
+    orig = stores.PartShards.close
+
+    def close(self):
+        encoded.setdefault(self.folder.parent.parent.name, set()).update(self.info)
+        orig(self)
+
+    monkeypatch.setattr(stores.PartShards, "close", close)
+    # what the partitions encoded: depth is one shard of the 20 frames, render's images shards of 8
+    expect = {None: {"data/depth", "data/image", "data/valid"}, 16: {"data/image", "data/valid"}, 3: set(),
+              12: {"data/image", "data/valid"}}
+    for size, arrays in expect.items():
+        encoded.clear()
+        got = run(tmp_path / f"p{size}", size)
+        assert got == want, size
+        assert set().union(*encoded.values()) == arrays, (size, encoded)
 
 
 @pytest.fixture(scope="module")
