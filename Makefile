@@ -77,8 +77,10 @@ bench: setup
 # frames, 3 cameras) on local Ray with 1 and then 2 workers, per-stage cost and bytes per frame,
 # extrapolated to RECON + GS + KITTI; out/scale/scale.md.  About 15 min on 2 cores once the
 # worlds exist (`make paper` makes them; else they are synthesised first).
+# CLUSTER=1: each worker count N on N separate `ray start` nodes of 1 CPU joined by address.
 scale: setup
-	$(EXAUG) scale manifests/runs/scale.yaml --out out/scale --workers 1 --workers 2 --executor ray
+	$(EXAUG) scale manifests/runs/scale.yaml --out out/scale$(if $(CLUSTER),-cluster) --workers 1 --workers 2 \
+	  --executor ray $(if $(CLUSTER),--local-cluster)
 
 # The CUDA paths against the CPU (splat bit for bit, depth inference to a tolerance) and their
 # frames/s; on a machine without CUDA it says so and exits 0.

@@ -178,6 +178,9 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
 @click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True,
               help="Where partitions run (a local Ray per worker count, or the cluster of --address).")
 @click.option("--address", default=None, help="With --executor ray: the cluster to join, 'auto' or HOST:PORT.")
+@click.option("--local-cluster", is_flag=True,
+              help="With --executor ray: each worker count N on a fresh cluster of N separate `ray start` nodes "
+                   "of one CPU on this machine, joined by address (pipeline/ray_cluster.py), not one local Ray.")
 @click.option("--partition-frames", type=click.IntRange(min=1), default=None,
               help="Frames per partition of depth, clouds and render (default: their zarr shard size).")
 @click.option("--device", default="cpu", show_default=True, help="Where depth inference and rendering run.")
@@ -187,12 +190,15 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
 @click.option("--machines", type=click.IntRange(min=1), multiple=True, default=(1, 8), show_default=True,
               help="Machine counts of the extrapolation (repeatable).")
 @handle_errors
-def scale_cmd(run_manifest, out, workers, executor, address, partition_frames, device, corpus, machines):
+def scale_cmd(run_manifest, out, workers, executor, address, local_cluster, partition_frames, device, corpus,
+              machines):
     """Measure the data stages of RUN_MANIFEST per worker count and extrapolate to a RECON-size run."""
     from exaug.results import cpu_name
 
     if address and executor != "ray":
         raise click.UsageError("--address is the Ray cluster to join: it needs --executor ray")
+    if local_cluster and (executor != "ray" or address):
+        raise click.UsageError("--local-cluster starts its own Ray nodes: it needs --executor ray and no --address")
     frames = dict(DEFAULT_FRAMES)
     if corpus:
         frames = {}
@@ -205,11 +211,26 @@ def scale_cmd(run_manifest, out, workers, executor, address, partition_frames, d
     runs, t0 = {}, time.perf_counter()
     for n in sorted(set(workers)):
         click.echo(f"-- {n} worker(s): {out / f'workers-{n}'}")
-        runs[n] = measure(Path(run_manifest), out / f"workers-{n}", n, executor, address, partition_frames, device)
+        if local_cluster:
+            import ray
+
+            from exaug.pipeline.ray_cluster import LocalCluster
+
+            with LocalCluster(nodes=n, cpus=1) as cluster:
+                click.echo(f"   {n} ray node(s) at {cluster.address}")
+                try:
+                    runs[n] = measure(Path(run_manifest), out / f"workers-{n}", n, executor, cluster.address,
+                                      partition_frames, device)
+                finally:
+                    ray.shutdown()  # this driver's connection, before its cluster stops
+        else:
+            runs[n] = measure(Path(run_manifest), out / f"workers-{n}", n, executor, address, partition_frames,
+                              device)
     summary = summarise(runs)
     cores = os.cpu_count() or 1
     ex = extrapolate(summary, sum(frames.values()), sorted(set(machines)), cores)
-    meta = {"cpu": cpu_name(), "executor": executor, "device": device, "manifest": str(run_manifest),
+    meta = {"cpu": cpu_name(), "executor": executor + (" (local cluster: N nodes of 1 CPU)" if local_cluster else ""),
+            "device": device, "manifest": str(run_manifest),
             "measured_frames": max((r["frames"] for r in summary if r["stage"] == "ingest"), default=0),
             "corpus": frames, "wall_s": round(time.perf_counter() - t0, 1)}
     out.mkdir(parents=True, exist_ok=True)

@@ -118,7 +118,8 @@ class RayExecutor(Executor):
 
     ``address``: None starts a local Ray with ``workers`` CPUs (``ray.init(num_cpus=...)``);
     ``"auto"`` or ``HOST:PORT`` joins a running cluster (``ray start --head`` there).  The Ray
-    connection is opened on first use and left open for the following stages.
+    connection is opened on first use and left open for the following stages.  ``last_nodes``:
+    partitions per node IP address of the last map (the stage report's ``nodes``).
     """
 
     def __init__(self, workers: int = 2, address: str | None = None, cpus: float = 1.0, gpus: float = 1.0,
@@ -149,6 +150,7 @@ class RayExecutor(Executor):
 
     def map(self, fn, stage, keys):
         keys = list(keys)
+        self.last_nodes: dict[str, int] = {}
         if not keys:
             return
         ray = self._ray()
@@ -164,7 +166,9 @@ class RayExecutor(Executor):
                 done, _ = ray.wait(list(pending), num_returns=1)
                 for r in done:
                     pending.pop(r)
-                    yield _unwrap(ray, r)  # re-raises a task's error here
+                    node, res = _unwrap(ray, r)  # re-raises a task's error here
+                    self.last_nodes[node] = self.last_nodes.get(node, 0) + 1
+                    yield res
         finally:
             for r in pending:
                 ray.cancel(r, force=True)
@@ -182,8 +186,11 @@ def _unwrap(ray, ref):
 
 
 def _ray_task(fn, stage, key, threads):
+    """(the node's IP address, ``fn(stage, key)``): the runner's report says where partitions ran."""
+    import ray
+
     _init_worker(threads)  # a task gets the threads of the CPUs it asked for
-    return fn(stage, key)
+    return ray.util.get_node_ip_address(), fn(stage, key)
 
 
 #: The CLI's choice of executor (``--executor``, ``--address``, ``--partition-frames`` of

@@ -589,6 +589,8 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
             "finalize_s": round(t2 - t1, 3),
         },
         "on_error": on_error,
+        # where this run's partitions ran, per node address (Ray), when the executor says
+        **({"nodes": dict(sorted(executor.last_nodes.items()))} if getattr(executor, "last_nodes", None) else {}),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         **extra,
     }

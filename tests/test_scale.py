@@ -156,6 +156,119 @@ def test_ray_retries_a_partition_whose_worker_was_killed(local_ray, tmp_path):
 
 
 # ----------------------------------------------------------------------------
+# a real multi-node Ray cluster: separate `ray start` nodes joined by address, one node lost
+
+_STAGES = [a for k in ("synth", "ingest", "depth", "clouds", "render") for a in ("--only", k)]
+_STORES = ("depth/recon/gt.zarr", "clouds/recon/gt.zarr", "shards/realsense_d435i/recon.zarr")
+
+
+def _exaug_run(args, timeout=400, chaos=None):
+    """`exaug run ARGS` in a process of its own (the driver); ``chaos``: (stage, seconds, markers)
+    for tests/ray_chaos.py's slow partitions.  Returns the process."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = [str(Path(sys.executable).with_name("exaug"))]
+    if chaos is not None:
+        exe = [sys.executable, str(Path(__file__).with_name("ray_chaos.py")), *map(str, chaos)]
+    return subprocess.Popen([*exe, "run", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _finish(proc, timeout=400):
+    import subprocess
+
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        raise AssertionError(f"exaug run did not finish in {timeout} s:\n{out[-4000:]}") from None
+    return proc.returncode, out
+
+
+def test_a_two_node_ray_cluster_gives_the_process_pools_bytes_and_survives_a_lost_node(tmp_path):
+    """Two `ray start` nodes of one CPU each, joined by address (LocalCluster: the head at this
+    machine's address, the second node at 127.0.0.2), and `exaug run --executor ray --address 127.0.0.1:PORT` on the tiny run manifest in
+    partitions of 4 frames: the tasks spread over both nodes, and the depth, clouds and shard stores
+    are the process pool's bytes.  Then, in a second run, the second node's raylet is SIGKILLed
+    while one of its render partitions is in flight: Ray retries the lost task on the head (a worker
+    lost with its node is a system failure, retried up to max_retries; the stage object and the
+    partitions' small results are held by the driver, on the head), so the run completes there,
+    with every partition and frame, and the same bytes."""
+    ray = pytest.importorskip("ray")  # noqa: F841
+    import json
+    import shutil
+    import sys
+    import time
+
+    from test_pipeline import write_run
+
+    from exaug.pipeline.ray_cluster import LocalCluster
+    from exaug.pipeline.runner import read_report
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("LocalCluster finds a node's processes in /proc")
+    # the reference: synth + ingest + the frame-range stages on the process pool
+    ref = write_run(tmp_path / "process")
+    rc, out = _finish(_exaug_run([ref, "--workers", "2", "--partition-frames", "4", *_STAGES]))
+    assert rc == 0, out[-4000:]
+    want = {rel: _digest(tmp_path / "process" / "out" / rel) for rel in _STORES}
+
+    def fresh(name):  # the same raw data and episode store (cache hits): the cluster runs the rest
+        run = write_run(tmp_path / name)
+        shutil.copytree(tmp_path / "process" / "raw", tmp_path / name / "raw")
+        shutil.copytree(tmp_path / "process" / "out" / "episodes", tmp_path / name / "out" / "episodes")
+        return run
+
+    with LocalCluster(nodes=2, cpus=1) as cluster:
+        assert cluster.address.startswith("127.0.0.1:")
+        run = fresh("ray")
+        args = [run, "--executor", "ray", "--address", cluster.address, "--partition-frames", "4", *_STAGES]
+        rc, out = _finish(_exaug_run(args))
+        assert rc == 0, out[-4000:]
+        got = {rel: _digest(tmp_path / "ray" / "out" / rel) for rel in _STORES}
+        assert got == want
+        nodes = {}
+        for rel in _STORES:
+            for ip, n in read_report(tmp_path / "ray" / "out" / rel)["nodes"].items():
+                nodes[ip] = nodes.get(ip, 0) + n
+        # the head at this machine's address (Ray's choice for a head), the second node at 127.0.0.2
+        assert len(nodes) == 2 and "127.0.0.2" in nodes and sum(nodes.values()) == 15, nodes
+
+        # a node lost mid-stage: render's partitions sleep 4 s each; kill node 2's raylet while it
+        # runs one of them
+        run = fresh("lost")
+        markers = tmp_path / "markers"
+        markers.mkdir()
+        args = [run, "--executor", "ray", "--address", cluster.address, "--partition-frames", "4", *_STAGES]
+        proc = _exaug_run(args, chaos=("render", 4, markers))
+        try:
+            t0 = time.monotonic()
+            while not any(m.name.split("@")[1] == "127.0.0.2" for m in markers.iterdir()):
+                assert proc.poll() is None, proc.communicate()[0][-4000:]
+                assert time.monotonic() - t0 < 300, "no render partition ran on the second node"
+                time.sleep(0.1)
+            lost = {m.name.split("@")[0] for m in markers.iterdir() if m.name.split("@")[1] == "127.0.0.2"}
+            cluster.kill_raylet(1)
+            rc, out = _finish(proc)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert rc == 0, out[-4000:]  # it completed, on the head
+    seen = [m.name.split("@")[:2] for m in markers.iterdir()]
+    for key in lost:  # the partition in flight on the lost node ran again on the head
+        assert any(k == key and ip != "127.0.0.2" for k, ip in seen), (key, seen)
+    rep = read_report(tmp_path / "lost" / "out" / _STORES[2])
+    assert rep["partitions"] == 5 and rep["counts"]["frames_out"] == 20 and not rep["skipped"]
+    head = [ip for ip in rep["nodes"] if ip != "127.0.0.2"]
+    assert head and sum(rep["nodes"].values()) <= 5, json.dumps(rep["nodes"])
+    assert {rel: _digest(tmp_path / "lost" / "out" / rel) for rel in _STORES} == want
+
+
+# ----------------------------------------------------------------------------
 # distributed training
 
 
