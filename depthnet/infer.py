@@ -169,10 +169,85 @@ def _fold(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d) -> torch.nn.Conv2d:
     return fuse_conv_bn_eval(conv.eval(), bn.eval())
 
 
+def _reflect_border(p: torch.Tensor) -> torch.Tensor:
+    """Fill the one-pixel border of ``p`` (B, C, H + 2, W + 2) as ``ReflectionPad2d(1)`` does from its
+    interior: rows first, then whole columns (so the corners reflect both ways)."""
+    p[:, :, 0, 1:-1].copy_(p[:, :, 2, 1:-1])
+    p[:, :, -1, 1:-1].copy_(p[:, :, -3, 1:-1])
+    p[:, :, :, 0].copy_(p[:, :, :, 2])
+    p[:, :, :, -1].copy_(p[:, :, :, -3])
+    return p
+
+
+def _padded(b: int, c: int, h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+    return torch.empty((b, c, h + 2, w + 2), dtype=like.dtype, device=like.device,
+                       memory_format=torch.channels_last)
+
+
+def reflect_pad(x: torch.Tensor) -> torch.Tensor:
+    """``ReflectionPad2d(1)(x)`` (the same values), channels_last."""
+    b, c, h, w = x.shape
+    p = _padded(b, c, h, w, x)
+    p[:, :, 1:-1, 1:-1].copy_(x)
+    return _reflect_border(p)
+
+
+def elu_reflect_pad(x: torch.Tensor) -> torch.Tensor:
+    """``ReflectionPad2d(1)(ELU(x))``: the ELU of a convolution's output written once, straight into the
+    padded tensor the next convolution reads (the modules write it, ELU it in place, then pad a copy)."""
+    b, c, h, w = x.shape
+    p = _padded(b, c, h, w, x)
+    torch._C._nn.elu(x, 1.0, 1.0, 1.0, out=p[:, :, 1:-1, 1:-1])
+    return _reflect_border(p)
+
+
+def upsample_cat_reflect_pad(x: torch.Tensor, skip: torch.Tensor | None) -> torch.Tensor:
+    """``ReflectionPad2d(1)(cat([nearest 2x upsample of x, skip], 1))``, written in one pass into the
+    padded tensor (the modules write the upsampled copy, the concatenation, then the padded copy)."""
+    b, c, h, w = x.shape
+    cs = 0 if skip is None else skip.shape[1]
+    p = _padded(b, c + cs, 2 * h, 2 * w, x)
+    up = p[:, :c, 1:-1, 1:-1].unflatten(2, (h, 2)).unflatten(4, (w, 2))
+    up.copy_(x[:, :, :, None, :, None].expand(b, c, h, 2, w, 2))
+    if skip is not None:
+        p[:, c:, 1:-1, 1:-1].copy_(skip)
+    return _reflect_border(p)
+
+
+class _InferenceDecoder(torch.nn.Module):
+    """:class:`DepthDecoderLearnedCamera`'s forward pass with the same layers and the same values, its
+    data movement merged: each ELU is written straight into the reflection-padded tensor that the
+    next 3x3 convolution reads (:func:`elu_reflect_pad`), and each level's upsampling, skip
+    concatenation and padding are one pass (:func:`upsample_cat_reflect_pad`).  On the CPU the
+    decoder's pad, cat, upsample and ELU passes were a quarter of the official layout's time."""
+
+    def __init__(self, dec: DepthDecoderLearnedCamera):
+        super().__init__()
+        self.dec = dec
+
+    def forward(self, features, compute_scales=None):
+        dec = self.dec
+        scales = dec.scales if compute_scales is None else list(compute_scales)
+        outputs = {}
+        x = reflect_pad(features[-1])
+        for i in range(4, -1, -1):
+            h = dec.layer(("upconv", i, 0)).conv.conv(x)
+            h = F.elu(h, inplace=True)  # at half the next level's resolution: a quarter of its pixels
+            skip = features[i - 1] if dec.use_skips and i > 0 else None
+            h = dec.layer(("upconv", i, 1)).conv.conv(upsample_cat_reflect_pad(h, skip))
+            x = elu_reflect_pad(h)
+            if i in scales:
+                outputs[("disp", i)] = dec.sigmoid(dec.layer(("dispconv", i)).conv(x))
+        drops, widths, cam_range, cam_offset = dec.camera_head(features[-1])
+        return outputs, drops, widths, cam_range, cam_offset
+
+
 def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
     """An inference copy of ``net`` (a :class:`_Net` or anything holding ResnetEncoders):
     every conv + BatchNorm pair of the ResNet encoders folded into one conv (y = W'x + b'
-    with W' = W g / sqrt(var + eps), b' = beta - g mean / sqrt(var + eps)), channels_last.
+    with W' = W g / sqrt(var + eps), b' = beta - g mean / sqrt(var + eps)), channels_last;
+    a learned-camera decoder runs as :class:`_InferenceDecoder` (the same layers, its padding
+    merged into the passes before it) where its 3x3 convolutions reflection-pad.
 
     Uses the running statistics, so it equals ``net.eval()``; the original is not modified.
     """
@@ -181,6 +256,9 @@ def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
     from exaug.depthnet.resnet import ResNet18
 
     net = copy.deepcopy(net).eval()
+    if isinstance(getattr(net, "decoder", None), DepthDecoderLearnedCamera) and all(
+            isinstance(m.pad, torch.nn.ReflectionPad2d) for m in net.decoder.modules() if hasattr(m, "pad")):
+        net.decoder = _InferenceDecoder(net.decoder)
     ident = torch.nn.Identity
     for m in net.modules():
         if isinstance(m, ResNet18):

@@ -21,6 +21,7 @@ import click
 
 #: part -> "module:function"; the order is the data flow's.
 BENCHES = {
+    "machine": "exaug.pipeline.machine:bench",  # this machine's sgemm and memory bandwidth, first
     "cameras": "exaug.pipeline.cameras:bench",
     "synth": "exaug.stages.synth:bench",
     "ingest": "exaug.stages.ingest_bench:bench",

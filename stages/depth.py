@@ -59,6 +59,12 @@ def _selfsup_scale(cfg: dict, name: str) -> tuple[bool, str]:
     return True, f"odometry pose loss during depth-train (weight {weight}, {name})"
 
 
+#: The network this process loaded last ({"key", "predictor"}): a worker process gets a fresh copy of
+#: the stage with every partition, and loading (and fusing, compiling) the network once per process
+#: instead of once per partition is what keeps the stage near the network's own speed.
+_LOADED: dict = {}
+
+
 class DepthStage(Stage):
     name = "depth"
     version = "1"
@@ -119,8 +125,12 @@ class DepthStage(Stage):
         path = Path(self.inputs["checkpoint"].path)
         key = (self.estimator, str(path.resolve()), self.inputs["checkpoint"].fingerprint(), self.flip,
                self.device)
+        if (self._loaded is None or self._loaded[0] != key) and _LOADED.get("key") == key:
+            # this process loaded it for an earlier partition (each arrives as a fresh copy of the stage)
+            self._loaded = (key, _LOADED["predictor"])
         if self._loaded is None or self._loaded[0] != key:
             self._loaded = None
+            _LOADED.clear()
             try:
                 if self.estimator == "selfsup":
                     p = DepthPredictor.from_checkpoint(path, device=self.device, flip=self.flip)
@@ -131,6 +141,7 @@ class DepthStage(Stage):
             except (OSError, ValueError, KeyError, RuntimeError) as e:
                 raise StageError(f"{path}: cannot load the {self.estimator} depth network: {e}") from None
             self._loaded = (key, p)
+            _LOADED.update(key=key, predictor=p)
         return self._loaded[1]
 
     # --- the contract -------------------------------------------------------
@@ -157,7 +168,7 @@ class DepthStage(Stage):
             cams = {"drops": [], "widths": [], "range": [], "offset": []}
             bs = self.params["batch"]
             for i in range(a, b, bs):
-                rgb = np.asarray(es.data["rgb"][i:min(i + bs, b)])
+                rgb = es.read_frames("rgb", i, min(i + bs, b))  # the shard files' reader, not zarr's per-chunk path
                 d, cam = pred.predict(rgb)
                 d = d * float(self.config.get("scale") or 1.0)
                 out[i - a:i - a + len(d)] = np.clip(d, 0, 65000).astype(np.float16)
@@ -391,14 +402,90 @@ def _device(name: str) -> str:
     return name
 
 
+def stage_bench(batch: int = 16, frames: int = 16, rounds: int = 3, arch: str = "resnet18") -> dict:
+    """The depth stage against its network and this machine's sgemm, in the same rounds.
+
+    A store of ``frames`` frames (416x128, random) and a selfsup checkpoint of ``arch`` (random
+    weights; ``resnet18`` is the official layout); per round, on torch's threads: the stage's whole
+    partition (a fresh copy of the stage, as a worker gets it: read the frames, infer at the stage's
+    ``batch``, write the part and its shard), then the same network on the same frames alone
+    (``predict`` per batch), then a 2048^2 sgemm (:func:`exaug.pipeline.machine.sgemm_gflops`).
+    Ratios are taken round by round, then their median (a shared machine's speed moves by more than
+    they differ between rounds).  Figures: ``depth_stage_fps``, ``depth_network_fps``,
+    ``depth_stage_vs_network``, ``depth_infer_gflops``, ``depth_sgemm_gflops``,
+    ``depth_infer_vs_sgemm`` (the network's GFLOP/s: 2 x its multiply-accumulates per frame)."""
+    import pickle
+    import tempfile
+    import time
+
+    import torch
+
+    from exaug.depthnet.bench import conv_gmacs
+    from exaug.depthnet.decoder import DepthDecoderLearnedCamera
+    from exaug.depthnet.infer import _Net
+    from exaug.depthnet.resnet import ResnetEncoder, arch_width
+    from exaug.pipeline.checkpoints import save_torch
+    from exaug.pipeline.machine import sgemm_gflops
+    from exaug.pipeline.stores import EPISODES_SCHEMA
+
+    torch.manual_seed(0)
+    wm = arch_width(arch)
+    enc = ResnetEncoder(18, width_mult=wm)
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16, width_mult=wm)
+    gflop = 2 * conv_gmacs(_Net(enc, dec).eval(), torch.rand(1, 3, 128, 416))
+    threads = torch.get_num_threads()
+    rgb = np.random.default_rng(0).integers(0, 255, (frames, 128, 416, 3), dtype=np.uint8)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        wr = StoreWriter(tmp / "ep.zarr", EPISODES_SCHEMA, attrs={"dataset": "bench"})
+        wr.appender("data/rgb", rgb.shape, np.uint8).append(rgb)
+        wr.write("meta/episode_ends", np.array([frames], np.int64))
+        wr.close()
+        (tmp / "ep.zarr" / "_stage.json").write_text("{}")
+        cfg = {"arch": arch, "width": 416, "height": 128, "scales": [0, 1, 2, 3], "num_bins": 16,
+               "min_depth": 0.1, "max_depth": 100.0, "camera_mode": "calibrated"}
+        save_torch({"format": "exaug.depth-checkpoint/1", "config": cfg, "encoder": enc.state_dict(),
+                    "decoder": dec.state_dict()}, tmp / "model.pt")
+        stage = depth_stage(tmp / "ep.zarr", tmp / "depth.zarr", "selfsup", tmp / "model.pt", params={"batch": batch})
+        key = f"frames-0000000-{frames:07d}"
+        blob = pickle.dumps(stage)
+        rows = []
+        for r in range(rounds + 1):  # round 0 loads the network in this process: a warm-up
+            work = tmp / f"work-{r}"
+            work.mkdir()
+            st = pickle.loads(blob)
+            t0 = time.perf_counter()
+            st.process(key, work)
+            t_stage = time.perf_counter() - t0
+            pred = st._predictor()
+            t0 = time.perf_counter()
+            for i in range(0, frames, batch):
+                pred.predict(rgb[i:i + batch])
+            t_net = time.perf_counter() - t0
+            sg = sgemm_gflops(threads)
+            if r:
+                rows.append((frames / t_stage, frames / t_net, sg))
+    st_fps, net_fps, sg = (float(np.median([x[k] for x in rows])) for k in range(3))
+    return {
+        "depth_stage_arch": arch, "depth_stage_batch": batch, "depth_stage_threads": threads,
+        "depth_stage_frames": frames, "depth_gflop_per_frame": round(gflop, 2),
+        "depth_stage_fps": round(st_fps, 2), "depth_network_fps": round(net_fps, 2),
+        "depth_stage_vs_network": round(float(np.median([a / b for a, b, _ in rows])), 3),
+        "depth_infer_gflops": round(net_fps * gflop, 1), "depth_sgemm_gflops": round(sg, 1),
+        "depth_infer_vs_sgemm": round(float(np.median([b * gflop / c for _, b, c in rows])), 3),
+    }
+
+
 def bench(run_out: str | Path = "out/demo", **kw) -> dict:
-    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`), and the
-    quality table of the run's estimated depth against truth (held-out episodes) when a
-    finished ``make demo`` left it estimated-depth stores."""
+    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`), the stage
+    against its network and the machine's sgemm (:func:`stage_bench`), and the quality table of the
+    run's estimated depth against truth (held-out episodes) when a finished ``make demo`` left it
+    estimated-depth stores."""
     from exaug.depthnet.bench import bench as _bench
     from exaug.depthnet.metrics import depth_quality, run_pairs
 
     out = _bench(**kw)
+    out.update(stage_bench())
     pairs = run_pairs(run_out)
     if pairs:
         q = depth_quality(pairs)

@@ -389,6 +389,41 @@ def test_fused_inference_equals_the_modules(arch):
     assert np.allclose(disp(d_flip), 0.5 * (disp(d_ref) + disp(d_mir[:, :, ::-1])), rtol=1e-4)
 
 
+@pytest.mark.parametrize("arch", ["resnet18", "small"])
+def test_the_inference_decoder_gives_the_decoders_own_values_bit_for_bit(arch):
+    """The fused path's decoder (ELU written into the padded tensor, upsample + skip + pad in one
+    pass) moves the same values as the modules' pad, cat and upsample: the same bits, so the depth
+    stage's bytes do not change with it."""
+    from exaug.depthnet.infer import _InferenceDecoder
+    from exaug.depthnet.resnet import arch_width
+
+    torch.manual_seed(1)
+    wm = arch_width(arch)
+    enc = ResnetEncoder(18, width_mult=wm).eval()
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16, width_mult=wm).eval()
+    x = torch.rand(2, 3, H, W).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        feats = [f.contiguous(memory_format=torch.channels_last) for f in enc(x)]
+        want = dec(feats, compute_scales=[0, 2])
+        got = _InferenceDecoder(dec)(feats, compute_scales=[0, 2])
+    assert set(got[0]) == set(want[0]) == {("disp", 0), ("disp", 2)}
+    for k in want[0]:
+        assert torch.equal(got[0][k], want[0][k]), k
+    for a, b in zip(got[1:], want[1:]):
+        assert torch.equal(a, b)
+
+
+def test_the_stage_bench_times_the_stage_its_network_and_sgemm_in_the_same_rounds():
+    from exaug.pipeline.machine import memory_gbps, sgemm_gflops
+    from exaug.stages.depth import stage_bench
+
+    assert sgemm_gflops(1, n=128, repeats=1) > 0 and memory_gbps(mib=4, repeats=1) > 0
+    f = stage_bench(batch=2, frames=2, rounds=1, arch="small")
+    assert f["depth_stage_frames"] == 2 and f["depth_gflop_per_frame"] > 0
+    for k in ("depth_stage_fps", "depth_network_fps", "depth_stage_vs_network", "depth_infer_vs_sgemm"):
+        assert f[k] > 0, k
+
+
 def test_small_arch_trains_exports_under_20_mb_and_serves(tmp_path):
     from exaug.depthnet.infer import DepthPredictor
     from exaug.depthnet.train import Trainer, load_checkpoint

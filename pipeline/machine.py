@@ -1,0 +1,68 @@
+"""This machine's own limits, measured: sgemm GFLOP/s and memory bandwidth (``make bench``'s
+``machine.*`` figures), so that every speed figure is also a ratio to what the machine can do.
+
+* :func:`sgemm_gflops`: a float32 2048 x 2048 matrix product through torch (MKL / OpenBLAS), at
+  ``threads`` threads: 2 n^3 floating-point operations per product;
+* :func:`memory_gbps`: a copy of a 256 MiB float32 array into another (numpy ``copyto``, one
+  thread): bytes read + bytes written per second.
+
+Both are medians over ``repeats`` after a warm-up.  A shared machine's figures move with its load;
+ratios are best taken against a reference measured in the same round (see the depth bench).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+SGEMM_N = 2048
+
+
+def _median_s(fn, repeats: int) -> float:
+    fn()
+    ts = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def sgemm_gflops(threads: int | None = None, n: int = SGEMM_N, repeats: int = 3) -> float:
+    """GFLOP/s of an n x n float32 matrix product at ``threads`` threads (default: torch's setting)."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    try:
+        g = torch.Generator().manual_seed(0)
+        a = torch.randn(n, n, generator=g)
+        b = torch.randn(n, n, generator=g)
+        c = torch.empty(n, n)
+        return 2 * n ** 3 / _median_s(lambda: torch.mm(a, b, out=c), repeats) / 1e9
+    finally:
+        torch.set_num_threads(before)
+
+
+def memory_gbps(mib: int = 256, repeats: int = 3) -> float:
+    """GB/s (1e9 bytes) read + written by one thread copying ``mib`` MiB between two arrays."""
+    n = mib * 2 ** 20 // 4
+    src = np.ones(n, np.float32)
+    dst = np.zeros(n, np.float32)
+    return 2 * src.nbytes / _median_s(lambda: np.copyto(dst, src), repeats) / 1e9
+
+
+def bench() -> dict:
+    """``make bench``'s ``machine.*``: sgemm at torch's threads and at one, memory bandwidth, load."""
+    import torch
+
+    threads = torch.get_num_threads()
+    return {"sgemm_gflops": round(sgemm_gflops(threads), 1), "sgemm_threads": threads,
+            "sgemm_gflops_1_thread": round(sgemm_gflops(1), 1), "memory_gbps": round(memory_gbps(), 2),
+            "load_avg": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
+
+
+__all__ = ["bench", "memory_gbps", "sgemm_gflops"]
