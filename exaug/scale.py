@@ -4,7 +4,8 @@ Runs the data stages of a run manifest (ingest, depth, clouds, render per target
 first where a dataset is synthetic, not measured) once per worker count into its own folder,
 ``OUT/workers-N/``, and reads what each stage's ``_stage.json`` recorded:
 
-- ``partitions_s``: seconds of partition work summed over the workers (the compute a frame costs);
+- ``partitions_s`` + ``assembly_s``: seconds of partition work summed over the workers (the compute a
+  frame costs), with the assembly pieces that encode ingest's shards after its partitions;
 - ``finalize_s`` + ``publish_s``: the driver's serial time (every stage's finalize runs there, then
   the file manifest and the report); partitions that cover whole zarr shards encode them themselves,
   so what is left there is linking their files, the partly covered shards, the small arrays, metadata;
@@ -53,7 +54,8 @@ def stage_row(report: dict) -> dict:
         "camera": (report.get("config") or {}).get("camera_name") if report.get("stage") == "render" else None,
         "frames": int(counts.get("frames_out") or counts.get("frames_in") or 0),
         "partitions": int(report.get("partitions") or 0),
-        "partitions_s": float(t.get("partitions_s") or 0.0),
+        # parallel work: the partitions, then the assembly pieces (ingest's shards)
+        "partitions_s": float(t.get("partitions_s") or 0.0) + float(t.get("assembly_s") or 0.0),
         # serial in the driver: finalize, then the file manifest (publish_s; absent in older reports)
         "finalize_s": float(t.get("finalize_s") or 0.0) + float(t.get("publish_s") or 0.0),
         "total_s": float(t.get("total_s") or 0.0),

@@ -206,6 +206,7 @@ class Stage:
         self.label = label or f"{self.name}:{self.out.name}"
         self._fp: str | None = None
         self.on_error = "fail"
+        self.assembled: dict[str, Path] = {}  # set by the runner before finalize (see assembly)
 
     # --- to implement -------------------------------------------------------
 
@@ -218,7 +219,22 @@ class Stage:
         raise NotImplementedError
 
     def finalize(self, results: dict[str, PartResult], parts: dict[str, Path], final: Path) -> dict:
-        """Assemble the finished parts into ``final`` (a fresh folder).  Returns extra report fields."""
+        """Assemble the finished parts into ``final`` (a fresh folder).  Returns extra report fields.
+        Pieces that :meth:`assemble` encoded are in ``self.assembled`` ({key: folder}, in key order)."""
+        raise NotImplementedError
+
+    def assembly(self, results: dict[str, PartResult], parts: dict[str, Path], folder: Path) -> list[str]:
+        """Optional: keys of tasks that encode pieces of the output in parallel, through the same
+        executor, once every partition is done and before :meth:`finalize` (what a partition cannot
+        encode itself because where its rows land is known only from all the parts: ingest).  Leave
+        what the tasks need in files under ``folder`` (they run anywhere: never in this object).
+        A key must change with what it would encode, so that pieces of a killed run are reused only
+        when they are the same.  Default: none."""
+        return []
+
+    def assemble(self, key: str, folder: Path, work: Path) -> PartResult:
+        """Encode assembly piece ``key`` into ``work`` (a fresh folder), from what :meth:`assembly` left
+        in ``folder``."""
         raise NotImplementedError
 
     # --- provided -----------------------------------------------------------
@@ -298,6 +314,29 @@ def _run_partition(stage: Stage, key: str) -> tuple[str, dict]:
     dest = root / "parts" / key
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists():  # another worker finished it first (Ray retries): keep the first
+        shutil.rmtree(work, ignore_errors=True)
+    else:
+        os.rename(work, dest)
+    return key, result.to_json()
+
+
+def _run_assembly(stage: Stage, key: str) -> tuple[str, dict]:
+    """Worker body of an assembly piece (:meth:`Stage.assemble`): encoded aside, published by a rename
+    into ``assembled/``, as a partition is into ``parts/``."""
+    root = stage.partial_dir
+    work = root / "tmp" / f"assembly-{key}-{uuid.uuid4().hex[:8]}"
+    work.mkdir(parents=True)
+    t0 = time.perf_counter()
+    try:
+        result = stage.assemble(key, root / "assembly", work)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    result.seconds = time.perf_counter() - t0
+    _write_json_atomic(work / PART_REPORT, result.to_json())
+    dest = root / "assembled" / key
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if dest.exists():
         shutil.rmtree(work, ignore_errors=True)
     else:
         os.rename(work, dest)
@@ -528,7 +567,7 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
         stage.partition_frames = executor.partition_frames
     t0 = time.perf_counter()
     root = _own_dir(stage.partial_dir, stage.label)
-    for sub in ("tmp", "parts", "final", "old", "state"):
+    for sub in ("tmp", "parts", "final", "old", "state", "assembly", "assembled"):
         _own_dir(root / sub, stage.label)
     # Partial work of other fingerprints of the same output is obsolete (the name escaped: an
     # output named 'gs*' is not a pattern; a link there is not ours to follow).
@@ -555,13 +594,42 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
         results[key] = PartResult.from_json(res)
         bar.update(1, frames=results[key].counts.get("frames_out", 0))
     bar.close()
+    parts = {k: root / "parts" / k for k in keys}
+    ordered = {k: results[k] for k in keys}
+    nodes = dict(getattr(executor, "last_nodes", None) or {})
+
+    # Assembly pieces (Stage.assembly), in parallel like partitions; resumable like them.
+    ta = time.perf_counter()
+    shutil.rmtree(root / "assembly", ignore_errors=True)
+    (root / "assembly").mkdir()
+    akeys = stage.assembly(ordered, parts, root / "assembly")
+    assembled: dict[str, PartResult] = {}
+    if akeys:
+        (root / "assembled").mkdir(exist_ok=True)
+        for old in (root / "assembled").iterdir():
+            if old.name not in akeys:
+                shutil.rmtree(old, ignore_errors=True)  # another layout's (a killed run's other parts)
+        atodo = []
+        for k in akeys:
+            pr = _own_dir(root / "assembled" / k, stage.label) / PART_REPORT
+            if pr.is_file():
+                assembled[k] = PartResult.from_json(json.loads(pr.read_text()))
+            else:
+                atodo.append(k)
+        abar = Progress(len(akeys), f"{stage.label} (assembly)", initial=len(assembled), enabled=progress)
+        for key, res in executor.map(_run_assembly, stage, atodo):
+            assembled[key] = PartResult.from_json(res)
+            abar.update(1)
+        abar.close()
+        for ip, n in (getattr(executor, "last_nodes", None) or {}).items():
+            nodes[ip] = nodes.get(ip, 0) + n
+    stage.assembled = {k: root / "assembled" / k for k in akeys}
+    assembly_wall = time.perf_counter() - ta
 
     final = root / "final"
     shutil.rmtree(final, ignore_errors=True)
     final.mkdir(parents=True)
     t1 = time.perf_counter()
-    parts = {k: root / "parts" / k for k in keys}
-    ordered = {k: results[k] for k in keys}
     extra = stage.finalize(ordered, parts, final) or {}
     t2 = time.perf_counter()
     counts: dict[str, int] = {}
@@ -586,11 +654,14 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
         "timings": {
             "total_s": round(time.perf_counter() - t0, 3),
             "partitions_s": round(sum(r.seconds for r in results.values()), 3),
+            # parallel work after the partitions (Stage.assembly): its pieces' seconds, and its wall time
+            **({"assembly_s": round(sum(r.seconds for r in assembled.values()), 3),
+                "assembly_wall_s": round(assembly_wall, 3), "assembly_pieces": len(akeys)} if akeys else {}),
             "finalize_s": round(t2 - t1, 3),
         },
         "on_error": on_error,
         # where this run's partitions ran, per node address (Ray), when the executor says
-        **({"nodes": dict(sorted(executor.last_nodes.items()))} if getattr(executor, "last_nodes", None) else {}),
+        **({"nodes": dict(sorted(nodes.items()))} if nodes else {}),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         **extra,
     }

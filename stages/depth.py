@@ -402,14 +402,14 @@ def _device(name: str) -> str:
     return name
 
 
-def stage_bench(batch: int = 16, frames: int = 16, rounds: int = 3, arch: str = "resnet18") -> dict:
+def stage_bench(batch: int = 16, frames: int = 32, rounds: int = 3, arch: str = "resnet18") -> dict:
     """The depth stage against its network and this machine's sgemm, in the same rounds.
 
     A store of ``frames`` frames (416x128, random) and a selfsup checkpoint of ``arch`` (random
     weights; ``resnet18`` is the official layout); per round, on torch's threads: the stage's whole
     partition (a fresh copy of the stage, as a worker gets it: read the frames, infer at the stage's
-    ``batch``, write the part and its shard), then the same network on the same frames alone
-    (``predict`` per batch), then a 2048^2 sgemm (:func:`exaug.pipeline.machine.sgemm_gflops`).
+    ``batch``, write the part and its shard) and the same network on the same frames alone
+    (``predict`` per batch), in alternating order, then a 2048^2 sgemm (:func:`exaug.pipeline.machine.sgemm_gflops`).
     Ratios are taken round by round, then their median (a shared machine's speed moves by more than
     they differ between rounds).  Figures: ``depth_stage_fps``, ``depth_network_fps``,
     ``depth_stage_vs_network``, ``depth_infer_gflops``, ``depth_sgemm_gflops``,
@@ -450,18 +450,28 @@ def stage_bench(batch: int = 16, frames: int = 16, rounds: int = 3, arch: str = 
         key = f"frames-0000000-{frames:07d}"
         blob = pickle.dumps(stage)
         rows = []
-        for r in range(rounds + 1):  # round 0 loads the network in this process: a warm-up
+        def run_stage_once(r):
             work = tmp / f"work-{r}"
             work.mkdir()
             st = pickle.loads(blob)
             t0 = time.perf_counter()
             st.process(key, work)
-            t_stage = time.perf_counter() - t0
-            pred = st._predictor()
+            return time.perf_counter() - t0, st._predictor()
+
+        def run_network(pred):
             t0 = time.perf_counter()
             for i in range(0, frames, batch):
                 pred.predict(rgb[i:i + batch])
-            t_net = time.perf_counter() - t0
+            return time.perf_counter() - t0
+
+        pred = None
+        for r in range(rounds + 1):  # round 0 loads the network in this process: a warm-up
+            if r % 2 or pred is None:  # the order alternates, so that a drift of the machine's speed cancels
+                t_stage, pred = run_stage_once(r)
+                t_net = run_network(pred)
+            else:
+                t_net = run_network(pred)
+                t_stage, pred = run_stage_once(r)
             sg = sgemm_gflops(threads)
             if r:
                 rows.append((frames / t_stage, frames / t_net, sg))

@@ -96,6 +96,13 @@ class IngestStage(Stage):
 
     name = "ingest"
     version = "1"
+    #: Frames per zarr shard of data/rgb and data/depth_true; None: stores.DEFAULT_SHARD_FRAMES (tests shrink it)
+    shard_frames: int | None = None
+
+    def _shard_frames(self) -> int:
+        from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES
+
+        return int(self.shard_frames or DEFAULT_SHARD_FRAMES)
     PARAMS = {
         "width": Field("int", default=416, check=_positive),
         "height": Field("int", default=128, check=_positive),
@@ -285,6 +292,63 @@ class IngestStage(Stage):
 
     # --- the store -----------------------------------------------------------
 
+    def assembly(self, results: dict[str, PartResult], parts: dict[str, Path], folder: Path) -> list[str]:
+        """One piece per zarr shard of ``data/rgb`` (and ``data/depth_true``): where a source's frames
+        land in the store is known only once every source is decoded (skips, cleaning), so the shards
+        are encoded after the partitions, in parallel (:meth:`assemble`), and finalize links them.
+        ``folder/layout.json``: the store's frames, shard size and the parts' kept rows, in order; the
+        keys carry its hash."""
+        from exaug.pipeline.runner import sha256
+        from exaug.pipeline.stores import array_spec
+
+        used = [(k, r) for k, r in results.items() if r.extra.get("episodes")]
+        n = sum(b - a for _k, r in used for a, b in r.extra["episodes"])
+        if n == 0:
+            return []
+        W, H = self.params["width"], self.params["height"]
+        per = array_spec((n, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())["shards"][0]
+        layout = {"n": n, "width": W, "height": H, "per": per,
+                  "truth": all(r.extra.get("truth_id") is not None for _k, r in used),
+                  "parts": [[k, r.extra["episodes"]] for k, r in used]}
+        body = json.dumps(layout, sort_keys=True)
+        (folder / "layout.json").write_text(body)
+        tag = sha256(body)[:12]
+        return [f"shard-{s:07d}-{tag}" for s in range(-(-n // per))]
+
+    def assemble(self, key: str, folder: Path, work: Path) -> PartResult:
+        """Shard ``key`` of ``data/rgb`` (and ``data/depth_true``) from the parts' rows
+        (:class:`~exaug.pipeline.stores.PartShards`: the bytes finalize would write from the same rows)."""
+        from exaug.pipeline.stores import PartShards
+
+        lay = json.loads((folder / "layout.json").read_text())
+        n, per, W, H = lay["n"], lay["per"], lay["width"], lay["height"]
+        s = int(key.split("-")[1])
+        a, b = s * per, min(n, (s + 1) * per)
+        rgb = np.empty((b - a, H, W, 3), np.uint8)
+        depth = np.empty((b - a, H, W), np.float16) if lay["truth"] else None
+        off = 0  # the store's first frame of each part
+        for k, episodes in lay["parts"]:
+            count = sum(e1 - e0 for e0, e1 in episodes)
+            if off < b and off + count > a:
+                part = self.partial_dir / "parts" / k
+                rows_all = np.load(part / RGB_FILE, mmap_mode="r")
+                g = off
+                for e0, e1 in episodes:  # rows [e0, e1) of the part's rgb.npy are frames [g, g + e1 - e0)
+                    lo, hi = max(a, g), min(b, g + e1 - e0)
+                    if lo < hi:
+                        rgb[lo - a:hi - a] = rows_all[e0 + lo - g:e0 + hi - g]
+                    g += e1 - e0
+                if depth is not None:  # depth_true.npy holds the kept rows only
+                    lo, hi = max(a, off), min(b, off + count)
+                    depth[lo - a:hi - a] = np.load(part / DEPTH_FILE, mmap_mode="r")[lo - off:hi - off]
+            off += count
+        ps = PartShards(work, a, b, n)  # the rows it leaves (none: the piece is a whole shard) go to finalize
+        np.save(work / RGB_FILE, ps.encode("data/rgb", rgb, shard_frames=self._shard_frames()))
+        if depth is not None:
+            np.save(work / DEPTH_FILE, ps.encode("data/depth_true", depth, shard_frames=self._shard_frames()))
+        ps.close()
+        return PartResult(counts={"frames": b - a})
+
     def finalize(self, results: dict[str, PartResult], parts: dict[str, Path], final: Path) -> dict:
         used = [(k, r) for k, r in results.items() if r.extra.get("episodes")]
         for _k, r in used:
@@ -334,20 +398,26 @@ class IngestStage(Stage):
         from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter
 
         w = StoreWriter(final, EPISODES_SCHEMA, attrs)
-        rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True)
-        depth = w.appender("data/depth_true", (n_total, H, W), np.float16, per_frame=True) if has_truth else None
+        rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())
+        depth = (w.appender("data/depth_true", (n_total, H, W), np.float16, per_frame=True,
+                            shard_frames=self._shard_frames()) if has_truth else None)
         cols = {name: [] for name in SERIES}
         block = 256
+        for piece in self.assembled.values():  # the shards the assembly pieces encoded: linked
+            rgb.append_part(piece, np.load(piece / RGB_FILE))
+            if depth is not None:
+                depth.append_part(piece, np.load(piece / DEPTH_FILE))
         for k, r in used:
             part = parts[k]
-            rows_all = np.load(part / RGB_FILE, mmap_mode="r")
-            for a, b in r.extra["episodes"]:
-                for s in range(a, b, block):
-                    rgb.append(np.asarray(rows_all[s:min(b, s + block)]))
-            if depth is not None:
-                d = np.load(part / DEPTH_FILE, mmap_mode="r")
-                for s in range(0, len(d), block):
-                    depth.append(np.asarray(d[s:s + block]))
+            if not self.assembled:  # called without the runner's assembly: the rows themselves
+                rows_all = np.load(part / RGB_FILE, mmap_mode="r")
+                for a, b in r.extra["episodes"]:
+                    for s in range(a, b, block):
+                        rgb.append(np.asarray(rows_all[s:min(b, s + block)]))
+                if depth is not None:
+                    d = np.load(part / DEPTH_FILE, mmap_mode="r")
+                    for s in range(0, len(d), block):
+                        depth.append(np.asarray(d[s:s + block]))
             for name in SERIES:
                 cols[name].append(np.load(part / f"{name}.npy"))
         for name, (dtype, _shape) in SERIES.items():

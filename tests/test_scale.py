@@ -95,6 +95,60 @@ def test_partitions_encode_their_own_shards_to_the_drivers_bytes(tmp_path, monke
         assert set().union(*encoded.values()) == arrays, (size, encoded)
 
 
+def test_ingest_encodes_its_shards_in_assembly_pieces_to_the_drivers_bytes(tmp_path, monkeypatch):
+    """Ingest's shards are encoded after its partitions, one assembly piece per zarr shard (where a
+    source's frames land is known only then), and finalize links them: the episode store is the bytes
+    of a finalize that encodes every shard itself, with shards of 3 frames that cross the two
+    sources' boundary (frames 9-11), rgb and true depth; a piece left by a killed run is reused."""
+    import shutil
+
+    import tiny_chain
+
+    from exaug.pipeline import runner
+    from exaug.pipeline.runner import run_stage
+    from exaug.stages.ingest import IngestStage
+
+    monkeypatch.setattr(IngestStage, "shard_frames", 3)
+
+    def ingest(root):
+        synth, ing = tiny_chain.chain(root)[:2]
+        if not (root / "raw").exists():
+            run_stage(synth, progress=False)
+        return ing
+
+    ing = ingest(tmp_path / "pieces")
+    out = run_stage(ing, progress=False)
+    rep = out.report
+    assert rep["timings"]["assembly_pieces"] == 7 and rep["partitions"] == 2  # 20 frames, 2 sources
+    assert rep["counts"]["frames_out"] == 20 and (ing.out / "data" / "depth_true").is_dir()
+    shutil.copytree(tmp_path / "pieces" / "raw", tmp_path / "driver" / "raw")
+    with monkeypatch.context() as m:
+        m.setattr(IngestStage, "assembly", lambda self, results, parts, folder: [])
+        drv = ingest(tmp_path / "driver")
+        run_stage(drv, progress=False)
+    assert _digest(drv.out) == _digest(ing.out)
+
+    # killed after 3 pieces: the rerun encodes the other 4 and gives the same bytes
+    shutil.copytree(tmp_path / "pieces" / "raw", tmp_path / "killed" / "raw")
+    calls = []
+    real = runner._run_assembly
+
+    def dies(stage, key):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(key)
+        return real(stage, key)
+
+    killed = ingest(tmp_path / "killed")
+    with monkeypatch.context() as m:
+        m.setattr(runner, "_run_assembly", dies)
+        with pytest.raises(KeyboardInterrupt):
+            run_stage(killed, progress=False)
+    again = run_stage(ingest(tmp_path / "killed"), progress=False)
+    assert again.report["timings"]["assembly_pieces"] == 7
+    assert _digest(again.stage.out) == _digest(ing.out)
+
+
 @pytest.fixture(scope="module")
 def local_ray():
     ray = pytest.importorskip("ray")
