@@ -573,13 +573,18 @@ class StoreWriter:
                 return False
         return True
 
-    def write_ragged(self, n_points: int, blocks) -> None:
-        """The ragged cloud arrays ``clouds/points`` (P, 3) and ``clouds/weights`` (P,), float32,
-        from ``blocks``: an iterable of {"points", "weights"} in frame order (offsets are the caller's)."""
+    def ragged_appenders(self, n_points: int) -> tuple[ArrayAppender, ArrayAppender]:
+        """The appenders of the ragged cloud arrays ``clouds/points`` (P, 3) and ``clouds/weights`` (P,)."""
         pa = self.appender(CLOUD_POINTS, (n_points, 3), np.float32, per_frame=True,
                            chunk_frames=CLOUD_CHUNK_POINTS, shard_frames=CLOUD_SHARD_POINTS)
         wa = self.appender(CLOUD_WEIGHTS, (n_points,), np.float32, per_frame=True,
                            chunk_frames=CLOUD_CHUNK_POINTS, shard_frames=CLOUD_SHARD_POINTS)
+        return pa, wa
+
+    def write_ragged(self, n_points: int, blocks) -> None:
+        """The ragged cloud arrays ``clouds/points`` (P, 3) and ``clouds/weights`` (P,), float32,
+        from ``blocks``: an iterable of {"points", "weights"} in frame order (offsets are the caller's)."""
+        pa, wa = self.ragged_appenders(n_points)
         for z in blocks:
             pa.append(np.asarray(z["points"], np.float32).reshape(-1, 3))
             wa.append(np.asarray(z["weights"], np.float32).reshape(-1))

@@ -43,7 +43,18 @@ from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import PartResult, Stage
 from exaug.pipeline.schemas import MAX_ROBOT_RADIUS, jgeo_reach, pair_window, trainer_v_max
-from exaug.pipeline.stores import CLOUDS_SCHEMA, DEFAULT_HEIGHT_BAND, EpisodeStore, StoreWriter
+from exaug.pipeline.stores import (
+    CLOUD_CHUNK_POINTS,
+    CLOUD_POINTS,
+    CLOUD_SHARD_POINTS,
+    CLOUD_WEIGHTS,
+    CLOUDS_SCHEMA,
+    DEFAULT_HEIGHT_BAND,
+    EpisodeStore,
+    PartShards,
+    StoreWriter,
+    array_spec,
+)
 
 
 def _band_check(x):
@@ -124,6 +135,50 @@ class CloudStage(Stage):
                  counts=np.asarray(counts, dtype=np.int64))
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a, "points_out": int(sum(counts))})
 
+    def assembly(self, results, parts, folder: Path) -> list[str]:
+        """One piece per zarr shard of the ragged ``clouds/points`` and ``clouds/weights``: where a
+        partition's points land is known only from every partition's point count, so those shards
+        are encoded after the partitions, in parallel (:meth:`assemble`), and finalize links them.
+        ``folder/layout.json``: the points in all, the shard size and each part's points; the keys
+        carry its hash."""
+        from exaug.pipeline.runner import sha256
+
+        counts = []
+        for k in parts:
+            with np.load(parts[k] / "clouds.npz") as z:
+                counts.append([k, int(z["counts"].sum())])
+        n = sum(c for _k, c in counts)
+        if n == 0:
+            return []
+        per = array_spec((n, 3), np.float32, True, CLOUD_SHARD_POINTS, CLOUD_CHUNK_POINTS)["shards"][0]
+        body = json.dumps({"points": n, "per": per, "parts": counts}, sort_keys=True)
+        (folder / "layout.json").write_text(body)
+        tag = sha256(body)[:12]
+        return [f"points-{s:07d}-{tag}" for s in range(-(-n // per))]
+
+    def assemble(self, key: str, folder: Path, work: Path) -> PartResult:
+        """Shard ``key`` of the ragged arrays from the parts' points (the bytes finalize would write)."""
+        lay = json.loads((folder / "layout.json").read_text())
+        n, per = lay["points"], lay["per"]
+        s = int(key.split("-")[1])
+        a, b = s * per, min(n, (s + 1) * per)
+        pts = np.empty((b - a, 3), np.float32)
+        wts = np.empty((b - a,), np.float32)
+        off = 0
+        for k, count in lay["parts"]:
+            lo, hi = max(a, off), min(b, off + count)
+            if lo < hi:
+                with np.load(self.partial_dir / "parts" / k / "clouds.npz") as z:
+                    pts[lo - a:hi - a] = z["points"][lo - off:hi - off]
+                    wts[lo - a:hi - a] = z["weights"][lo - off:hi - off]
+            off += count
+        ps = PartShards(work, a, b, n)  # the rows it leaves (none: the piece is a whole shard) go to finalize
+        kw = {"shard_frames": CLOUD_SHARD_POINTS, "chunk_frames": CLOUD_CHUNK_POINTS}
+        np.savez(work / "left.npz", points=ps.encode(CLOUD_POINTS, pts, **kw),
+                 weights=ps.encode(CLOUD_WEIGHTS, wts, **kw))
+        ps.close()
+        return PartResult(counts={"points": b - a})
+
     def finalize(self, results, parts, final: Path) -> dict:
         es, ds = open_inputs(self)
         counts = []
@@ -148,7 +203,14 @@ class CloudStage(Stage):
             "provenance": {"stage": self.name, "version": self.version, "params": self.params},
         }
         w = StoreWriter(final, CLOUDS_SCHEMA, attrs=json.loads(json.dumps(attrs)))
-        w.write_ragged(P, (np.load(parts[k] / "clouds.npz") for k in parts))
+        if self.assembled:  # the shards the assembly pieces encoded: linked
+            pa, wa = w.ragged_appenders(P)
+            for piece in self.assembled.values():
+                with np.load(piece / "left.npz") as z:
+                    pa.append_part(piece, z["points"])
+                    wa.append_part(piece, z["weights"])
+        else:
+            w.write_ragged(P, (np.load(parts[k] / "clouds.npz") for k in parts))
         w.write("clouds/offsets", offsets)
         w.write("data/n_points", counts.astype(np.int32))
         w.write("meta/episode_ends", es.episode_ends)

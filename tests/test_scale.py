@@ -86,13 +86,14 @@ def test_partitions_encode_their_own_shards_to_the_drivers_bytes(tmp_path, monke
 
     monkeypatch.setattr(stores.PartShards, "close", close)
     # what the partitions encoded: depth is one shard of the 20 frames, render's images shards of 8
+    # (and, whatever the partitions, the clouds' assembly pieces their point shards)
     expect = {None: {"data/depth", "data/image", "data/valid"}, 16: {"data/image", "data/valid"}, 3: set(),
               12: {"data/image", "data/valid"}}
     for size, arrays in expect.items():
         encoded.clear()
         got = run(tmp_path / f"p{size}", size)
         assert got == want, size
-        assert set().union(*encoded.values()) == arrays, (size, encoded)
+        assert set().union(*encoded.values()) == arrays | {"clouds/points", "clouds/weights"}, (size, encoded)
 
 
 def test_ingest_encodes_its_shards_in_assembly_pieces_to_the_drivers_bytes(tmp_path, monkeypatch):
@@ -147,6 +148,42 @@ def test_ingest_encodes_its_shards_in_assembly_pieces_to_the_drivers_bytes(tmp_p
     again = run_stage(ingest(tmp_path / "killed"), progress=False)
     assert again.report["timings"]["assembly_pieces"] == 7
     assert _digest(again.stage.out) == _digest(ing.out)
+
+
+def test_clouds_encode_their_point_shards_in_assembly_pieces_to_the_drivers_bytes(tmp_path, monkeypatch):
+    """The ragged cloud arrays' shards (of points, not frames) are encoded after the clouds
+    partitions in assembly pieces and linked by finalize; the shards copy the clouds store's files.
+    With shards of 512 points in chunks of 64 (many pieces, crossing the partitions' points), the
+    clouds and shard stores are the bytes of a finalize that encodes every shard itself."""
+    import shutil
+
+    import tiny_chain
+
+    from exaug.pipeline import stores
+    from exaug.pipeline.runner import run_stage
+    from exaug.stages import clouds as clouds_mod
+
+    for mod in (stores, clouds_mod):
+        monkeypatch.setattr(mod, "CLOUD_SHARD_POINTS", 512)
+        monkeypatch.setattr(mod, "CLOUD_CHUNK_POINTS", 64)
+
+    def run(root):
+        stages = tiny_chain.chain(root)
+        for st in stages:
+            run_stage(st, progress=False)
+        return stages
+
+    got = run(tmp_path / "pieces")
+    rep = got[3].report()
+    assert rep["timings"]["assembly_pieces"] > 2 and rep["partitions"] == 3, rep["timings"]
+    for sub in ("raw", "episodes", "depth"):
+        shutil.copytree(tmp_path / "pieces" / sub, tmp_path / "driver" / sub)
+    with monkeypatch.context() as m:
+        m.setattr(clouds_mod.CloudStage, "assembly", lambda self, results, parts, folder: [])
+        want = run(tmp_path / "driver")
+    assert "assembly_pieces" not in want[3].report()["timings"]
+    for a, b in zip(got[3:], want[3:]):
+        assert _digest(a.out) == _digest(b.out), a.name
 
 
 @pytest.fixture(scope="module")
