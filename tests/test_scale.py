@@ -55,8 +55,9 @@ def test_partitions_encode_their_own_shards_to_the_drivers_bytes(tmp_path, monke
     """Depth and render partitions encode the zarr shards wholly inside their frames (PartShards) and
     finalize links them into place: the stores are the bytes of a finalize that encodes every shard
     itself (PartShards.encode patched to encode nothing), for partitions that cover whole shards (the
-    default, and 16 frames: two 8-frame render shards), none (3) and some, with a head or a tail of
-    rows left (12: [0, 12) is shard 0 and 4 rows, [12, 20) 4 rows and the last shard of 4)."""
+    default, and 16 frames: two 8-frame render shards) and some, with a head or a tail of rows left
+    (12: [0, 12) is shard 0 and 4 rows, [12, 20) 4 rows and the last shard of 4).  Partitions that
+    cover none: test_any_partition_size_gives_the_same_bytes (3 and 7 frames)."""
     import shutil
 
     import tiny_chain
@@ -87,7 +88,7 @@ def test_partitions_encode_their_own_shards_to_the_drivers_bytes(tmp_path, monke
     monkeypatch.setattr(stores.PartShards, "close", close)
     # what the partitions encoded: depth is one shard of the 20 frames, render's images shards of 8
     # (and, whatever the partitions, the clouds' assembly pieces their point shards)
-    expect = {None: {"data/depth", "data/image", "data/valid"}, 16: {"data/image", "data/valid"}, 3: set(),
+    expect = {None: {"data/depth", "data/image", "data/valid"}, 16: {"data/image", "data/valid"},
               12: {"data/image", "data/valid"}}
     for size, arrays in expect.items():
         encoded.clear()
