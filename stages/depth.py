@@ -402,11 +402,13 @@ def _device(name: str) -> str:
     return name
 
 
-def stage_bench(batch: int = 16, frames: int = 32, rounds: int = 3, arch: str = "resnet18") -> dict:
+def stage_bench(batch: int = 16, frames: int = 32, rounds: int = 3, arch: str = "resnet18",
+                threads: int | None = None) -> dict:
     """The depth stage against its network and this machine's sgemm, in the same rounds.
 
     A store of ``frames`` frames (416x128, random) and a selfsup checkpoint of ``arch`` (random
-    weights; ``resnet18`` is the official layout); per round, on torch's threads: the stage's whole
+    weights; ``resnet18`` is the official layout); per round, at ``threads`` threads (default: what
+    a worker of the default two-worker pool gets, ``cores // 2``, as the executors set it): the stage's whole
     partition (a fresh copy of the stage, as a worker gets it: read the frames, infer at the stage's
     ``batch``, write the part and its shard) and the same network on the same frames alone
     (``predict`` per batch), in alternating order, then a 2048^2 sgemm (:func:`exaug.pipeline.machine.sgemm_gflops`).
@@ -414,26 +416,37 @@ def stage_bench(batch: int = 16, frames: int = 32, rounds: int = 3, arch: str = 
     they differ between rounds).  Figures: ``depth_stage_fps``, ``depth_network_fps``,
     ``depth_stage_vs_network``, ``depth_infer_gflops``, ``depth_sgemm_gflops``,
     ``depth_infer_vs_sgemm`` (the network's GFLOP/s: 2 x its multiply-accumulates per frame)."""
-    import pickle
-    import tempfile
-    import time
-
     import torch
 
     from exaug.depthnet.bench import conv_gmacs
     from exaug.depthnet.decoder import DepthDecoderLearnedCamera
     from exaug.depthnet.infer import _Net
     from exaug.depthnet.resnet import ResnetEncoder, arch_width
-    from exaug.pipeline.checkpoints import save_torch
-    from exaug.pipeline.machine import sgemm_gflops
-    from exaug.pipeline.stores import EPISODES_SCHEMA
 
     torch.manual_seed(0)
     wm = arch_width(arch)
     enc = ResnetEncoder(18, width_mult=wm)
     dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16, width_mult=wm)
     gflop = 2 * conv_gmacs(_Net(enc, dec).eval(), torch.rand(1, 3, 128, 416))
-    threads = torch.get_num_threads()
+    threads = int(threads or max(1, (os.cpu_count() or 2) // 2))
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _stage_bench((enc, dec, gflop, threads), batch, frames, rounds, arch)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _stage_bench(setup, batch: int, frames: int, rounds: int, arch: str) -> dict:
+    import pickle
+    import tempfile
+    import time
+
+    from exaug.pipeline.checkpoints import save_torch
+    from exaug.pipeline.machine import sgemm_gflops
+    from exaug.pipeline.stores import EPISODES_SCHEMA
+
+    enc, dec, gflop, threads = setup
     rgb = np.random.default_rng(0).integers(0, 255, (frames, 128, 416, 3), dtype=np.uint8)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
