@@ -13,10 +13,13 @@ and their state dicts are untouched.  ``optimize`` picks the path:
 
 * ``"eager"``: the modules as loaded (reference);
 * ``"fused"`` (default): the fused copy;
-* ``"jit"``: the fused copy traced and frozen with TorchScript;
+* ``"jit"``: the fused copy (with the modules' decoder) traced and frozen with TorchScript;
 * ``"compile"``: the fused copy through ``torch.compile`` (Inductor, needs a C++
   compiler); the first batch compiles (tens of seconds); on any failure it falls
   back to ``"fused"`` and records why in ``compile_error``.
+
+Measured (official layout, batch 16, one thread, AMD EPYC AVX2): fused 9.2 frames/s, compile 7.0
+(after 108 s of compiling), jit 7.0: the default stays "fused".
 """
 
 from __future__ import annotations
@@ -99,9 +102,9 @@ class DepthPredictor:
         net = _Net(self.encoder, self.decoder).eval()
         if self.optimize == "eager":
             return net
+        if self.optimize == "jit":  # the modules' decoder: a trace does not follow writes into views
+            return _freeze(fuse_for_inference(net, merge_decoder=False), x.contiguous(memory_format=torch.channels_last))
         fused = fuse_for_inference(net)
-        if self.optimize == "jit":
-            return _freeze(fused, x.contiguous(memory_format=torch.channels_last))
         if self.optimize == "compile":
             import time
 
@@ -242,12 +245,12 @@ class _InferenceDecoder(torch.nn.Module):
         return outputs, drops, widths, cam_range, cam_offset
 
 
-def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
+def fuse_for_inference(net: torch.nn.Module, merge_decoder: bool = True) -> torch.nn.Module:
     """An inference copy of ``net`` (a :class:`_Net` or anything holding ResnetEncoders):
     every conv + BatchNorm pair of the ResNet encoders folded into one conv (y = W'x + b'
     with W' = W g / sqrt(var + eps), b' = beta - g mean / sqrt(var + eps)), channels_last;
-    a learned-camera decoder runs as :class:`_InferenceDecoder` (the same layers, its padding
-    merged into the passes before it) where its 3x3 convolutions reflection-pad.
+    with ``merge_decoder``, a learned-camera decoder runs as :class:`_InferenceDecoder` (the same
+    layers, its padding merged into the passes before it) where its 3x3 convolutions reflection-pad.
 
     Uses the running statistics, so it equals ``net.eval()``; the original is not modified.
     """
@@ -256,7 +259,7 @@ def fuse_for_inference(net: torch.nn.Module) -> torch.nn.Module:
     from exaug.depthnet.resnet import ResNet18
 
     net = copy.deepcopy(net).eval()
-    if isinstance(getattr(net, "decoder", None), DepthDecoderLearnedCamera) and all(
+    if merge_decoder and isinstance(getattr(net, "decoder", None), DepthDecoderLearnedCamera) and all(
             isinstance(m.pad, torch.nn.ReflectionPad2d) for m in net.decoder.modules() if hasattr(m, "pad")):
         net.decoder = _InferenceDecoder(net.decoder)
     ident = torch.nn.Identity

@@ -389,6 +389,21 @@ def test_fused_inference_equals_the_modules(arch):
     assert np.allclose(disp(d_flip), 0.5 * (disp(d_ref) + disp(d_mir[:, :, ::-1])), rtol=1e-4)
 
 
+def test_jit_inference_equals_the_modules():
+    """The TorchScript path traces the fused encoder with the modules' decoder (a trace does not follow
+    the inference decoder's writes into views: it gave other values), at 416x128 (TorchScript has no
+    adaptive pooling for the camera head's other sizes)."""
+    from exaug.depthnet.infer import DepthPredictor
+
+    torch.manual_seed(0)
+    enc = ResnetEncoder(18, width_mult=0.5)
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16, width_mult=0.5)
+    rgb = np.random.default_rng(0).integers(0, 255, (1, 128, 416, 3), dtype=np.uint8)
+    d_ref, _ = DepthPredictor(enc, dec, flip=False, optimize="eager").predict(rgb)
+    d_jit, _ = DepthPredictor(enc, dec, flip=False, optimize="jit").predict(rgb)
+    assert np.allclose(d_jit, d_ref, rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize("arch", ["resnet18", "small"])
 def test_the_inference_decoder_gives_the_decoders_own_values_bit_for_bit(arch):
     """The fused path's decoder (ELU written into the padded tensor, upsample + skip + pad in one
