@@ -322,12 +322,14 @@ def test_a_two_node_ray_cluster_gives_the_process_pools_bytes_and_survives_a_los
         assert rc == 0, out[-4000:]
         got = {rel: _digest(tmp_path / "ray" / "out" / rel) for rel in _STORES}
         assert got == want
-        nodes = {}
+        nodes, tasks = {}, 0
         for rel in _STORES:
-            for ip, n in read_report(tmp_path / "ray" / "out" / rel)["nodes"].items():
+            rep = read_report(tmp_path / "ray" / "out" / rel)
+            tasks += rep["partitions"] + rep["timings"].get("assembly_pieces", 0)  # clouds: its point shards
+            for ip, n in rep["nodes"].items():
                 nodes[ip] = nodes.get(ip, 0) + n
         # the head at this machine's address (Ray's choice for a head), the second node at 127.0.0.2
-        assert len(nodes) == 2 and "127.0.0.2" in nodes and sum(nodes.values()) == 15, nodes
+        assert len(nodes) == 2 and "127.0.0.2" in nodes and sum(nodes.values()) == tasks >= 15, nodes
 
         # a node lost mid-stage: render's partitions sleep 4 s each; kill node 2's raylet while it
         # runs one of them
