@@ -25,6 +25,8 @@ import click
 #: pattern gives one row per matching key, its group (a camera, a dataset) shown after the label.
 _CAM = r"([a-z0-9_]+?)"
 HEADLINE: list[tuple[str, str, str, str]] = [
+    ("machine.sgemm_gflops", "this machine: float32 2048^2 sgemm, torch's threads", "GFLOP/s", ""),
+    ("machine.memory_gbps", "this machine: memory copy, one thread (read + written)", "GB/s", ""),
     (r"synth\.synth_([a-z]+)_rays_per_cpu_s", "synth ray casting (open3d, CPU)", "rays per CPU s", ""),
     (r"synth\.synth_([a-z]+)_frame_cpu_s", "synth, one textured frame", "CPU s", ""),
     ("ingest.ingest_recon_stage_fps_2w", "ingest RECON 640x480 JPEG -> 416x128, 2 workers", "frames/s", ">= 200"),
@@ -33,6 +35,9 @@ HEADLINE: list[tuple[str, str, str, str]] = [
     ("ingest.ingest_kitti_stage_fps_2w", "ingest KITTI 1241x376 PNG, 2 workers", "frames/s", ""),
     (r"ingest_damage\.ingest_damage_([a-z0-9]+)_caught", "JPEG damage caught by strict decode", "share", ""),
     (r"depth\.depth_infer_fps(.*)", "depth inference 416x128, batch 16", "frames/s", ">= 20"),
+    ("depth.depth_stage_vs_network", "depth stage's partition against its network alone, a worker's threads",
+     "ratio", ">= 0.5"),
+    ("depth.depth_infer_vs_sgemm", "depth network's GFLOP/s against a same-round sgemm", "ratio", ">= 0.5"),
     ("depth.depth_train_fps", "depth training, the demo preset", "frames/s", ""),
     ("splat.splat_paper_kernel_fps", "splat, paper algorithm, 416x128 -> 128x128, hole filling", "frames/s",
      ">= 800"),

@@ -4,8 +4,11 @@ Runs the data stages of a run manifest (ingest, depth, clouds, render per target
 first where a dataset is synthetic, not measured) once per worker count into its own folder,
 ``OUT/workers-N/``, and reads what each stage's ``_stage.json`` recorded:
 
-- ``partitions_s``: seconds of partition work summed over the workers (the compute a frame costs);
-- ``finalize_s``: the serial assembly in the driver (every stage's finalize runs there);
+- ``partitions_s`` + ``assembly_s``: seconds of partition work summed over the workers (the compute a
+  frame costs), with the assembly pieces that encode ingest's shards after its partitions;
+- ``finalize_s`` + ``publish_s``: the driver's serial time (every stage's finalize runs there, then
+  the file manifest and the report); partitions that cover whole zarr shards encode them themselves,
+  so what is left there is linking their files, the partly covered shards, the small arrays, metadata;
 - ``total_s``: the stage's wall time with N workers;
 - ``file_manifest.bytes``: what its output store holds.
 
@@ -37,6 +40,7 @@ from exaug.app import build_plan
 from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.cliutil import handle_errors
 from exaug.pipeline.executors import make_executor
+from exaug.pipeline.ray_cluster import LocalCluster
 from exaug.pipeline.runner import run_stage
 from exaug.results import cpu_name
 
@@ -56,7 +60,10 @@ def stage_row(report: dict) -> dict:
         "camera": (report.get("config") or {}).get("camera_name") if report.get("stage") == "render" else None,
         "frames": int(counts.get("frames_out") or counts.get("frames_in") or 0),
         "partitions": int(report.get("partitions") or 0),
-        "partitions_s": float(t.get("partitions_s") or 0.0), "finalize_s": float(t.get("finalize_s") or 0.0),
+        # parallel work: the partitions, then the assembly pieces (ingest's shards)
+        "partitions_s": float(t.get("partitions_s") or 0.0) + float(t.get("assembly_s") or 0.0),
+        # serial in the driver: finalize, then the file manifest (publish_s; absent in older reports)
+        "finalize_s": float(t.get("finalize_s") or 0.0) + float(t.get("publish_s") or 0.0),
         "total_s": float(t.get("total_s") or 0.0),
         "bytes": int((report.get("file_manifest") or {}).get("bytes") or 0),
     }
@@ -140,7 +147,7 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
     top = ns[-1] if ns else 1
     lines = [f"Measured on {meta['cpu']} ({meta['executor']} executor), {meta['measured_frames']} frames of "
              f"{meta['manifest']}, device {meta['device']}; work per frame at {top} worker(s).", "",
-             "| stage | frames | partitions | work ms/frame | finalize ms/frame | "
+             "| stage | frames | partitions | work ms/frame | driver ms/frame (serial: finalize + manifest) | "
              + " | ".join(f"wall ms/frame, {n} worker{'s' if n > 1 else ''}" for n in ns)
              + f" | efficiency at {top} | KiB/frame |",
              "|---" * (6 + len(ns)) + "|"]
@@ -153,9 +160,13 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
     cams = [r["stage"] for r in summary if r["stage"].startswith("render")]
     lines += ["", f"Extrapolated to {ex['frames']:,} frames ({', '.join(f'{k} {v:,}' for k, v in meta['corpus'].items())})"
               f" x {len(cams)} camera(s), {ex['cores_per_machine']} cores per machine:", "",
-              "| machines | partitions (h) | finalize, serial (h) | total (h) |", "|---|---|---|---|"]
+              "| machines | partitions (h) | driver, serial (h) | total (h) | serial share | parallel efficiency |",
+              "|---|---|---|---|---|---|"]
+    one = ex["hours"].get(1, ex["hours"].get("1"))
     for m, h in ex["hours"].items():
-        lines.append(f"| {m} | {h['partitions_h']:.1f} | {h['finalize_h']:.1f} | {h['total_h']:.1f} |")
+        eff = f"{one['total_h'] / (int(m) * h['total_h']):.2f}" if one and h["total_h"] else "–"
+        share = f"{h['finalize_h'] / h['total_h']:.2f}" if h["total_h"] else "–"
+        lines.append(f"| {m} | {h['partitions_h']:.2f} | {h['finalize_h']:.2f} | {h['total_h']:.2f} | {share} | {eff} |")
     lines += ["", f"Stores: {ex['bytes'] / 1e9:.0f} GB in all ("
               + ", ".join(f"{k} {v / 1e9:.0f} GB" for k, v in ex["per_stage_bytes"].items()) + ")."]
     return "\n".join(lines) + "\n"
@@ -170,6 +181,9 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
 @click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True,
               help="Where partitions run (a local Ray per worker count, or the cluster of --address).")
 @click.option("--address", default=None, help="With --executor ray: the cluster to join, 'auto' or HOST:PORT.")
+@click.option("--local-cluster", is_flag=True,
+              help="With --executor ray: each worker count N on a fresh cluster of N separate `ray start` nodes "
+                   "of one CPU on this machine, joined by address (pipeline/ray_cluster.py), not one local Ray.")
 @click.option("--partition-frames", type=click.IntRange(min=1), default=None,
               help="Frames per partition of depth, clouds and render (default: their zarr shard size).")
 @click.option("--device", default="cpu", show_default=True, help="Where depth inference and rendering run.")
@@ -179,10 +193,13 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
 @click.option("--machines", type=click.IntRange(min=1), multiple=True, default=(1, 8), show_default=True,
               help="Machine counts of the extrapolation (repeatable).")
 @handle_errors
-def scale_cmd(run_manifest, out, workers, executor, address, partition_frames, device, corpus, machines):
+def scale_cmd(run_manifest, out, workers, executor, address, local_cluster, partition_frames, device, corpus,
+              machines):
     """Measure the data stages of RUN_MANIFEST per worker count and extrapolate to a RECON-size run."""
     if address and executor != "ray":
         raise click.UsageError("--address is the Ray cluster to join: it needs --executor ray")
+    if local_cluster and (executor != "ray" or address):
+        raise click.UsageError("--local-cluster starts its own Ray nodes: it needs --executor ray and no --address")
     frames = dict(DEFAULT_FRAMES)
     if corpus:
         frames = {}
@@ -195,11 +212,24 @@ def scale_cmd(run_manifest, out, workers, executor, address, partition_frames, d
     runs, t0 = {}, time.perf_counter()
     for n in sorted(set(workers)):
         click.echo(f"-- {n} worker(s): {out / f'workers-{n}'}")
-        runs[n] = measure(Path(run_manifest), out / f"workers-{n}", n, executor, address, partition_frames, device)
+        if local_cluster:
+            import ray  # lazy: loads ray
+
+            with LocalCluster(nodes=n, cpus=1) as cluster:
+                click.echo(f"   {n} ray node(s) at {cluster.address}")
+                try:
+                    runs[n] = measure(Path(run_manifest), out / f"workers-{n}", n, executor, cluster.address,
+                                      partition_frames, device)
+                finally:
+                    ray.shutdown()  # this driver's connection, before its cluster stops
+        else:
+            runs[n] = measure(Path(run_manifest), out / f"workers-{n}", n, executor, address, partition_frames,
+                              device)
     summary = summarise(runs)
     cores = os.cpu_count() or 1
     ex = extrapolate(summary, sum(frames.values()), sorted(set(machines)), cores)
-    meta = {"cpu": cpu_name(), "executor": executor, "device": device, "manifest": str(run_manifest),
+    meta = {"cpu": cpu_name(), "executor": executor + (" (local cluster: N nodes of 1 CPU)" if local_cluster else ""),
+            "device": device, "manifest": str(run_manifest),
             "measured_frames": max((r["frames"] for r in summary if r["stage"] == "ingest"), default=0),
             "corpus": frames, "wall_s": round(time.perf_counter() - t0, 1)}
     out.mkdir(parents=True, exist_ok=True)

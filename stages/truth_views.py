@@ -36,7 +36,7 @@ from exaug.pipeline.depth_inputs import (
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.runner import PartResult, Stage
 from exaug.pipeline.schemas import pair_window
-from exaug.pipeline.shard_writer import shard_attrs, write_shard
+from exaug.pipeline.shard_writer import save_render_part, shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore, EpisodeStore, store_height_band
 from exaug.pipeline.truth import GROUND_Z, episode_truth
 from exaug.pipeline.viewsynth import offpath_offsets
@@ -127,7 +127,7 @@ class TruthViewStage(Stage):
                 if offsets is not None:
                     oimages[i - a], _z = world.render(cam, offset_pose(pose, offsets[i - a]))
         extra = {"offpath_image": oimages, "offpath_valid": valid, "offpath": offsets} if off else {}
-        np.savez(work / "render.npz", image=images, valid=valid, **extra)
+        save_render_part(work, a, b, es.n_frames, self.params["block_frames"], image=images, valid=valid, **extra)
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a})
 
     def finalize(self, results, parts, final: Path) -> dict:

@@ -3,6 +3,7 @@ losses of the plain single-process path."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -48,6 +49,142 @@ def test_any_partition_size_gives_the_same_bytes(tmp_path):
     assert runs[3][1] == {"depth": 7, "clouds": 7, "render": 7}  # 20 frames in 2 episodes
     for size in (3, 7):
         assert runs[size][0] == runs[None][0], size
+
+
+def test_partitions_encode_their_own_shards_to_the_drivers_bytes(tmp_path, monkeypatch):
+    """Depth and render partitions encode the zarr shards wholly inside their frames (PartShards) and
+    finalize links them into place: the stores are the bytes of a finalize that encodes every shard
+    itself (PartShards.encode patched to encode nothing), for partitions that cover whole shards (the
+    default, and 16 frames: two 8-frame render shards) and some, with a head or a tail of rows left
+    (12: [0, 12) is shard 0 and 4 rows, [12, 20) 4 rows and the last shard of 4).  Partitions that
+    cover none: test_any_partition_size_gives_the_same_bytes (3 and 7 frames)."""
+    import shutil
+
+    import tiny_chain
+
+    from exaug.pipeline import stores
+    from exaug.pipeline.runner import run_stage
+
+    def run(root, size):
+        if root.name != "driver":
+            for sub in ("raw", "episodes"):
+                shutil.copytree(tmp_path / "driver" / sub, root / sub)
+        stages = tiny_chain.chain(root)
+        for st in stages:
+            st.partition_frames = size
+            run_stage(st, progress=False)
+        return {st.name: _digest(st.out) for st in stages[2:]}
+
+    with monkeypatch.context() as m:
+        m.setattr(stores.PartShards, "encode", lambda self, name, rows, dtype=None, **kw: np.asarray(rows, dtype))
+        want = run(tmp_path / "driver", None)
+    encoded = {}
+    orig = stores.PartShards.close
+
+    def close(self):
+        encoded.setdefault(self.folder.parent.parent.name, set()).update(self.info)
+        orig(self)
+
+    monkeypatch.setattr(stores.PartShards, "close", close)
+    # what the partitions encoded: depth is one shard of the 20 frames, render's images shards of 8
+    # (and, whatever the partitions, the clouds' assembly pieces their point shards)
+    expect = {None: {"data/depth", "data/image", "data/valid"}, 16: {"data/image", "data/valid"},
+              12: {"data/image", "data/valid"}}
+    for size, arrays in expect.items():
+        encoded.clear()
+        got = run(tmp_path / f"p{size}", size)
+        assert got == want, size
+        assert set().union(*encoded.values()) == arrays | {"clouds/points", "clouds/weights"}, (size, encoded)
+
+
+def test_ingest_encodes_its_shards_in_assembly_pieces_to_the_drivers_bytes(tmp_path, monkeypatch):
+    """Ingest's shards are encoded after its partitions, one assembly piece per zarr shard (where a
+    source's frames land is known only then), and finalize links them: the episode store is the bytes
+    of a finalize that encodes every shard itself, with shards of 3 frames that cross the two
+    sources' boundary (frames 9-11), rgb and true depth; a piece left by a killed run is reused."""
+    import shutil
+
+    import tiny_chain
+
+    from exaug.pipeline import runner
+    from exaug.pipeline.runner import run_stage
+    from exaug.stages.ingest import IngestStage
+
+    monkeypatch.setattr(IngestStage, "shard_frames", 3)
+
+    def ingest(root):
+        synth, ing = tiny_chain.chain(root)[:2]
+        if not (root / "raw").exists():
+            run_stage(synth, progress=False)
+        return ing
+
+    ing = ingest(tmp_path / "pieces")
+    out = run_stage(ing, progress=False)
+    rep = out.report
+    assert rep["timings"]["assembly_pieces"] == 7 and rep["partitions"] == 2  # 20 frames, 2 sources
+    assert rep["counts"]["frames_out"] == 20 and (ing.out / "data" / "depth_true").is_dir()
+    shutil.copytree(tmp_path / "pieces" / "raw", tmp_path / "driver" / "raw")
+    with monkeypatch.context() as m:
+        m.setattr(IngestStage, "assembly", lambda self, results, parts, folder: [])
+        drv = ingest(tmp_path / "driver")
+        run_stage(drv, progress=False)
+    assert _digest(drv.out) == _digest(ing.out)
+
+    # killed after 3 pieces: the rerun encodes the other 4 and gives the same bytes
+    shutil.copytree(tmp_path / "pieces" / "raw", tmp_path / "killed" / "raw")
+    calls = []
+    real = runner._run_assembly
+
+    def dies(stage, key):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(key)
+        return real(stage, key)
+
+    killed = ingest(tmp_path / "killed")
+    with monkeypatch.context() as m:
+        m.setattr(runner, "_run_assembly", dies)
+        with pytest.raises(KeyboardInterrupt):
+            run_stage(killed, progress=False)
+    again = run_stage(ingest(tmp_path / "killed"), progress=False)
+    assert again.report["timings"]["assembly_pieces"] == 7
+    assert _digest(again.stage.out) == _digest(ing.out)
+
+
+def test_clouds_encode_their_point_shards_in_assembly_pieces_to_the_drivers_bytes(tmp_path, monkeypatch):
+    """The ragged cloud arrays' shards (of points, not frames) are encoded after the clouds
+    partitions in assembly pieces and linked by finalize; the shards copy the clouds store's files.
+    With shards of 512 points in chunks of 64 (many pieces, crossing the partitions' points), the
+    clouds and shard stores are the bytes of a finalize that encodes every shard itself."""
+    import shutil
+
+    import tiny_chain
+
+    from exaug.pipeline import stores
+    from exaug.pipeline.runner import run_stage
+    from exaug.stages import clouds as clouds_mod
+
+    for mod in (stores, clouds_mod):
+        monkeypatch.setattr(mod, "CLOUD_SHARD_POINTS", 512)
+        monkeypatch.setattr(mod, "CLOUD_CHUNK_POINTS", 64)
+
+    def run(root):
+        stages = tiny_chain.chain(root)
+        for st in stages:
+            run_stage(st, progress=False)
+        return stages
+
+    got = run(tmp_path / "pieces")
+    rep = got[3].report()
+    assert rep["timings"]["assembly_pieces"] > 2 and rep["partitions"] == 3, rep["timings"]
+    for sub in ("raw", "episodes", "depth"):
+        shutil.copytree(tmp_path / "pieces" / sub, tmp_path / "driver" / sub)
+    with monkeypatch.context() as m:
+        m.setattr(clouds_mod.CloudStage, "assembly", lambda self, results, parts, folder: [])
+        want = run(tmp_path / "driver")
+    assert "assembly_pieces" not in want[3].report()["timings"]
+    for a, b in zip(got[3:], want[3:]):
+        assert _digest(a.out) == _digest(b.out), a.name
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +245,121 @@ def test_ray_retries_a_partition_whose_worker_was_killed(local_ray, tmp_path):
     serial = run_stage(toy_stage.ToyStage(tmp_path / "serial" / "toy.zarr"), progress=False)
     assert killed.status == serial.status == "ran"
     assert _digest(killed.stage.out) == _digest(serial.stage.out)
+
+
+# ----------------------------------------------------------------------------
+# a real multi-node Ray cluster: separate `ray start` nodes joined by address, one node lost
+
+_STAGES = [a for k in ("synth", "ingest", "depth", "clouds", "render") for a in ("--only", k)]
+_STORES = ("depth/recon/gt.zarr", "clouds/recon/gt.zarr", "shards/realsense_d435i/recon.zarr")
+
+
+def _exaug_run(args, timeout=400, chaos=None):
+    """`exaug run ARGS` in a process of its own (the driver); ``chaos``: (stage, seconds, markers)
+    for tests/ray_chaos.py's slow partitions.  Returns the process."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = [str(Path(sys.executable).with_name("exaug"))]
+    if chaos is not None:
+        exe = [sys.executable, str(Path(__file__).with_name("ray_chaos.py")), *map(str, chaos)]
+    return subprocess.Popen([*exe, "run", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _finish(proc, timeout=400):
+    import subprocess
+
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        raise AssertionError(f"exaug run did not finish in {timeout} s:\n{out[-4000:]}") from None
+    return proc.returncode, out
+
+
+def test_a_two_node_ray_cluster_gives_the_process_pools_bytes_and_survives_a_lost_node(tmp_path):
+    """Two `ray start` nodes of one CPU each, joined by address (LocalCluster: the head at this
+    machine's address, the second node at 127.0.0.2), and `exaug run --executor ray --address 127.0.0.1:PORT` on the tiny run manifest in
+    partitions of 4 frames: the tasks spread over both nodes, and the depth, clouds and shard stores
+    are the process pool's bytes.  Then, in a second run, the second node's raylet is SIGKILLed
+    while one of its render partitions is in flight: Ray retries the lost task on the head (a worker
+    lost with its node is a system failure, retried up to max_retries; the stage object and the
+    partitions' small results are held by the driver, on the head), so the run completes there,
+    with every partition and frame, and the same bytes."""
+    ray = pytest.importorskip("ray")  # noqa: F841
+    import json
+    import shutil
+    import sys
+    import time
+
+    from test_pipeline import write_run
+
+    from exaug.pipeline.ray_cluster import LocalCluster
+    from exaug.pipeline.runner import read_report
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("LocalCluster finds a node's processes in /proc")
+    # the reference: synth + ingest + the frame-range stages on the process pool
+    ref = write_run(tmp_path / "process")
+    rc, out = _finish(_exaug_run([ref, "--workers", "2", "--partition-frames", "4", *_STAGES]))
+    assert rc == 0, out[-4000:]
+    want = {rel: _digest(tmp_path / "process" / "out" / rel) for rel in _STORES}
+
+    def fresh(name):  # the same raw data and episode store (cache hits): the cluster runs the rest
+        run = write_run(tmp_path / name)
+        shutil.copytree(tmp_path / "process" / "raw", tmp_path / name / "raw")
+        shutil.copytree(tmp_path / "process" / "out" / "episodes", tmp_path / name / "out" / "episodes")
+        return run
+
+    with LocalCluster(nodes=2, cpus=1) as cluster:
+        assert cluster.address.startswith("127.0.0.1:")
+        run = fresh("ray")
+        args = [run, "--executor", "ray", "--address", cluster.address, "--partition-frames", "4", *_STAGES]
+        rc, out = _finish(_exaug_run(args))
+        assert rc == 0, out[-4000:]
+        got = {rel: _digest(tmp_path / "ray" / "out" / rel) for rel in _STORES}
+        assert got == want
+        nodes, tasks = {}, 0
+        for rel in _STORES:
+            rep = read_report(tmp_path / "ray" / "out" / rel)
+            tasks += rep["partitions"] + rep["timings"].get("assembly_pieces", 0)  # clouds: its point shards
+            for ip, n in rep["nodes"].items():
+                nodes[ip] = nodes.get(ip, 0) + n
+        # the head at this machine's address (Ray's choice for a head), the second node at 127.0.0.2
+        assert len(nodes) == 2 and "127.0.0.2" in nodes and sum(nodes.values()) == tasks >= 15, nodes
+
+        # a node lost mid-stage: render's partitions sleep 4 s each; kill node 2's raylet while it
+        # runs one of them
+        run = fresh("lost")
+        markers = tmp_path / "markers"
+        markers.mkdir()
+        args = [run, "--executor", "ray", "--address", cluster.address, "--partition-frames", "4", *_STAGES]
+        proc = _exaug_run(args, chaos=("render", 4, markers))
+        try:
+            t0 = time.monotonic()
+            while not any(m.name.split("@")[1] == "127.0.0.2" for m in markers.iterdir()):
+                assert proc.poll() is None, proc.communicate()[0][-4000:]
+                assert time.monotonic() - t0 < 300, "no render partition ran on the second node"
+                time.sleep(0.1)
+            lost = {m.name.split("@")[0] for m in markers.iterdir() if m.name.split("@")[1] == "127.0.0.2"}
+            cluster.kill_raylet(1)
+            rc, out = _finish(proc)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert rc == 0, out[-4000:]  # it completed, on the head
+    seen = [m.name.split("@")[:2] for m in markers.iterdir()]
+    for key in lost:  # the partition in flight on the lost node ran again on the head
+        assert any(k == key and ip != "127.0.0.2" for k, ip in seen), (key, seen)
+    rep = read_report(tmp_path / "lost" / "out" / _STORES[2])
+    assert rep["partitions"] == 5 and rep["counts"]["frames_out"] == 20 and not rep["skipped"]
+    head = [ip for ip in rep["nodes"] if ip != "127.0.0.2"]
+    assert head and sum(rep["nodes"].values()) <= 5, json.dumps(rep["nodes"])
+    assert {rel: _digest(tmp_path / "lost" / "out" / rel) for rel in _STORES} == want
 
 
 # ----------------------------------------------------------------------------
