@@ -33,19 +33,31 @@ the final store is written shard by shard from the parts in order).
 from __future__ import annotations
 
 import os
+import pickle
+import tempfile
+import time
 from pathlib import Path
 
 import click
 import numpy as np
 
 from exaug.depthnet.metrics import depth_quality, run_pairs
+from exaug.pipeline.checkpoints import save_torch
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
 from exaug.pipeline.depth_inputs import frame_partitions, partition_range
 from exaug.pipeline.errors import InputError, StageError
 from exaug.pipeline.executors import make_executor
+from exaug.pipeline.machine import sgemm_gflops
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
-from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DEPTH_SCHEMA, EpisodeStore, StoreWriter
+from exaug.pipeline.stores import (
+    DEFAULT_SHARD_FRAMES,
+    DEPTH_SCHEMA,
+    EPISODES_SCHEMA,
+    EpisodeStore,
+    PartShards,
+    StoreWriter,
+)
 from exaug.stages.ingest_common import parse_calib
 
 ESTIMATORS = ("gt", "selfsup", "exaug-official")
@@ -67,6 +79,12 @@ def _selfsup_scale(cfg: dict, name: str) -> tuple[bool, str]:
         return True, ("depth-train warped with the episodes' metric odometry and a learned correction held "
                       f"to it (pose weight {weight}, {name})")
     return True, f"odometry pose loss during depth-train (weight {weight}, {name})"
+
+
+#: The network this process loaded last ({"key", "predictor"}): a worker process gets a fresh copy of
+#: the stage with every partition, and loading (and fusing, compiling) the network once per process
+#: instead of once per partition is what keeps the stage near the network's own speed.
+_LOADED: dict = {}
 
 
 class DepthStage(Stage):
@@ -129,8 +147,12 @@ class DepthStage(Stage):
         path = Path(self.inputs["checkpoint"].path)
         key = (self.estimator, str(path.resolve()), self.inputs["checkpoint"].fingerprint(), self.flip,
                self.device)
+        if (self._loaded is None or self._loaded[0] != key) and _LOADED.get("key") == key:
+            # this process loaded it for an earlier partition (each arrives as a fresh copy of the stage)
+            self._loaded = (key, _LOADED["predictor"])
         if self._loaded is None or self._loaded[0] != key:
             self._loaded = None
+            _LOADED.clear()
             try:
                 if self.estimator == "selfsup":
                     p = DepthPredictor.from_checkpoint(path, device=self.device, flip=self.flip)
@@ -141,6 +163,7 @@ class DepthStage(Stage):
             except (OSError, ValueError, KeyError, RuntimeError) as e:
                 raise StageError(f"{path}: cannot load the {self.estimator} depth network: {e}") from None
             self._loaded = (key, p)
+            _LOADED.update(key=key, predictor=p)
         return self._loaded[1]
 
     # --- the contract -------------------------------------------------------
@@ -153,7 +176,7 @@ class DepthStage(Stage):
         a, b = partition_range(key)
         if self.estimator == "gt":
             depth, extra = self._truth(es, a, b)
-            np.save(work / "depth.npy", depth)
+            self._save(work, depth, a, b, es.n_frames)
         else:
             pred = self._predictor()
             if self.estimator == "exaug-official":
@@ -168,14 +191,14 @@ class DepthStage(Stage):
             cams = {"drops": [], "widths": [], "range": [], "offset": []}
             bs = self.params["batch"]
             for i in range(a, b, bs):
-                rgb = np.asarray(es.data["rgb"][i:min(i + bs, b)])
+                rgb = es.read_frames("rgb", i, min(i + bs, b))  # the shard files' reader, not zarr's per-chunk path
                 for u0, u1 in tiles:  # one lens image at a time (the whole frame for one lens)
                     d, cam = pred.predict(rgb[:, :, u0:u1])
                     d = d * float(self.config.get("scale") or 1.0)
                     out[i - a:i - a + len(d), :, u0:u1] = np.clip(d, 0, 65000).astype(np.float16)
                     for k in cams:
                         cams[k].append(cam[k])
-            np.save(work / "depth.npy", out)
+            self._save(work, out, a, b, es.n_frames)
             np.savez(work / "camera.npz", **{k: np.concatenate(v) for k, v in cams.items()})
             extra = {}
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a}, extra=extra)
@@ -201,6 +224,14 @@ class DepthStage(Stage):
                 "trained with camera_mode calibrated")
         return [(0, split), (split, W)]
 
+    @staticmethod
+    def _save(work: Path, depth: np.ndarray, a: int, b: int, n: int) -> None:
+        """The partition's depth: the store's zarr shards that lie wholly inside [a, b) encoded here
+        (:class:`PartShards`), the rows of the others in ``depth.npy`` for finalize."""
+        ps = PartShards(work, a, b, n)
+        np.save(work / "depth.npy", ps.encode("data/depth", depth, np.float16))
+        ps.close()
+
     def _truth(self, es: EpisodeStore, a: int, b: int):
         if "depth_true" in es.data:
             d = np.asarray(es.data["depth_true"][a:b]).astype(np.float16)
@@ -224,8 +255,8 @@ class DepthStage(Stage):
         attrs = self._attrs(es, results, parts)
         wr = StoreWriter(final, DEPTH_SCHEMA, attrs=attrs)
         ap = wr.appender("data/depth", (n, h, w), np.float16, per_frame=True)
-        for pdir in parts.values():
-            ap.append(np.load(pdir / "depth.npy"))
+        for pdir in parts.values():  # the shards a partition encoded are linked, its other rows appended
+            ap.append_part(pdir, np.load(pdir / "depth.npy"))
         wr.write("meta/episode_ends", es.episode_ends)
         wr.close()
         return {"depth": {k: attrs[k] for k in ("estimator", "metric", "scale_source", "sparse")}}
@@ -404,13 +435,105 @@ def depth_cmd(estimator, episodes, out, checkpoint, weights_dir, scale, batch, f
     run()
 
 
+def stage_bench(batch: int = 16, frames: int = 32, rounds: int = 3, arch: str = "resnet18",
+                threads: int | None = None) -> dict:
+    """The depth stage against its network and this machine's sgemm, in the same rounds.
+
+    A store of ``frames`` frames (416x128, random) and a selfsup checkpoint of ``arch`` (random
+    weights; ``resnet18`` is the official layout); per round, at ``threads`` threads (default: what
+    a worker of the default two-worker pool gets, ``cores // 2``, as the executors set it): the stage's whole
+    partition (a fresh copy of the stage, as a worker gets it: read the frames, infer at the stage's
+    ``batch``, write the part and its shard) and the same network on the same frames alone
+    (``predict`` per batch), in alternating order, then a 2048^2 sgemm (:func:`exaug.pipeline.machine.sgemm_gflops`).
+    Ratios are taken round by round, then their median (a shared machine's speed moves by more than
+    they differ between rounds).  Figures: ``depth_stage_fps``, ``depth_network_fps``,
+    ``depth_stage_vs_network``, ``depth_infer_gflops``, ``depth_sgemm_gflops``,
+    ``depth_infer_vs_sgemm`` (the network's GFLOP/s: 2 x its multiply-accumulates per frame)."""
+    import torch  # lazy: the stage's module loads no torch
+
+    from exaug.depthnet.bench import conv_gmacs  # lazy: loads torch
+    from exaug.depthnet.decoder import DepthDecoderLearnedCamera  # lazy: loads torch
+    from exaug.depthnet.infer import _Net  # lazy: loads torch
+    from exaug.depthnet.resnet import ResnetEncoder, arch_width  # lazy: loads torch
+
+    torch.manual_seed(0)
+    wm = arch_width(arch)
+    enc = ResnetEncoder(18, width_mult=wm)
+    dec = DepthDecoderLearnedCamera(enc.num_ch_enc, [0, 1, 2, 3], 16, width_mult=wm)
+    gflop = 2 * conv_gmacs(_Net(enc, dec).eval(), torch.rand(1, 3, 128, 416))
+    threads = int(threads or max(1, (os.cpu_count() or 2) // 2))
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _stage_bench((enc, dec, gflop, threads), batch, frames, rounds, arch)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _stage_bench(setup, batch: int, frames: int, rounds: int, arch: str) -> dict:
+    enc, dec, gflop, threads = setup
+    rgb = np.random.default_rng(0).integers(0, 255, (frames, 128, 416, 3), dtype=np.uint8)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        wr = StoreWriter(tmp / "ep.zarr", EPISODES_SCHEMA, attrs={"dataset": "bench"})
+        wr.appender("data/rgb", rgb.shape, np.uint8).append(rgb)
+        wr.write("meta/episode_ends", np.array([frames], np.int64))
+        wr.close()
+        (tmp / "ep.zarr" / "_stage.json").write_text("{}")
+        cfg = {"arch": arch, "width": 416, "height": 128, "scales": [0, 1, 2, 3], "num_bins": 16,
+               "min_depth": 0.1, "max_depth": 100.0, "camera_mode": "calibrated"}
+        save_torch({"format": "exaug.depth-checkpoint/1", "config": cfg, "encoder": enc.state_dict(),
+                    "decoder": dec.state_dict()}, tmp / "model.pt")
+        stage = depth_stage(tmp / "ep.zarr", tmp / "depth.zarr", "selfsup", tmp / "model.pt", params={"batch": batch})
+        key = f"frames-0000000-{frames:07d}"
+        blob = pickle.dumps(stage)
+        rows = []
+
+        def run_stage_once(r):
+            work = tmp / f"work-{r}"
+            work.mkdir()
+            st = pickle.loads(blob)
+            t0 = time.perf_counter()
+            st.process(key, work)
+            return time.perf_counter() - t0, st._predictor()
+
+        def run_network(pred):
+            t0 = time.perf_counter()
+            for i in range(0, frames, batch):
+                pred.predict(rgb[i:i + batch])
+            return time.perf_counter() - t0
+
+        pred = None
+        for r in range(rounds + 1):  # round 0 loads the network in this process: a warm-up
+            if r % 2 or pred is None:  # the order alternates, so that a drift of the machine's speed cancels
+                t_stage, pred = run_stage_once(r)
+                t_net = run_network(pred)
+            else:
+                t_net = run_network(pred)
+                t_stage, pred = run_stage_once(r)
+            sg = sgemm_gflops(threads)
+            if r:
+                rows.append((frames / t_stage, frames / t_net, sg))
+    st_fps, net_fps, sg = (float(np.median([x[k] for x in rows])) for k in range(3))
+    return {
+        "depth_stage_arch": arch, "depth_stage_batch": batch, "depth_stage_threads": threads,
+        "depth_stage_frames": frames, "depth_gflop_per_frame": round(gflop, 2),
+        "depth_stage_fps": round(st_fps, 2), "depth_network_fps": round(net_fps, 2),
+        "depth_stage_vs_network": round(float(np.median([a / b for a, b, _ in rows])), 3),
+        "depth_infer_gflops": round(net_fps * gflop, 1), "depth_sgemm_gflops": round(sg, 1),
+        "depth_infer_vs_sgemm": round(float(np.median([b * gflop / c for _, b, c in rows])), 3),
+    }
+
+
 def bench(run_out: str | Path = "out/demo", **kw) -> dict:
-    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`), and the
-    quality table of the run's estimated depth against truth (held-out episodes) when a
-    finished ``make demo`` left it estimated-depth stores."""
+    """Depth speed figures for ``make bench`` (see :func:`exaug.depthnet.bench.bench`), the stage
+    against its network and the machine's sgemm (:func:`stage_bench`), and the quality table of the
+    run's estimated depth against truth (held-out episodes) when a finished ``make demo`` left it
+    estimated-depth stores."""
     from exaug.depthnet.bench import bench as _bench  # lazy: loads torch
 
     out = _bench(**kw)
+    out.update(stage_bench())
     pairs = run_pairs(run_out)
     if pairs:
         q = depth_quality(pairs)

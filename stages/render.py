@@ -54,7 +54,7 @@ from exaug.pipeline.render_defaults import (
     VISIBILITY_TOL,
 )
 from exaug.pipeline.runner import PartResult, Stage
-from exaug.pipeline.shard_writer import shard_attrs, write_shard
+from exaug.pipeline.shard_writer import save_render_part, shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore, EpisodeStore, ShardStore
 from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
 
@@ -153,7 +153,7 @@ class RenderStage(Stage):
                                   max_incidence_deg=p.get("max_incidence_deg"),
                                   batch=p["batch"], device=self.device, offsets=offsets)
             extra = {"offpath_image": oi, "offpath_valid": ov, "offpath": offsets}
-        np.savez(work / "render.npz", image=images, valid=valid, **extra)
+        save_render_part(work, a, b, es.n_frames, p["block_frames"], image=images, valid=valid, **extra)
         kernel = self.device == "cpu" and splat_kernel.available()
         return PartResult(counts={"frames_in": b - a, "frames_out": b - a},
                           extra={"valid_fraction": float(valid.mean()) if valid.size else 0.0,
