@@ -308,7 +308,8 @@ class IngestStage(Stage):
         n = sum(b - a for _k, r in used for a, b in r.extra["episodes"])
         if n == 0:
             return []
-        W, H = self.params["width"], self.params["height"]
+        # the parts' frames as decoded: a GS raw frame with both lenses is two lens images wide
+        H, W = (int(x) for x in np.load(self.partial_dir / "parts" / used[0][0] / RGB_FILE, mmap_mode="r").shape[1:3])
         per = array_spec((n, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())["shards"][0]
         layout = {"n": n, "width": W, "height": H, "per": per,
                   "truth": all(r.extra.get("truth_id") is not None for _k, r in used),
