@@ -71,6 +71,10 @@ class NavSettings:
     # or below backoff_trav, the policy's "in contact" (see safety)
     backoff: float = 0.0
     backoff_trav: float = 0.1
+    # beyond the paper: the safety module reads the least traversability of the first safety_steps
+    # waypoints (1 = the paper's t_1).  In training the current pose is always free, so t_1 (the
+    # first step, 0-0.25 m ahead) is almost never 0 and the head learns t_1 ~ 1 whatever it sees.
+    safety_steps: int = 1
     localisation: str = "confirmed"
     confirm_steps: int = 2
     input_mask: bool = True
@@ -81,6 +85,8 @@ class NavSettings:
                              f"got {self.localisation!r}")
         if int(self.confirm_steps) < 1:
             raise ValueError(f"NavSettings.confirm_steps: expected an integer >= 1, got {self.confirm_steps!r}")
+        if int(self.safety_steps) < 1:
+            raise ValueError(f"NavSettings.safety_steps: expected an integer >= 1, got {self.safety_steps!r}")
 
 
 @dataclass(frozen=True)
@@ -227,7 +233,8 @@ def nav_step(n_c: int, n_last: int, outputs: dict, nodes: list[int], settings: N
     k = nodes.index(new + 1)
     v1, w1 = (float(x) for x in outputs["vel"][k][0])
     trav = outputs.get("trav")
-    t1 = None if trav is None else float(trav[k][0])
+    # the paper's t_1; with safety_steps h > 1 (beyond the paper) the least of t_1..t_h
+    t1 = None if trav is None else float(min(trav[k][:max(1, settings.safety_steps)]))
     v, w, piv = safety(v1, w1, t1, settings.trav_threshold, w_limit, settings.pivot_min,
                        settings.backoff, settings.backoff_trav)
     info.update(t1=t1, pivot=piv, v1=v1, w1=w1)

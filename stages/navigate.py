@@ -342,13 +342,16 @@ def closed_loop_stages(out_dir, policies: dict, robot, camera, settings: dict | 
 @click.option("--backoff", type=float, default=0.0, show_default=True,
               help="Beyond the paper: reverse at this speed (m/s) while t_1 <= 0.1 (the policy judges the robot "
                    "in contact); 0 = the paper's pivot only.")
+@click.option("--safety-steps", type=int, default=1, show_default=True,
+              help="Beyond the paper: the safety module reads the least traversability of the first N "
+                   "waypoints; 1 = the paper's t_1.")
 @click.option("--route-m", type=float, default=None,
               help="Route length (m) of every world (default: 10 indoor, 20 outdoor).")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--workers", default=1, show_default=True, help="Parallel trials.")
 @handle_errors
 def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, seed, radius, radius_trav, w_limit,
-                 dt, localisation, input_mask, backoff, route_m, out, workers):
+                 dt, localisation, input_mask, backoff, safety_steps, route_m, out, workers):
     """Closed-loop trials: per-trial JSON, bird's-eye PNG and video, and a summary table."""
     if not policies and not controllers:
         raise click.UsageError("give --policy RUN_DIR and/or --controller replay|random")
@@ -374,7 +377,10 @@ def navigate_cmd(policies, controllers, robot, camera, worlds, envs, trials, see
     cond = {"radius": radius, "radius_trav": radius_trav, "w_limit": w_limit, "dt": dt}
     if backoff < 0:
         raise click.UsageError(f"--backoff: a speed >= 0 m/s, got {backoff}")
-    nav = {"localisation": localisation, "input_mask": bool(input_mask), "backoff": float(backoff)}
+    if safety_steps < 1:
+        raise click.UsageError(f"--safety-steps: an integer >= 1, got {safety_steps}")
+    nav = {"localisation": localisation, "input_mask": bool(input_mask), "backoff": float(backoff),
+           "safety_steps": int(safety_steps)}
     stages = closed_loop_stages(out, pol_inputs, robot, camera, settings, cond, nav=nav, baselines=tuple(controllers))
     ex = make_executor(int(workers))
     summaries = {}
