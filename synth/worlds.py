@@ -295,8 +295,16 @@ def path_obstacle_proximity(world: World, poses, r_s, window: int,
 
 # ----------------------------------------------------------------------------- GS (indoor)
 
+#: Wall thickness of the GS corridors and rooms [m].
+GS_WALL_T = 0.15
+
 
 def _build_gs(rng, seed, episode, P):
+    """An indoor world around a fresh route: corridors (T junctions), rooms behind doorways,
+    closed doors, pillars, furniture and the optional clutter; (World, Route).
+
+    Every part draws from ``rng`` in the order below (the order is the world: a reordering
+    changes every later draw and so every byte); ``P`` is :func:`world_params`' dict."""
     sign = first_turn_sign(seed, episode)
     D = P["frames"] / P["rate"] * P["v_nom"]
     route = make_route(_route_pieces("gs", rng, sign, D))
@@ -305,60 +313,109 @@ def _build_gs(rng, seed, episode, P):
     width = float(rng.uniform(1.7, 2.3))
     hw = width / 2
     H = float(rng.uniform(2.5, 2.9))
-    wall_t = 0.15
     corners = _snap(route.corners)
     legs = list(zip(corners[:-1], corners[1:]))
+    free_rects = _gs_corridors(rng, corners, legs, hw)
+    rooms, doorways, doors = _gs_rooms(rng, legs, free_rects, hw)
+    mb = MeshBuilder()
+    g, free, walls = _gs_shell(mb, free_rects + rooms + doorways, doorways, H, seed)
+    counts = {"rooms": len(rooms), "doors": _gs_doors(mb, doors, g, walls, route, need),
+              "doorways": len(doorways), "pillars": 0, "furniture": 0}
+    counts["pillars"] += _gs_wall_pillars(mb, rng, legs, hw, H, route, need)
+    pillars, furniture = _gs_room_contents(mb, rng, rooms, H, route, need)
+    counts["pillars"] += pillars
+    counts["furniture"] += furniture
+    counts["furniture"] += _gs_corridor_furniture(mb, rng, legs, hw, route, need)
+    if P.get("clutter"):
+        def inside(pts):
+            """Whether each (K, 2) world-frame point [m] falls in a free (corridor, room, doorway) cell."""
+            cols = np.clip(((pts[:, 0] - g.lo[0]) / g.res).astype(int), 0, g.W - 1)
+            rows = np.clip(((pts[:, 1] - g.lo[1]) / g.res).astype(int), 0, g.H - 1)
+            return free[rows, cols]
+
+        counts["clutter"] = _clutter(mb, "gs", route, P, seed, episode, inside=inside)
+    V, F, mats = mb.arrays()
+    info = {"turns": [[float(a), float(b), float(c)] for a, b, c in route.turns], "corridor_width_m": width,
+            "ceiling_m": H, **counts}
+    return World("gs", int(seed), int(episode), P, V, F, mats, indoor=True, info=info), route
+
+
+def _leg_frame(a, b):
+    """(length [m], unit direction u (2,), left normal n (2,)) of the corridor leg a -> b (world xy)."""
+    L = float(np.linalg.norm(b - a))
+    u = (b - a) / max(L, 1e-9)
+    return L, u, np.array([-u[1], u[0]])
+
+
+def _gs_corridors(rng, corners, legs, hw):
+    """The corridors' free rectangles (x0, x1, y0, y1) [m]: one per leg of ``corners`` (the route's
+    (K, 2) snapped corners), ``hw`` to each side, then T-junction stubs where the corridor also
+    continues straight past a corner (drawn per corner)."""
     free_rects = []
     for i, (a, b) in enumerate(legs):
+        # the first leg reaches 2.5 m behind the start, the last 1 m past the end
         free_rects.append(_leg_rect(a, b, hw, 2.5 if i == 0 else hw, hw if i < len(legs) - 1 else 1.0))
-    # T junctions: the corridor also continues straight past some corners.
     stubs = []
     for i in range(1, len(corners) - 1):
         if rng.random() < 0.75:
             a, b = corners[i - 1], corners[i]
             u = (b - a) / np.linalg.norm(b - a)
             stubs.append(_leg_rect(b, b + u * rng.uniform(1.5, 4.0), hw, hw, 0.0))
-    free_rects += stubs
-    # Rooms along the legs, behind doorways.
+    return free_rects + stubs
+
+
+def _overlaps(rect, others, pad):
+    """Whether rectangle ``rect`` (x0, x1, y0, y1) [m] comes within ``pad`` m of any of ``others``."""
+    x0, x1, y0, y1 = rect
+    return any(x0 < o[1] + pad and x1 > o[0] - pad and y0 < o[3] + pad and y1 > o[2] - pad for o in others)
+
+
+def _gs_rooms(rng, legs, free_rects, hw):
+    """Rooms along both sides of each leg, behind doorways, and closed doors in the walls between.
+
+    Returns (rooms, doorways, doors): rooms and doorways as rectangles (x0, x1, y0, y1) [m] (a
+    doorway spans the wall between its corridor and its room); doors as (centre (2,), leg
+    direction u (2,), side +1 left / -1 right), the leaf's place on the wall before
+    :func:`_gs_doors` checks a wall is really behind it."""
     rooms, doorways, doors = [], [], []
-    mb = MeshBuilder()
-
-    def overlaps(rect, others, pad):
-        x0, x1, y0, y1 = rect
-        return any(x0 < o[1] + pad and x1 > o[0] - pad and y0 < o[3] + pad and y1 > o[2] - pad for o in others)
-
     for a, b in legs:
-        L = float(np.linalg.norm(b - a))
-        u = (b - a) / max(L, 1e-9)
-        n = np.array([-u[1], u[0]])
+        L, u, n = _leg_frame(a, b)
         for side in (1, -1):
             pos = float(rng.uniform(0.3, 1.2))
             while pos < L - 0.5:
                 if rng.random() < 0.55:
                     rw, rd = rng.uniform(2.4, 4.2), rng.uniform(2.2, 3.8)
-                    c0 = a + u * pos + n * side * (hw + wall_t)
+                    c0 = a + u * pos + n * side * (hw + GS_WALL_T)
                     p_far = c0 + n * side * rd + u * rw
                     room = (min(c0[0], p_far[0]), max(c0[0], p_far[0]), min(c0[1], p_far[1]), max(c0[1], p_far[1]))
                     # a wall's thickness from its own corridor, and clear of every other space
-                    if not overlaps(room, free_rects + rooms, wall_t - 0.02):
+                    if not _overlaps(room, free_rects + rooms, GS_WALL_T - 0.02):
                         rooms.append(room)
                         dpos = pos + rng.uniform(0.4, rw - 1.3)
                         d0 = a + u * dpos + n * side * (hw - 0.01)
-                        d1 = d0 + u * 0.9 + n * side * (wall_t + 0.02)
+                        d1 = d0 + u * 0.9 + n * side * (GS_WALL_T + 0.02)
                         doorways.append((min(d0[0], d1[0]), max(d0[0], d1[0]), min(d0[1], d1[1]), max(d0[1], d1[1])))
                     pos += rw + 0.6
                 else:
                     if rng.random() < 0.6:  # a closed door in the wall
                         doors.append((a + u * (pos + 0.45) + n * side * (hw - 0.02), u, side))
                     pos += rng.uniform(1.2, 2.5)
-    allfree = free_rects + rooms + doorways
+    return rooms, doorways, doors
+
+
+def _gs_shell(mb, allfree, doorways, H, seed):
+    """Walls around the free space (``allfree``: every corridor, room and doorway rectangle [m]),
+    floor and ceiling (``H`` m) over the whole footprint, lintels over the ``doorways``.
+
+    Returns (grid, free, walls): the 5 cm :class:`_Grid` of the footprint and its (rows, cols)
+    bool masks of the free cells and of the wall cells (a wall thickness around the free ones)."""
     lo = np.min([[r_[0], r_[2]] for r_ in allfree], 0) - 0.6
     hi = np.max([[r_[1], r_[3]] for r_ in allfree], 0) + 0.6
     g = _Grid(lo, hi, 0.05)
     free = g.mask()
     for rect in allfree:
         g.fill_rect(free, *rect)
-    walls = g.dilate(free, wall_t) & ~free
+    walls = g.dilate(free, GS_WALL_T) & ~free
     for k, (x0, x1, y0, y1) in enumerate(g.rects(walls)):
         mat = M["wall_accent"] if (k * 7 + seed) % 5 == 0 else M["wall_plaster"]
         mb.aabox((x0, y0, 0.0), (x1, y1, H), mat)
@@ -367,12 +424,18 @@ def _build_gs(rng, seed, episode, P):
     x1, y1 = g.lo + np.array([g.W, g.H]) * g.res
     mb.quad([(x0, y0, 0.0), (x1, y0, 0.0), (x1, y1, 0.0), (x0, y1, 0.0)], M["floor_tiles"])
     mb.quad([(x0, y0, H), (x1, y0, H), (x1, y1, H), (x0, y1, H)], M["ceiling"])
-    # Lintels over doorways, closed door leaves on walls.
     for (dx0, dx1, dy0, dy1) in doorways:
         mb.aabox((dx0, dy0, 2.05), (dx1, dy1, H), M["wall_plaster"])
+    return g, free, walls
+
+
+def _gs_doors(mb, doors, g, walls, route, need):
+    """Closed door leaves (0.9 x 2 m) at ``doors`` (see :func:`_gs_rooms`); their number.
+
+    A leaf is built only where a wall really is behind it (not across a junction: ``walls``, the
+    grid ``g``'s wall mask) and it stays ``need`` m clear of the route."""
     n_doors = 0
     for c, u, side in doors:
-        # Only where a wall really is behind the leaf (not across a junction), and clear of the route.
         n = np.array([-u[1], u[0]]) * side
         behind = c[None, :] + n * 0.08 + u[None, :] * np.linspace(-0.45, 0.45, 10)[:, None]
         cols = np.clip(((behind[:, 0] - g.lo[0]) / g.res).astype(int), 0, g.W - 1)
@@ -381,31 +444,36 @@ def _build_gs(rng, seed, episode, P):
         if walls[rows, cols].all() and _clear_of(route, _rect_outline(c[0], c[1], 0.9, 0.05, yaw), need):
             mb.box((c[0], c[1], 1.0), (0.9, 0.05, 2.0), M["door_wood"], yaw=yaw)
             n_doors += 1
-    counts = {"rooms": len(rooms), "doors": n_doors, "doorways": len(doorways), "pillars": 0, "furniture": 0}
+    return n_doors
 
-    def place(outline, add):
-        if _clear_of(route, outline, need):
-            add()
-            return True
-        return False
 
-    # Pillars: half-embedded in corridor walls, and free-standing in big rooms.
+def _gs_wall_pillars(mb, rng, legs, hw, H, route, need):
+    """Pillars (radius 0.14-0.22 m, floor to ceiling ``H``) half-embedded in the corridor walls,
+    every 2.5-4 m along each leg on a random side, where ``need`` m clear of the route; their number."""
+    n = 0
     for a, b in legs:
-        L = float(np.linalg.norm(b - a))
-        u = (b - a) / max(L, 1e-9)
-        n = np.array([-u[1], u[0]])
+        L, u, nrm = _leg_frame(a, b)
         for pos in np.arange(rng.uniform(0.5, 1.5), L, rng.uniform(2.5, 4.0)):
             side = 1 if rng.random() < 0.5 else -1
-            c = a + u * pos + n * side * (hw + 0.02)
+            c = a + u * pos + nrm * side * (hw + 0.02)
             pr = float(rng.uniform(0.14, 0.22))
-            if place(_circle_outline(c[0], c[1], pr), lambda c=c, pr=pr: mb.vcylinder(c[0], c[1], 0.0, H, pr, M["concrete"], 16)):
-                counts["pillars"] += 1
+            if _clear_of(route, _circle_outline(c[0], c[1], pr), need):
+                mb.vcylinder(c[0], c[1], 0.0, H, pr, M["concrete"], 16)
+                n += 1
+    return n
+
+
+def _gs_room_contents(mb, rng, rooms, H, route, need):
+    """Per room: a free-standing pillar in a big one (both sides over 3.2 m), then one to three
+    pieces of furniture (table, cabinet, chair, sofa) inside its walls and ``need`` m clear of the
+    route; (pillars, furniture) built."""
+    pillars = furniture = 0
     for (rx0, rx1, ry0, ry1) in rooms:
         cx, cy = (rx0 + rx1) / 2, (ry0 + ry1) / 2
         if min(rx1 - rx0, ry1 - ry0) > 3.2 and rng.random() < 0.6:
-            if place(_circle_outline(cx, cy, 0.2), lambda cx=cx, cy=cy: mb.vcylinder(cx, cy, 0.0, H, 0.2, M["concrete"], 16)):
-                counts["pillars"] += 1
-        # a table with legs, a cabinet, chairs
+            if _clear_of(route, _circle_outline(cx, cy, 0.2), need):
+                mb.vcylinder(cx, cy, 0.0, H, 0.2, M["concrete"], 16)
+                pillars += 1
         for _ in range(int(rng.integers(1, 4))):
             kind = rng.choice(["table", "cabinet", "chair", "sofa"])
             tx_ = rng.uniform(rx0 + 0.6, rx1 - 0.6)
@@ -424,36 +492,30 @@ def _build_gs(rng, seed, episode, P):
                        and outline[:, 1].min() > ry0 + 0.05 and outline[:, 1].max() < ry1 - 0.05)
             if ok_room and _clear_of(route, outline, need):
                 _furniture(mb, kind, tx_, ty_, sx, sy, h, yaw, rng)
-                counts["furniture"] += 1
-    # Corridor furniture against the walls: benches, bins, plants.
+                furniture += 1
+    return pillars, furniture
+
+
+def _gs_corridor_furniture(mb, rng, legs, hw, route, need):
+    """Benches, bins and plants against the corridor walls, every 1.8-3 m along each leg on a
+    random side, where ``need`` m clear of the route; their number."""
+    n = 0
     for a, b in legs:
-        L = float(np.linalg.norm(b - a))
-        u = (b - a) / max(L, 1e-9)
-        n = np.array([-u[1], u[0]])
+        L, u, nrm = _leg_frame(a, b)
         yaw = math.atan2(u[1], u[0])
         for pos in np.arange(rng.uniform(0.8, 2.0), L - 0.5, rng.uniform(1.8, 3.0)):
             side = 1 if rng.random() < 0.5 else -1
             kind = rng.choice(["bench", "bin", "plant"])
             depth = 0.4 if kind == "bench" else 0.36
-            c = a + u * pos + n * side * (hw - depth / 2 - 0.02)
+            c = a + u * pos + nrm * side * (hw - depth / 2 - 0.02)
             if kind == "bench":
                 outline = _rect_outline(c[0], c[1], 1.2, depth, yaw)
             else:
                 outline = _circle_outline(c[0], c[1], depth / 2)
             if _clear_of(route, outline, need):
                 _furniture(mb, kind, c[0], c[1], 1.2, depth, 0.45, yaw, rng)
-                counts["furniture"] += 1
-    if P.get("clutter"):
-        def inside(pts):
-            cols = np.clip(((pts[:, 0] - g.lo[0]) / g.res).astype(int), 0, g.W - 1)
-            rows = np.clip(((pts[:, 1] - g.lo[1]) / g.res).astype(int), 0, g.H - 1)
-            return free[rows, cols]
-
-        counts["clutter"] = _clutter(mb, "gs", route, P, seed, episode, inside=inside)
-    V, F, mats = mb.arrays()
-    info = {"turns": [[float(a), float(b), float(c)] for a, b, c in route.turns], "corridor_width_m": width,
-            "ceiling_m": H, **counts}
-    return World("gs", int(seed), int(episode), P, V, F, mats, indoor=True, info=info), route
+                n += 1
+    return n
 
 
 def _furniture(mb: MeshBuilder, kind, x, y, sx, sy, h, yaw, rng):
