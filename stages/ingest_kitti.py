@@ -102,10 +102,49 @@ def kitti_planar_pose(T: np.ndarray) -> np.ndarray:
 
 
 def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
+    """One sequence ``ref`` of the KITTI odometry tree ``src`` as a :class:`Source`: its image_2
+    PNGs, planar poses (n, 3) [x m, y m, yaw rad] in frame 0's ground frame, times (n,) s, and the
+    cam2 camera of ``config["camera"]`` with calib.txt's intrinsics and mount offset.
+
+    A bad file of the sequence as a whole (no frames, a gap in their numbering, no pose file, a
+    line count that does not match the frames, a calibration that makes no camera) is an
+    InputError; a bad pose or time line is that frame's :class:`FrameIssue`."""
     seq_dir, pose_dir = _layout(src)
     name = ref.rel.split("/")[-1]
     seq = seq_dir / name
-    img_dir = seq / IMAGE_DIR
+    images = _sequence_images(seq / IMAGE_DIR)
+    n = len(images)
+    pose_file = pose_dir / f"{name}.txt"
+    if not pose_file.is_file():
+        raise InputError(pose_file, f"a ground-truth pose file for sequence {name} (KITTI has poses only for "
+                         "00-10); refusing to ingest a sequence without poses", frames=n)
+    calib = parse_calib(seq / CALIB, n)
+    pose_lines, time_lines = _pose_and_time_lines(pose_file, seq / TIMES, n)
+    T, issues = _parse_poses(pose_lines, pose_file)
+    time, time_issues = _parse_times(time_lines, seq / TIMES)
+    issues += time_issues
+    pose = kitti_planar_pose(T)
+    # a frame whose line already has an issue is not reported a second time for its NaN pose
+    bad_pose = {i.frame for i in issues}
+    issues += [i for i in validate_poses(pose, str(pose_file)) if i.frame not in bad_pose]
+    issues += validate_times(time, str(seq / TIMES))
+    camera, offset, notes = _cam2_camera(config["camera"], calib["P2"], images[0], ref, seq, n)
+
+    def encoded(k: int) -> bytes:
+        return read_frame_file(images[k], "a readable PNG file", k)
+
+    return Source(
+        rel=ref.rel, n=n, time=time, pose=pose, cmd=np.full((n, 2), np.nan), collision=np.zeros(n, bool),
+        camera=camera, codec="png", encoded=encoded, image_file=lambda k: str(images[k]), vel=None,
+        issues=issues, notes=notes,
+        extra={"pose_file": f"poses/{name}.txt", "rate_from_times": _rate_from_times(time, n),
+               "cam2_offset_from_cam0_m": offset, "intrinsics_from": f"{ref.rel}/{CALIB} P2"},
+    )
+
+
+def _sequence_images(img_dir: Path) -> list[Path]:
+    """The sequence's frame files ``img_dir``/000000.png ... in frame order; InputError when there
+    are none or their numbering has a gap (frame k must be file k: the poses and times are per line)."""
     images = sorted(p for p in img_dir.glob("*.png") if not is_hidden(p.name)) if img_dir.is_dir() else []
     n = len(images)
     if n == 0:
@@ -115,12 +154,13 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
         if p.stem != f"{k:06d}":
             raise InputError(p, f"frame files numbered without gaps, 000000.png ... ; expected {k:06d}.png here",
                              frame=k, frames=n)
-    pose_file = pose_dir / f"{name}.txt"
-    if not pose_file.is_file():
-        raise InputError(pose_file, f"a ground-truth pose file for sequence {name} (KITTI has poses only for "
-                         "00-10); refusing to ingest a sequence without poses", frames=n)
-    calib = parse_calib(seq / CALIB, n)
-    time_lines = read_text_lines(seq / TIMES, "the timestamps file times.txt (one time in s per frame)", n)
+    return images
+
+
+def _pose_and_time_lines(pose_file: Path, times_file: Path, n: int) -> tuple[list[str], list[str]]:
+    """The non-blank lines of the pose file and of times.txt; InputError unless each has one line
+    per image (``n``)."""
+    time_lines = read_text_lines(times_file, "the timestamps file times.txt (one time in s per frame)", n)
     pose_lines = read_text_lines(pose_file, "poses (12 floats per line)", n)
     time_lines = [ln for ln in time_lines if ln.strip()]
     pose_lines = [ln for ln in pose_lines if ln.strip()]
@@ -128,11 +168,16 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
         raise InputError(pose_file, f"one pose line per image ({n} images in {IMAGE_DIR}/), got "
                          f"{len(pose_lines)} lines", frames=n)
     if len(time_lines) != n:
-        raise InputError(seq / TIMES, f"one timestamp per image ({n} images in {IMAGE_DIR}/), got "
+        raise InputError(times_file, f"one timestamp per image ({n} images in {IMAGE_DIR}/), got "
                          f"{len(time_lines)} lines", frames=n)
+    return pose_lines, time_lines
+
+
+def _parse_poses(pose_lines: list[str], pose_file: Path) -> tuple[np.ndarray, list[FrameIssue]]:
+    """(n, 3, 4) camera-0 poses [R | t] (frame 0's camera-0 axes, m) of the pose file's lines, NaN
+    where a line is not 12 finite numbers, and one FrameIssue per such line."""
     issues: list[FrameIssue] = []
-    T = np.full((n, 3, 4), np.nan)
-    rel_pose = f"poses/{name}.txt"
+    T = np.full((len(pose_lines), 3, 4), np.nan)
     for k, line in enumerate(pose_lines):
         parts = line.split()
         if len(parts) != 12:
@@ -148,7 +193,14 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
             issues.append(FrameIssue(str(pose_file), k, f"a finite 3x4 pose [R | t], got {line.strip()[:80]!r}"))
             continue
         T[k] = m
-    time = np.full(n, np.nan)
+    return T, issues
+
+
+def _parse_times(time_lines: list[str], times_file: Path) -> tuple[np.ndarray, list[FrameIssue]]:
+    """(n,) float64 frame times [s] of times.txt's lines, NaN where a line is not one number, and
+    one FrameIssue per such line."""
+    issues: list[FrameIssue] = []
+    time = np.full(len(time_lines), np.nan)
     for k, line in enumerate(time_lines):
         parts = line.split()
         try:
@@ -156,22 +208,32 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
                 raise ValueError
             time[k] = float(parts[0])
         except ValueError:
-            issues.append(FrameIssue(str(seq / TIMES), k, f"one number (seconds) per line, got {line.strip()[:80]!r}"))
-    pose = kitti_planar_pose(T)
-    bad_pose = {i.frame for i in issues}
-    issues += [i for i in validate_poses(pose, str(pose_file)) if i.frame not in bad_pose]
-    issues += validate_times(time, str(seq / TIMES))
+            issues.append(FrameIssue(str(times_file), k, f"one number (seconds) per line, got {line.strip()[:80]!r}"))
+    return time, issues
 
-    # The camera: intrinsics and cam2's offset from calib.txt; height and orientation from the manifest.
+
+#: Camera manifest keys of the other models, dropped from cam2's camera (a rectified pinhole).
+_NON_PINHOLE_KEYS = ("k4", "alpha", "beta", "xi", "cx_rear", "cy_rear", "lens_roll", "max_theta", "lens_radius",
+                     "slopes", "widths", "sx", "sy", "ox", "oy")
+
+
+def _cam2_camera(manifest_camera: dict, p2: np.ndarray, first_image: Path, ref: SourceRef, seq: Path,
+                 n: int) -> tuple[dict, list[float], list[str]]:
+    """The source camera: cam2 as a distortion-free pinhole with P2's intrinsics (``p2``, 12 values
+    from calib.txt), the size of the first frame, the manifest camera's height and orientation.
+
+    Returns (camera, offset, notes): ``offset`` is cam2's position relative to camera 0 in robot
+    axes (x forward, y left, z up) [m], which replaces the manifest mount's x and y (a note says so
+    when they differ by over 1 cm).  InputError when the result is not a valid camera (the values
+    came from calib.txt: bad input of this sequence, not a manifest error)."""
     try:  # a bounded read of a regular file (read_frame_file); a bad first frame is that frame's issue
-        w, h = image_size(read_frame_file(images[0], "a readable PNG file", 0), "png", str(images[0]), 0)
+        w, h = image_size(read_frame_file(first_image, "a readable PNG file", 0), "png", str(first_image), 0)
     except InputError:
-        w, h = config["camera"]["width"], config["camera"]["height"]
-    intr, c2 = cam2_from_p2(calib["P2"])
-    camera = dict(config["camera"])
+        w, h = manifest_camera["width"], manifest_camera["height"]
+    intr, c2 = cam2_from_p2(p2)
+    camera = dict(manifest_camera)
     camera.update(model="pinhole", width=int(w), height=int(h), k1=0.0, k2=0.0, p1=0.0, p2=0.0, k3=0.0, **intr)
-    for key in ("k4", "alpha", "beta", "xi", "cx_rear", "cy_rear", "lens_roll", "max_theta", "lens_radius",
-                "slopes", "widths", "sx", "sy", "ox", "oy"):
+    for key in _NON_PINHOLE_KEYS:
         camera.pop(key, None)
     mount = camera.get("mount") or {}
     xyz = list(mount.get("xyz", [0.0, 0.0, 0.0]))
@@ -189,17 +251,11 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     if abs(float(xyz[1]) - offset[1]) > 0.01 or abs(float(xyz[0]) - offset[0]) > 0.01:
         notes.append(f"camera manifest mount xy {xyz[:2]} replaced by cam2's offset from camera 0 in calib.txt "
                      f"({offset[0]:.4f}, {offset[1]:.4f}) m: the robot base is camera 0 on the ground")
+    return camera, offset, notes
+
+
+def _rate_from_times(time: np.ndarray, n: int) -> float | None:
+    """The recording rate [Hz] of the (n,) frame times [s]: 1 / the median positive step; None for
+    one frame or no positive step."""
     dt = np.diff(time)
-    rate = 1.0 / float(np.median(dt[np.isfinite(dt) & (dt > 0)])) if n > 1 and np.any(dt > 0) else None
-
-    def encoded(k: int) -> bytes:
-        return read_frame_file(images[k], "a readable PNG file", k)
-
-    return Source(
-        rel=ref.rel, n=n, time=time, pose=pose, cmd=np.full((n, 2), np.nan), collision=np.zeros(n, bool),
-        camera=camera, codec="png", encoded=encoded, image_file=lambda k: str(images[k]), vel=None,
-        issues=issues, notes=notes,
-        extra={"pose_file": rel_pose, "rate_from_times": rate,
-               "cam2_offset_from_cam0_m": offset, "intrinsics_from": f"{ref.rel}/{CALIB} P2"},
-    )
-
+    return 1.0 / float(np.median(dt[np.isfinite(dt) & (dt > 0)])) if n > 1 and np.any(dt > 0) else None
