@@ -581,17 +581,72 @@ def run_stage(stage: Stage, executor=None, on_error: str = "fail", progress: boo
 
 
 def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageOutcome:
+    """Run ``stage`` (its output's lock held, not cached): its partitions, its assembly pieces, then
+    finalize into the partial folder's ``final/``, its report, and the publication of ``final/`` as
+    ``stage.out``.  Finished partitions and pieces of a killed run of the same fingerprint are
+    resumed, not run again."""
     executor = executor or SerialExecutor()
     fp = stage.fingerprint()
+    _check_inputs_finished(stage)
+    stage.on_error = on_error
+    if getattr(executor, "partition_frames", None):
+        stage.partition_frames = executor.partition_frames
+    t0 = time.perf_counter()
+    root = _prepare_partial_dir(stage)
+
+    keys = stage.partitions()
+    if len(set(keys)) != len(keys):
+        raise StageError(f"{stage.label}: duplicate partition keys")
+    results, resumed = _run_partitions(stage, executor, root, keys, progress)
+    parts = {k: root / "parts" / k for k in keys}
+    ordered = {k: results[k] for k in keys}
+    nodes = dict(getattr(executor, "last_nodes", None) or {})
+
+    ta = time.perf_counter()
+    akeys, assembled = _run_assembly_pieces(stage, executor, root, ordered, parts, progress, nodes)
+    assembly_wall = time.perf_counter() - ta
+
+    final = root / "final"
+    shutil.rmtree(final, ignore_errors=True)
+    final.mkdir(parents=True)
+    t1 = time.perf_counter()
+    extra = stage.finalize(ordered, parts, final) or {}
+    t2 = time.perf_counter()
+    counts, skipped = _merged_counts(results, keys)
+    timings = {
+        "total_s": round(time.perf_counter() - t0, 3),
+        "partitions_s": round(sum(r.seconds for r in results.values()), 3),
+        # parallel work after the partitions (Stage.assembly): its pieces' seconds, and its wall time
+        **({"assembly_s": round(sum(r.seconds for r in assembled.values()), 3),
+            "assembly_wall_s": round(assembly_wall, 3), "assembly_pieces": len(akeys)} if akeys else {}),
+        "finalize_s": round(t2 - t1, 3),
+    }
+    report = _stage_report(stage, fp, on_error, len(keys), resumed, counts, skipped, timings, nodes, extra)
+    # Every file, hashed and flushed, before the report that marks the output finished.
+    report["file_manifest"] = write_manifest(final, fsync=True, reuse=True)
+    # The driver's serial time after the partitions: finalize, then this manifest and the publication
+    # below (the rename and the removal of the partial folder are not in it: they follow the report).
+    report["timings"]["publish_s"] = round(time.perf_counter() - t2, 3)
+    _write_json_atomic(final / STAGE_REPORT, report)
+    _publish(stage, root, final)
+    report["timings"]["total_s"] = round(time.perf_counter() - t0, 3)
+    return StageOutcome(stage, "ran", report)
+
+
+def _check_inputs_finished(stage: Stage) -> None:
+    """StageError unless every input with a producer holds that producer's finished output (a
+    report of its current fingerprint)."""
     for name, inp in stage.inputs.items():
         if inp.producer is not None:
             irep = read_report(inp.path)
             if irep is None or irep.get("fingerprint") != inp.producer.fingerprint():
                 raise StageError(f"{stage.label}: input '{name}' ({inp.path}) is not finished; run its stage first")
-    stage.on_error = on_error
-    if getattr(executor, "partition_frames", None):
-        stage.partition_frames = executor.partition_frames
-    t0 = time.perf_counter()
+
+
+def _prepare_partial_dir(stage: Stage) -> Path:
+    """The stage's partial folder (``stage.partial_dir``), ready to run in: its own subfolders
+    checked (no links planted there), other fingerprints' partial folders of the same output and
+    a killed run's in-flight ``tmp/`` work removed, ``parts/`` made.  Finished parts are kept."""
     root = _own_dir(stage.partial_dir, stage.label)
     for sub in ("tmp", "parts", "final", "old", "state", "assembly", "assembled"):
         _own_dir(root / sub, stage.label)
@@ -602,30 +657,46 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
             shutil.rmtree(other, ignore_errors=True)
     shutil.rmtree(root / "tmp", ignore_errors=True)  # in-flight work of a killed run
     (root / "parts").mkdir(parents=True, exist_ok=True)
+    return root
 
-    keys = stage.partitions()
-    if len(set(keys)) != len(keys):
-        raise StageError(f"{stage.label}: duplicate partition keys")
-    results: dict[str, PartResult] = {}
+
+def _finished_pieces(folder: Path, keys: list[str], label: str) -> tuple[dict[str, PartResult], list[str]]:
+    """The results of the pieces (partitions or assembly pieces) of ``keys`` already published in
+    ``folder`` (a ``<key>/_part.json`` there, from a killed run of this fingerprint), and the keys
+    still to run, in ``keys``' order."""
+    done: dict[str, PartResult] = {}
     todo = []
     for k in keys:
-        pr = _own_dir(root / "parts" / k, stage.label) / PART_REPORT
+        pr = _own_dir(folder / k, label) / PART_REPORT
         if pr.is_file():
-            results[k] = PartResult.from_json(json.loads(pr.read_text()))
+            done[k] = PartResult.from_json(json.loads(pr.read_text()))
         else:
             todo.append(k)
+    return done, todo
+
+
+def _run_partitions(stage: Stage, executor, root: Path, keys: list[str],
+                    progress: bool) -> tuple[dict[str, PartResult], int]:
+    """Every partition of ``keys`` not finished yet, through ``executor`` (published into
+    ``root/parts/<key>``); (each key's result: the resumed ones first, then in the order they
+    finished; how many were resumed)."""
+    results, todo = _finished_pieces(root / "parts", keys, stage.label)
     resumed = len(results)
     bar = Progress(len(keys), stage.label, initial=resumed, enabled=progress)
     for key, res in executor.map(_run_partition, stage, todo):
         results[key] = PartResult.from_json(res)
         bar.update(1, frames=results[key].counts.get("frames_out", 0))
     bar.close()
-    parts = {k: root / "parts" / k for k in keys}
-    ordered = {k: results[k] for k in keys}
-    nodes = dict(getattr(executor, "last_nodes", None) or {})
+    return results, resumed
 
-    # Assembly pieces (Stage.assembly), in parallel like partitions; resumable like them.
-    ta = time.perf_counter()
+
+def _run_assembly_pieces(stage: Stage, executor, root: Path, ordered: dict[str, PartResult],
+                         parts: dict[str, Path], progress: bool,
+                         nodes: dict[str, int]) -> tuple[list[str], dict[str, PartResult]]:
+    """The stage's assembly pieces (:meth:`Stage.assembly` over the finished partitions), run in
+    parallel like partitions and resumable like them (published into ``root/assembled/<key>``);
+    sets ``stage.assembled`` (key -> folder) and adds the executor's per-node piece counts to
+    ``nodes``.  Returns (the piece keys, each piece's result)."""
     shutil.rmtree(root / "assembly", ignore_errors=True)
     (root / "assembly").mkdir()
     akeys = stage.assembly(ordered, parts, root / "assembly")
@@ -635,13 +706,7 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
         for old in (root / "assembled").iterdir():
             if old.name not in akeys:
                 shutil.rmtree(old, ignore_errors=True)  # another layout's (a killed run's other parts)
-        atodo = []
-        for k in akeys:
-            pr = _own_dir(root / "assembled" / k, stage.label) / PART_REPORT
-            if pr.is_file():
-                assembled[k] = PartResult.from_json(json.loads(pr.read_text()))
-            else:
-                atodo.append(k)
+        assembled, atodo = _finished_pieces(root / "assembled", akeys, stage.label)
         abar = Progress(len(akeys), f"{stage.label} (assembly)", initial=len(assembled), enabled=progress)
         for key, res in executor.map(_run_assembly, stage, atodo):
             assembled[key] = PartResult.from_json(res)
@@ -650,14 +715,12 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
         for ip, n in (getattr(executor, "last_nodes", None) or {}).items():
             nodes[ip] = nodes.get(ip, 0) + n
     stage.assembled = {k: root / "assembled" / k for k in akeys}
-    assembly_wall = time.perf_counter() - ta
+    return akeys, assembled
 
-    final = root / "final"
-    shutil.rmtree(final, ignore_errors=True)
-    final.mkdir(parents=True)
-    t1 = time.perf_counter()
-    extra = stage.finalize(ordered, parts, final) or {}
-    t2 = time.perf_counter()
+
+def _merged_counts(results: dict[str, PartResult], keys: list[str]) -> tuple[dict[str, int], list[dict]]:
+    """The partitions' counts summed per name, and their skipped items each tagged with its
+    partition, in ``keys``' (the partition) order."""
     counts: dict[str, int] = {}
     skipped: list[dict] = []
     for k in keys:
@@ -665,7 +728,14 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
             counts[ck] = counts.get(ck, 0) + int(cv)
         for s in results[k].skipped:
             skipped.append(dict(s, partition=k))
-    report = {
+    return counts, skipped
+
+
+def _stage_report(stage: Stage, fp: str, on_error: str, n_partitions: int, resumed: int, counts: dict[str, int],
+                  skipped: list[dict], timings: dict, nodes: dict[str, int], extra: dict) -> dict:
+    """The stage report (``_stage.json``) of a run of fingerprint ``fp``, before its file manifest
+    and its ``publish_s``; ``extra`` (what finalize returned) last, so a stage may add keys."""
+    return {
         "stage": stage.name,
         "label": stage.label,
         "version": stage.version,
@@ -673,31 +743,23 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
         "params": stage.params,
         "config": stage.config,
         "inputs": {k: {"path": str(v.path), "fingerprint": v.fingerprint()} for k, v in stage.inputs.items()},
-        "partitions": len(keys),
+        "partitions": n_partitions,
         "resumed_partitions": resumed,
         "counts": counts,
         "skipped": skipped,
-        "timings": {
-            "total_s": round(time.perf_counter() - t0, 3),
-            "partitions_s": round(sum(r.seconds for r in results.values()), 3),
-            # parallel work after the partitions (Stage.assembly): its pieces' seconds, and its wall time
-            **({"assembly_s": round(sum(r.seconds for r in assembled.values()), 3),
-                "assembly_wall_s": round(assembly_wall, 3), "assembly_pieces": len(akeys)} if akeys else {}),
-            "finalize_s": round(t2 - t1, 3),
-        },
+        "timings": timings,
         "on_error": on_error,
         # where this run's partitions ran, per node address (Ray), when the executor says
         **({"nodes": dict(sorted(nodes.items()))} if nodes else {}),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         **extra,
     }
-    # Every file, hashed and flushed, before the report that marks the output finished.
-    report["file_manifest"] = write_manifest(final, fsync=True, reuse=True)
-    # The driver's serial time after the partitions: finalize, then this manifest and the publication
-    # below (the rename and the removal of the partial folder are not in it: they follow the report).
-    report["timings"]["publish_s"] = round(time.perf_counter() - t2, 3)
-    _write_json_atomic(final / STAGE_REPORT, report)
-    # Publish: the old output (other fingerprint) moves aside, the new one takes its place.
+
+
+def _publish(stage: Stage, root: Path, final: Path) -> None:
+    """Publish ``final`` (report written) as ``stage.out``: the old output (another fingerprint's)
+    moves aside into ``root/old``, the new one takes its place by a rename, then the partial
+    folder ``root`` goes."""
     if stage.out.exists():
         old = root / "old"
         shutil.rmtree(old, ignore_errors=True)
@@ -705,8 +767,6 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
     stage.out.parent.mkdir(parents=True, exist_ok=True)
     os.rename(final, stage.out)
     shutil.rmtree(root, ignore_errors=True)
-    report["timings"]["total_s"] = round(time.perf_counter() - t0, 3)
-    return StageOutcome(stage, "ran", report)
 
 
 def summary_table(outcomes: list[StageOutcome]) -> str:
