@@ -7,6 +7,10 @@ datasets:
   - ../datasets/gs_synth.yaml
   - ../datasets/recon_synth.yaml
   - ../datasets/kitti_synth.yaml
+# GS keeps its front lens here (the paper's choice): at demo scale the both-lens renders cost the
+# source-view trainings twice the pixels and drove worse in closed loop (docs/evidence.md, "Front
+# lens against both lenses"); paper.yaml and closed_loop.yaml use both.
+lens: front
 target_cameras:
   - ../cameras/realsense_d435i.yaml
   - ../cameras/elp_fisheye.yaml

@@ -33,6 +33,10 @@ depth:
 params:
   train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 1,
           checkpoint_every: 100}
+  # back-project up to 82 deg off a lens's axis (default 80): with both GS lenses the renders then
+  # cover 0.771 of the Vizbot spherical camera's image (0.724 at 80); the renders' PSNR over their
+  # filled pixels is the same (26.12 against 26.10 dB), the added rim pixels 23.2 dB (docs/evidence.md)
+  render: {max_incidence_deg: 82}
 experiments:
   robot: ../robots/vizbot.yaml
   seeds: 3
