@@ -35,7 +35,7 @@ from exaug.pipeline.viewsynth import render_frames, target_lenses
 from exaug.synth import load_episode_world
 
 
-def synthesise(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lenses=None) -> dict:
+def frame_views(world, src_cam, tgt_cam, pose, methods=("paper", "nearest"), lenses=None) -> dict:
     """One frame: {"true": (rgb, valid), method: (rgb, valid), "source": (rgb, zdepth)}."""
     import torch  # lazy: loads torch
 
@@ -94,7 +94,7 @@ def fidelity_table(episode_stores, cameras=None, frames: int = 4, methods=("pape
             lenses = target_lenses(cam)
             acc: dict[str, list] = {m: [] for m in methods}
             for world, pose in samples:
-                res = synthesise(world, src_cam, cam, pose, methods, lenses)
+                res = frame_views(world, src_cam, cam, pose, methods, lenses)
                 true_rgb, true_valid = res["true"]
                 for m in methods:
                     im, v = res[m]
