@@ -26,10 +26,10 @@ from exaug.evaluation import methods
 from exaug.evaluation.metrics import trial_metrics
 from exaug.navigation.topomap import TopoMap, from_recording
 from exaug.sim import gapworld
+from exaug.sim.obstacles import NOVEL_MATERIALS, SimWorld, obstacle_footprint_radius
 from exaug.sim.robot import SimRobot
 from exaug.sim.simulator import Simulator
-from exaug.sim.world import NOVEL_MATERIALS, SimWorld, obstacle_footprint_radius
-from exaug.synth.worlds import KIND_DEFAULTS, build_world, world_params
+from exaug.synth.generators import KIND_DEFAULTS, build_world, world_params
 
 SIM_SEED_BASE = 1000
 KINDS = ("gs", "recon")  # and "gap", the Fig. 5 world (exaug.sim.gapworld), when asked for
@@ -50,7 +50,7 @@ class Settings:
     obstacles: tuple = (1, 2)  # novel obstacles per trial in obstacle environments
     clutter_per_10m: float = 0.0  # off-path extra obstacles per 10 m of route, every environment
     # obstacles per 10 m placed by the world generator itself beside the route, closer than the
-    # generator's own clearance (synth.worlds.world_params clutter): geometry the policy must respect
+    # generator's own clearance (synth.generators.world_params clutter): geometry the policy must respect
     world_clutter: float = 0.0
     start_jitter: tuple = (0.15, 0.25)  # m, rad
     time_factor: float = 3.0  # time limit = factor * the map's duration + 10 s

@@ -37,7 +37,7 @@ traversability head, ω_l, v_max and the step time dt of its commands).
 Everything below :class:`Navigator` is a pure function, tested by hand in
 tests/test_navigation.py.  This module imports neither the simulator nor torch: a policy
 is anything with ``predict(image, goals, cond) -> {"vel", "waypoints", "trav"}`` and
-``prepare(image)`` (see :mod:`exaug.navigation.policy`).
+``prepare(image)`` (see :mod:`exaug.navigation.trained_policy`).
 """
 
 from __future__ import annotations

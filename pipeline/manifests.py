@@ -519,7 +519,7 @@ SYNTH_SCHEMA = {
     "seed": Field("int", default=0),
     "episodes": Field("int", default=2, check=_positive),
     "frames": Field("int", default=40, check=_positive),
-    # obstacles per 10 m of route placed beside it (exaug.synth.worlds.world_params): clutter near
+    # obstacles per 10 m of route placed beside it (exaug.synth.generators.world_params): clutter near
     # the paths of evaluation worlds; 0 = none (the worlds, and their bytes, of a manifest without it)
     "clutter": Field("float", default=0.0, check=lambda x: None if x >= 0 else "a number >= 0"),
 }

@@ -41,7 +41,7 @@ PART_Y1 = 1.6
 ROUND_WIDTH = ROOM_Y1 - PART_Y1  # 3.0 m: a 1 m robot passes with 0.5 m to spare
 #: The route: straight along +x (the recording ends ``frames / rate * v_nom`` m along it).
 ROUTE_M = 9.0
-#: Recording and drive defaults, in the shape of exaug.synth.worlds.KIND_DEFAULTS (GS-like).
+#: Recording and drive defaults, in the shape of exaug.synth.generators.KIND_DEFAULTS (GS-like).
 DEFAULTS = {"rate": 3.0, "v_nom": 0.36, "radius": 0.18, "v_max": 0.5, "w_max": 1.5, "height": 0.45,
             "lookahead": 0.6, "weave": 0.0, "a_max": 0.5, "a_lat": 0.4}
 

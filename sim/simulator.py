@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from exaug.pipeline.planar import integrate_unicycle
+from exaug.sim.obstacles import SimWorld
 from exaug.sim.robot import SimRobot
-from exaug.sim.world import SimWorld
 
 
 def unicycle(x: float, y: float, yaw: float, v: float, w: float, dt: float) -> tuple[float, float, float]:

@@ -378,7 +378,7 @@ class ClosedLoopTablesStage(Stage):
 
 def _gap_world(obstacles):
     from exaug.sim import gapworld
-    from exaug.sim.world import SimWorld
+    from exaug.sim.obstacles import SimWorld
 
     world, _route = gapworld.build_gap_world(gapworld.params(8))
     return SimWorld(world, obstacles or None)

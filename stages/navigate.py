@@ -126,7 +126,7 @@ class NavigateStage(Stage):
             return ReplayController(topomap), None
         if kind == "random":
             return RandomController(robot, trial_seed), None
-        from exaug.navigation.policy import TrainedPolicy  # lazy: loads cv2, torch
+        from exaug.navigation.trained_policy import TrainedPolicy  # lazy: loads cv2, torch
 
         src = Path(self.inputs["policy"].path)  # a run folder (a TrainStage's output) or its model.pt
         nav_settings = NavSettings(**(self.config.get("nav") or {}))
@@ -405,7 +405,7 @@ def bench() -> dict:
     policy of the default size at 128x128, and the wall time of one replay trial."""
     import torch  # lazy: loads torch
 
-    from exaug.navigation.policy import TrainedPolicy  # lazy: loads cv2, torch
+    from exaug.navigation.trained_policy import TrainedPolicy  # lazy: loads cv2, torch
     from exaug.trainer.policy import Policy  # lazy: loads torch
 
     robot = SimRobot.from_manifests(shipped_manifest("robots", "vizbot.yaml"), shipped_manifest("cameras", "vizbot_cam.yaml"))

@@ -34,8 +34,8 @@ from exaug.pipeline.manifests import (
 )
 from exaug.pipeline.runner import PART_REPORT, PartResult, Stage, run_stage, summary_table
 from exaug.pipeline.truth import TRUTH_DIR, TRUTH_INDEX
+from exaug.synth.generators import KIND_DEFAULTS, generate, world_params
 from exaug.synth.world import RayGrid
-from exaug.synth.worlds import KIND_DEFAULTS, generate, world_params
 
 KINDS = ("gs", "recon", "kitti")
 
@@ -46,7 +46,7 @@ class SynthStage(Stage):
     config: {"dataset": "gs"|"recon"|"kitti", "seed": int, "episodes": int, "frames": int,
     optional "camera": camera dict (default: the dataset's source camera manifest),
     optional "robot": robot dict (default: its robot manifest), optional "clutter": obstacles per
-    10 m placed beside the recorded route (synth.worlds.world_params; 0 or absent: none)}.
+    10 m placed beside the recorded route (synth.generators.world_params; 0 or absent: none)}.
     params: ``stereo`` (RECON: also render ``images/rgb_right``), ``velodyne`` (KITTI: write
     ``velodyne/*.bin``).
     """

@@ -12,7 +12,7 @@ like the render stage's (:func:`exaug.pipeline.shard_writer.write_shard`, :func:
 ``data/image`` the true views, ``data/valid`` the camera's lens pixels, the episode series, and
 the J_geo clouds of the clouds stage run on the dataset's *true* depth (input ``clouds``; its
 depth store is input ``depth``).  Its attributes say so: ``views: "true"``, ``method: "ray-cast"``.
-It also records ``near_obstacle`` (:func:`exaug.synth.worlds.path_obstacle_proximity` over every
+It also records ``near_obstacle`` (:func:`exaug.synth.generators.path_obstacle_proximity` over every
 episode, for the radii of ``config["radii"]`` and goal paths of ``pair_window`` frames): how
 often the held-out paths pass within r_s of an obstacle.
 
@@ -41,7 +41,7 @@ from exaug.pipeline.stores import CloudStore, EpisodeStore, store_height_band
 from exaug.pipeline.truth import GROUND_Z, episode_truth
 from exaug.pipeline.viewsynth import offpath_offsets
 from exaug.synth import load_episode_world
-from exaug.synth.worlds import path_obstacle_proximity
+from exaug.synth.generators import path_obstacle_proximity
 
 #: Views of a true-view shard (its ``views`` attribute); a rendered shard has none.
 TRUE_VIEWS = "true"

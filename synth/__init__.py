@@ -18,8 +18,8 @@ from pathlib import Path
 
 from exaug.pipeline.errors import InputError
 from exaug.pipeline.truth import TRUTH_INDEX, WORLD_JSON, dataset_truth, episode_truth
+from exaug.synth.generators import KINDS, build_world, generate, world_params
 from exaug.synth.world import GENERATOR_VERSION, World
-from exaug.synth.worlds import KINDS, build_world, generate, world_params
 
 __all__ = ["KINDS", "World", "build_world", "generate", "load_episode_world", "load_world", "load_truth",
            "world_params"]

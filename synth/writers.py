@@ -29,8 +29,8 @@ import numpy as np
 
 import exaug.synth.textures as tx
 from exaug.pipeline.truth import GROUND_Z, TRUE_DEPTH, TRUE_POSES, TRUTH_DIR, WORLD_JSON, WORLD_MESH
+from exaug.synth.generators import generate, world_params
 from exaug.synth.world import RayGrid, World, base_matrix
-from exaug.synth.worlds import generate, world_params
 
 #: JPEG quality of the raw streams (Theta S USB stream, RECON ELP), PNG level of KITTI.
 GS_JPEG_QUALITY = 90
@@ -134,7 +134,7 @@ def write_episode(kind: str, seed: int, episode: int, frames: int, camera_dict: 
 
     ``grids``: :func:`camera_grids` of ``camera_dict`` (computed here when None; passing them
     keeps torch out of the calling process).  ``clutter``: obstacles per 10 m beside the route
-    (:func:`exaug.synth.worlds.world_params`; 0 = none, the bytes of a world without the knob).
+    (:func:`exaug.synth.generators.world_params`; 0 = none, the bytes of a world without the knob).
     Returns {"id", "source", "frames", "rays", "rate", "world": counts}.
     """
     work = Path(work)

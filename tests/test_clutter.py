@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from exaug.stages.synth import SynthStage
-from exaug.synth.worlds import build_world, generate, path_obstacle_proximity, world_params
+from exaug.synth.generators import build_world, generate, path_obstacle_proximity, world_params
 
 VIZBOT = {"radius": 0.35, "v_max": 0.4, "w_max": 0.8}
 

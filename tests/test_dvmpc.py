@@ -182,7 +182,7 @@ def test_resumed_run_equals_uninterrupted(toy_shard, tmp_path, monkeypatch):
 
 def test_evaluation_and_navigator_run_dvmpc_unchanged(toy_shard, tmp_path):
     from exaug.navigation.navigator import Conditioning
-    from exaug.navigation.policy import TrainedPolicy
+    from exaug.navigation.trained_policy import TrainedPolicy
     from exaug.trainer.evaluate import evaluate
 
     cfg = tiny_config(toy_shard, steps={"predictor": 2, "traversability": 2, "policy": 2}, fidelity_samples=2)

@@ -200,5 +200,5 @@ def test_the_import_reader_sees_imports_inside_functions_and_of_submodules():
     """The reader's oracle: TrainStage imports the trainer inside a function; ``from exaug.stages import
     ingest_gnm`` imports the submodule, not the package's __init__."""
     assert "exaug.trainer.train" in {t for t, _n, _l in GRAPH["exaug.stages.train"]}
-    assert "exaug.trainer.loading" in {t for t, _n, _l in GRAPH["exaug.navigation.policy"]}
+    assert "exaug.trainer.loading" in {t for t, _n, _l in GRAPH["exaug.navigation.trained_policy"]}
     assert "exaug.stages.ingest_gnm" in {t for t, _n, _l in GRAPH["exaug.stages.ingest_gs"]}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from exaug.navigation.policy import TrainedPolicy
+from exaug.navigation.trained_policy import TrainedPolicy
 from exaug.trainer import train as tr
 from exaug.trainer.synthetic import write_synthetic_shard
 

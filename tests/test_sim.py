@@ -9,13 +9,13 @@ import pytest
 
 from exaug.pipeline.manifests import shipped_manifest
 from exaug.sim.collision import TriangleIndex, horizontal_clearance, horizontal_clearance_reference
+from exaug.sim.obstacles import SimWorld
 from exaug.sim.robot import SimRobot
 from exaug.sim.simulator import Simulator
-from exaug.sim.world import SimWorld
+from exaug.synth.generators import build_world, world_params
 from exaug.synth.mesh import MeshBuilder
 from exaug.synth.textures import MATERIALS as M
 from exaug.synth.world import World
-from exaug.synth.worlds import build_world, world_params
 
 PINHOLE = {"model": "pinhole", "width": 32, "height": 24, "fx": 20.0, "fy": 20.0, "cx": 15.5, "cy": 11.5,
            "mount": {"xyz": [0.1, 0.0, 0.4], "rpy": [0.0, 0.0, 0.0]}}

@@ -24,7 +24,7 @@ from exaug.pipeline.errors import InputError
 from exaug.pipeline.runner import run_stage
 from exaug.stages.synth import SynthStage, synth_cmd
 from exaug.synth import load_truth, load_world
-from exaug.synth.worlds import first_turn_sign, generate, world_params
+from exaug.synth.generators import first_turn_sign, generate, world_params
 from exaug.synth.writers import kitti_planar_from_pose_line
 
 
@@ -292,7 +292,7 @@ def test_truth_json_contract(gs, recon, kitti):
 
 def test_a_world_without_a_collision_free_drive_is_drawn_again_and_regenerates_from_its_record():
     from exaug.pipeline.manifests import load_robot, shipped_manifest
-    from exaug.synth.worlds import build_world, generate, world_params
+    from exaug.synth.generators import build_world, generate, world_params
 
     vizbot = load_robot(shipped_manifest("robots", "vizbot.yaml"))
     P = world_params("recon", 40, vizbot, 6.0)

@@ -545,7 +545,7 @@ def coverage_mask(ds: ShardDataset, frames: int = COVERAGE_FRAMES,
 def conditioning_range(ds: ShardDataset, radius_range, w_limit_range) -> dict:
     """What the policy was conditioned on in training: per store its v_max [m/s], dt [s], the
     reach input v_max·dt·N_s [m] and its sampling probability; and the uniform ranges of r_s
-    [m] and ω_l [rad/s].  The closed loop feeds values from here (navigation/policy.py)."""
+    [m] and ω_l [rad/s].  The closed loop feeds values from here (navigation/trained_policy.py)."""
     stores = [{"dataset": ix.dataset, "path": str(ix.path), "v_max": float(ix.v_max), "dt": float(ix.dt),
                "reach": float(ix.v_max * ix.dt * ds.n_steps), "weight": float(p)}
               for ix, p in zip(ds.index, ds.probs)]
