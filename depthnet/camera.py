@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from exaug.pipeline import geometry as geo
-from exaug.pipeline.cameras import Camera
+from exaug.pipeline.cameras import Camera, learned_height, lens_lines
 
 EPS = 1e-7
 
@@ -29,20 +29,6 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tup
     return u, v
 
 
-def lens_lines(drops: torch.Tensor, widths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-bin lines of the lens profile h(r) = clamp(min_k a_k r + b_k, 0, 1).
-
-    drops, widths: (B, K) (each row sums to 1).  Returns a, b: (B, K); a_k <= 0.
-    """
-    b0 = torch.zeros_like(drops[:, :1])
-    h = 1.0 - torch.cat([b0, torch.cumsum(drops, 1)], 1)  # (B, K+1) knot heights, 1 -> 0
-    r = torch.cat([b0, torch.cumsum(widths, 1)], 1)  # (B, K+1) knot radii, 0 -> 1
-    dr = r[:, 1:] - r[:, :-1] + EPS
-    a = (h[:, 1:] - h[:, :-1]) / dr
-    b = (h[:, :-1] * r[:, 1:] - h[:, 1:] * r[:, :-1] + EPS) / dr
-    return a, b
-
-
 class LearnedCamera:
     """Depth360 learned camera for a batch of images of size (height, width).
 
@@ -50,15 +36,14 @@ class LearnedCamera:
     """
 
     def __init__(self, drops, widths, cam_range, cam_offset, height: int, width: int):
-        self.a, self.b = lens_lines(drops, widths)
+        self.a, self.b = lens_lines(drops, widths, EPS)
         self.rng, self.off = cam_range, cam_offset
         self.height, self.width = int(height), int(width)
         self.cx, self.cy = (width - 1) / 2.0, (height - 1) / 2.0
 
     def _h(self, r: torch.Tensor) -> torch.Tensor:
         # r: (B, N) -> h(r): (B, N)
-        lines = self.a.unsqueeze(1) * r.unsqueeze(2) + self.b.unsqueeze(1)
-        return lines.min(dim=2).values.clamp(0.0, 1.0)
+        return learned_height(r, self.a.unsqueeze(1), self.b.unsqueeze(1))
 
     def backproject(self, depth: torch.Tensor) -> torch.Tensor:
         """depth (B, 1, H, W) z-depth m -> points (B, 3, H*W) in the optical frame."""

@@ -43,7 +43,7 @@ from exaug.pipeline import geometry as geo
 from exaug.pipeline.manifests import load_camera, shipped_manifest, validate_camera
 from exaug.pipeline.planar import wrap_angle
 
-__all__ = ["Camera", "backproject", "learned_profile", "learned_height", "MODELS"]
+__all__ = ["Camera", "backproject", "lens_lines", "learned_profile", "learned_height", "MODELS"]
 
 MODELS = (
     "pinhole", "kannala_brandt", "ucm", "eucm", "double_sphere", "equirectangular", "dual_fisheye", "learned",
@@ -147,24 +147,40 @@ def _monotone_limit(k: tuple[float, ...], upper: float) -> float:
 # Depth360 learned lens profile (torch, differentiable)
 
 
-def learned_profile(slopes: torch.Tensor, widths: torch.Tensor, eps: float = 1e-12):
-    """Per-bin lines of Depth360's lens profile h(r) on the normalised radius r in [0, 1].
+def lens_lines(drops: torch.Tensor, widths: torch.Tensor, eps: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-bin lines of Depth360's lens profile h(r) through its knots, on the normalised radius r in [0, 1].
 
     Args:
-        slopes: (..., B) non-negative slope weights alpha_k.
+        drops: (..., B) height drops dh_k of the bins (summing to 1): knot heights 1 -> 0.
+        widths: (..., B) bin widths w_k (summing to 1): knot radii 0 -> 1.
+        eps: added to each bin's width and to b's numerator (the depth network's guard; 0 here).
+    Returns:
+        (a, b): (..., B) each, the line of bin k through (r_k, h_k) and (r_k+1, h_k+1), so that
+        h(r) = clamp(min_k (a_k r + b_k), 0, 1) (:func:`learned_height`) where h is concave.
+        Differentiable in both inputs.
+    """
+    zero = torch.zeros_like(drops[..., :1])
+    h = 1.0 - torch.cat([zero, torch.cumsum(drops, -1)], -1)  # (..., B+1) knot heights
+    r = torch.cat([zero, torch.cumsum(widths, -1)], -1)  # (..., B+1) knot radii
+    dr = r[..., 1:] - r[..., :-1] + eps
+    a = (h[..., 1:] - h[..., :-1]) / dr
+    b = (h[..., :-1] * r[..., 1:] - h[..., 1:] * r[..., :-1] + eps) / dr
+    return a, b
+
+
+def learned_profile(slopes: torch.Tensor, widths: torch.Tensor, eps: float = 1e-12):
+    """:func:`lens_lines` of a profile given by its slope weights instead of its drops.
+
+    Args:
+        slopes: (..., B) non-negative slope weights alpha_k (bin k's slope is -sum_{i<=k} alpha_i,
+            up to the scale that makes h(1) = 0: concave by construction).
         widths: (..., B) positive bin widths w_k summing to 1.
     Returns:
-        (a, b): (..., B) each; h(r) = clamp(min_k (a_k r + b_k), 0, 1) (concave, decreasing,
-        h(0) = 1, h(1) = 0).  Differentiable in both inputs.
+        (a, b): (..., B) each, as :func:`lens_lines` (h(0) = 1, h(1) = 0).
     """
     c = torch.cumsum(slopes, dim=-1)  # c_k = sum_{i<=k} alpha_i
     total = (c * widths).sum(dim=-1, keepdim=True).clamp_min(eps)
-    a = -c / total  # a_k = (h_{k+1} - h_k) / w_k = -dh_k / w_k
-    dh = c * widths / total
-    h_k = 1.0 - (torch.cumsum(dh, dim=-1) - dh)  # h at the left knot of each bin
-    r_k = torch.cumsum(widths, dim=-1) - widths  # left knots
-    b = h_k - a * r_k
-    return a, b
+    return lens_lines(c * widths / total, widths)
 
 
 def _lines_fixed_order(slopes, widths) -> tuple[tuple[float, ...], tuple[float, ...]]:
