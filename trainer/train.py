@@ -242,13 +242,6 @@ def learning_key(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k not in NON_LEARNING_KEYS}
 
 
-def compat_key(key: dict | None, defaults: dict) -> dict | None:
-    """A learning key recorded before some of ``defaults``' settings existed, with their defaults:
-    a checkpoint of the older code resumes as if it had the default (its thread count was cores -
-    workers, which is the default's one for every shipped manifest on the 2-core machine)."""
-    return None if key is None else {**{k: v for k, v in defaults.items() if k not in key}, **key}
-
-
 def trim_metrics(path: Path, keep) -> None:
     """Rewrite ``path`` (metrics.jsonl) with only the records ``keep(record)`` accepts: a resumed run
     logs again every step after its checkpoint, so the lines a killed run wrote past it go (else
@@ -266,11 +259,6 @@ def trim_metrics(path: Path, keep) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(k + "\n" for k in kept))
     tmp.replace(path)
-
-
-#: Settings added to the learning key after runs were recorded: their value for an older run.
-ADDED_LEARNING_DEFAULTS = {"threads": 1}
-ADDED_LEARNING_DEFAULTS.update(offpath=0.0, radius_trav_extra=None, trav_probes=0)  # beyond the paper (issue 22)
 
 
 @contextmanager
@@ -452,7 +440,7 @@ def train(config: dict, run_dir: str | Path | None = None, base: Path | None = N
     out.mkdir(parents=True, exist_ok=True)
     done = read_summary(out / "train.json")
     if done is not None:
-        if (compat_key(done.get("learning_key"), ADDED_LEARNING_DEFAULTS) == learning_key(cfg)
+        if (done.get("learning_key") == learning_key(cfg)
                 and done.get("steps") == cfg["steps"]):
             return out
 
@@ -482,7 +470,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     latest = ck_dir / LATEST_FILE
     if latest.is_file():
         ck = load_torch(latest, map_location=device, what="policy checkpoint")
-        if compat_key(learning_key(ck["config"]), ADDED_LEARNING_DEFAULTS) != learning_key(cfg):
+        if learning_key(ck["config"]) != learning_key(cfg):
             raise StageError(f"{out}: holds a run of a different config; use another folder or delete it "
                              "to start over")
         model.load_state_dict(ck["model"])

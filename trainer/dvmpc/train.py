@@ -79,7 +79,6 @@ from exaug.trainer.train import (
     _non_negative,
     _positive,
     _threads,
-    compat_key,
     deterministic_run,
     loader_generator,
     read_run_config,
@@ -146,11 +145,6 @@ def validate_settings(settings: dict, file=None, prefix: str = "") -> dict:
 
 def resolve_config(config: dict, base: Path | None = None, file=None) -> dict:
     return resolve_paths(validate(config, DVMPC_SETTINGS, file, base or Path.cwd()), base, file)
-
-
-#: Settings added to DVMPC's learning key after runs were recorded: their value for an older run
-#: (the ExAug trainer's own list also holds settings DVMPC does not have).
-ADDED_LEARNING_DEFAULTS = {"threads": 1}
 
 
 def learning_key(cfg: dict) -> dict:
@@ -234,7 +228,7 @@ def _train_phase(phase: str, k: int, model: DVMPCPolicy, cfg: dict, out: Path, d
     step = 0
     if ck_file.is_file():
         ck = load_torch(ck_file, map_location=device, what="DVMPC checkpoint")
-        if compat_key(ck["key"], ADDED_LEARNING_DEFAULTS) != learning_key(cfg):
+        if ck["key"] != learning_key(cfg):
             raise StageError(f"{out}: holds a DVMPC run of a different config; use another folder or delete it")
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -304,7 +298,7 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
                            owns=is_run_folder), overwrite)
     out.mkdir(parents=True, exist_ok=True)
     done = read_summary(out / "train.json", "DVMPC train summary")
-    if done is not None and compat_key(done["learning_key"], ADDED_LEARNING_DEFAULTS) == learning_key(cfg):
+    if done is not None and done["learning_key"] == learning_key(cfg):
         return out
     (out / CHECKPOINTS_DIR).mkdir(exist_ok=True)
     device = resolve_device(cfg["device"])
