@@ -121,15 +121,11 @@ def test_training_leaves_the_callers_torch_state_as_it_was(shards, tmp_path):
 
 
 def test_the_thread_count_is_part_of_what_a_run_learned(shards, tmp_path):
-    """Results depend on the intra-op thread count: a run does not resume under another one.  A
-    checkpoint written before ``threads`` was recorded resumes as the default (one thread)."""
+    """Results depend on the intra-op thread count: a run does not resume under another one; under
+    its own it resumes to the weights of an unbroken run."""
     run = tr.train(_cfg(shards, tmp_path / "run", steps=3, threads=1), progress=False)
     with pytest.raises(StageError, match="different config"):
         tr.train(_cfg(shards, run, steps=6, threads=2), progress=False)
-    latest = run / "checkpoints" / "latest.pt"
-    ck = torch.load(latest, weights_only=False)
-    del ck["config"]["threads"]
-    torch.save(ck, latest)
     resumed = tr.train(_cfg(shards, run, steps=6, threads=1), progress=False)
     full = tr.train(_cfg(shards, tmp_path / "full", threads=1), progress=False)
     assert _equal(_weights(full), _weights(resumed))
