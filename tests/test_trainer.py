@@ -333,10 +333,15 @@ def test_fast_frame_reader_returns_what_zarr_returns(shards):
     assert r.fast
     for i in (0, 7, 39):
         assert np.array_equal(r[i], np.asarray(store.data["image"][i]))
-    # Uncached and cached datasets deliver identical samples.
-    a = ShardDataset([shards[1]], seed=4, cache_mb=0)[3]
-    b = ShardDataset([shards[1]], seed=4, cache_mb=64)[3]
-    assert torch.equal(a["image_c"], b["image_c"]) and torch.equal(a["image_g"], b["image_g"])
+    # Uncached and cached datasets deliver identical samples, at the store's size and resized
+    # (the cache holds blocks resized to the input size).
+    for size in (None, (24, 16)):
+        a = ShardDataset([shards[1]], seed=4, cache_mb=0, image_size=size)[3]
+        b = ShardDataset([shards[1]], seed=4, cache_mb=64, image_size=size)[3]
+        assert not ShardDataset([shards[1]], cache_mb=0)._block_reads
+        assert ShardDataset([shards[1]], cache_mb=64)._block_reads
+        assert torch.equal(a["image_c"], b["image_c"]) and torch.equal(a["image_g"], b["image_g"])
+        assert size is None or tuple(a["image_c"].shape) == (3, 16, 24)
 
 
 def test_ply_reader_reads_binary_triangle_meshes(tmp_path):

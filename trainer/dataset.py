@@ -294,8 +294,9 @@ class ShardDataset(Dataset):
         self.max_points = int(max_points)
         self.cache_bytes = int(cache_mb) * 2 ** 20
         # Whole-block reads pay off only when every block stays cached; otherwise random
-        # access would decode a block of frames to use one.
-        self._block_reads = sum(len(ix.pose) * int(np.prod(ix.image_shape)) for ix in self.index) <= self.cache_bytes
+        # access would decode a block of frames to use one.  The cache holds the blocks at the
+        # policy's input size (resized once, not on every draw of a frame).
+        self._block_reads = sum(len(ix.pose) * self._cached_frame_bytes(ix) for ix in self.index) <= self.cache_bytes
         self._worker_state: dict | None = None
 
     # -- per-process lazy state (zarr handles are never pickled) -----------------------------
@@ -331,7 +332,8 @@ class ShardDataset(Dataset):
         block = st["cache"].get(key)
         if block is None:
             a = b * ix.block
-            block = np.asarray(st["stores"][s].data["image"][a:min(a + ix.block, len(ix.pose))])
+            raw = np.asarray(st["stores"][s].data["image"][a:min(a + ix.block, len(ix.pose))])
+            block = np.stack([self._resize(f) for f in raw])
             st["cache"][key] = block
             st["bytes"] += block.nbytes
             while st["bytes"] > self.cache_bytes and len(st["cache"]) > 1:
@@ -339,10 +341,15 @@ class ShardDataset(Dataset):
                 st["bytes"] -= old.nbytes
         else:
             st["cache"].move_to_end(key)
-        return self._resize(block[frame - b * ix.block])
+        return block[frame - b * ix.block]
 
     def _resize(self, img: np.ndarray) -> np.ndarray:
         return resize_to_input(img, self.image_size)
+
+    def _cached_frame_bytes(self, ix) -> int:
+        """Bytes of one cached frame of store ``ix``: (h, w, channels) uint8 at the input size."""
+        w, h = self.image_size
+        return int(h) * int(w) * int(np.prod(ix.image_shape[2:]))
 
     def __len__(self) -> int:
         return self.length
