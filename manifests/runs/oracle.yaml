@@ -14,7 +14,9 @@ depth:
   estimator: selfsup
   checkpoint: ../../models/depth_demo.pt
 params:
-  train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 1,
+  # workers 0: samples load in the training process; at 48 px every store fits the loader's
+  # cache, and a loader process costs more than it saves on 2 cores (docs/evidence.md)
+  train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 0,
           checkpoint_every: 100}
 experiments:
   robot: ../robots/vizbot.yaml

@@ -31,7 +31,9 @@ depth:
   estimator: selfsup
   checkpoint: ../../models/depth_demo.pt
 params:
-  train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 1,
+  # workers 0: samples load in the training process; at 48 px every store fits the loader's
+  # cache, and a loader process costs more than it saves on 2 cores (docs/evidence.md)
+  train: {steps: 200, batch_size: 16, image_size: 48, model: {width: 0.5, hidden: 128}, workers: 0,
           checkpoint_every: 100}
   # back-project up to 82 deg off a lens's axis (default 80): with both GS lenses the renders then
   # cover 0.771 of the Vizbot spherical camera's image (0.724 at 80); the renders' PSNR over their
