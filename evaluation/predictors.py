@@ -161,8 +161,9 @@ def start_clearance(points: torch.Tensor, valid: torch.Tensor, band: torch.Tenso
     return d.min(dim=1).values - radius
 
 
-def sample_metrics(cfg: dict, model, mask, image_size, n_steps: int) -> dict:
-    """pga_offpath, t1_contact, t1_free (module docstring) of one policy on ``cfg``'s shards."""
+def _sample_batches(cfg: dict, image_size, n_steps: int) -> tuple[bool, list[tuple[str, dict]]]:
+    """(has off-path views, [(set name "on" | "off", collated batch)]) of ``cfg``'s evaluation
+    samples: recorded starts, and off-path starts where every store has their views."""
     sources = [ShardSource.coerce(s) for s in cfg["shards"]]
     common = dict(n_steps=n_steps, length=cfg["samples"], seed=cfg["seed"], split=cfg["split"],
                   holdout=cfg["holdout"], image_size=image_size, radius=cfg["robot"]["radius"],
@@ -170,29 +171,48 @@ def sample_metrics(cfg: dict, model, mask, image_size, n_steps: int) -> dict:
     on = ShardDataset(sources, **common)
     has_off = all(ix.offpath is not None and ix.has_offpath_images for ix in on.index)
     sets = [("on", on)] + ([("off", ShardDataset(sources, offpath=1.0, **common))] if has_off else [])
-    arrive, near_fire, free_clear = [], [], []
+    batches = []
     for name, ds in sets:
         loader = DataLoader(ds, batch_size=cfg["batch_size"], shuffle=False, collate_fn=collate,
                             num_workers=cfg["workers"])
-        for batch in loader:
-            ic, ig = batch["image_c"], batch["image_g"]
-            if mask is not None:
-                ic, ig = ic * mask, ig * mask
-            with torch.inference_mode():
-                out = model(ic, ig, batch["radius"], batch["w_limit"], batch["v_max"], batch["dt"])
-            if name == "off":
-                goal = batch["goal_pose"]
-                err = torch.linalg.norm(out["waypoints"][:, -1, :2] - goal[:, :2], dim=1)
-                thr = torch.clamp(cfg["pga_rel"] * torch.linalg.norm(goal[:, :2], dim=1), min=cfg["pga_abs"])
-                arrive.append((err <= thr).float())
-            trav = out.get("trav") if out.get("trav") is not None else out.get("safety_trav")
-            if trav is None:
-                continue
-            near = start_clearance(batch["cloud_points"], batch["cloud_valid"], batch["band"],
-                                   batch["radius"]) <= NEAR_CONTACT_M
-            t1 = trav[:, 0]
-            near_fire.append((t1[near] <= TRAV_THRESHOLD).float())
-            free_clear.append((t1[~near] > TRAV_THRESHOLD).float())
+        batches += [(name, batch) for batch in loader]
+    return has_off, batches
+
+
+def _shared(cache: dict | None, key: tuple, make):
+    """``make()``, kept in ``cache`` under ``key`` (the methods of one evaluation share it)."""
+    if cache is None:
+        return make()
+    if key not in cache:
+        cache[key] = make()
+    return cache[key]
+
+
+def sample_metrics(cfg: dict, model, mask, image_size, n_steps: int, cache: dict | None = None) -> dict:
+    """pga_offpath, t1_contact, t1_free (module docstring) of one policy on ``cfg``'s shards;
+    ``cache``: the evaluation's dict for what its methods share (the samples, per image size and N_s)."""
+    key = ("predictor-samples", tuple(image_size) if image_size else None, int(n_steps))
+    has_off, batches = _shared(cache, key, lambda: _sample_batches(cfg, image_size, n_steps))
+    arrive, near_fire, free_clear = [], [], []
+    for name, batch in batches:
+        ic, ig = batch["image_c"], batch["image_g"]
+        if mask is not None:
+            ic, ig = ic * mask, ig * mask
+        with torch.inference_mode():
+            out = model(ic, ig, batch["radius"], batch["w_limit"], batch["v_max"], batch["dt"])
+        if name == "off":
+            goal = batch["goal_pose"]
+            err = torch.linalg.norm(out["waypoints"][:, -1, :2] - goal[:, :2], dim=1)
+            thr = torch.clamp(cfg["pga_rel"] * torch.linalg.norm(goal[:, :2], dim=1), min=cfg["pga_abs"])
+            arrive.append((err <= thr).float())
+        trav = out.get("trav") if out.get("trav") is not None else out.get("safety_trav")
+        if trav is None:
+            continue
+        near = start_clearance(batch["cloud_points"], batch["cloud_valid"], batch["band"],
+                               batch["radius"]) <= NEAR_CONTACT_M
+        t1 = trav[:, 0]
+        near_fire.append((t1[near] <= TRAV_THRESHOLD).float())
+        free_clear.append((t1[~near] > TRAV_THRESHOLD).float())
 
     def mean(xs):
         x = torch.cat(xs) if xs else torch.zeros(0)
@@ -205,14 +225,18 @@ def sample_metrics(cfg: dict, model, mask, image_size, n_steps: int) -> dict:
             "t1_contact": t1c, "t1_contact_n": n_near, "t1_free": t1f, "t1_free_n": n_free}
 
 
-def closed_loop_predictors(cfg: dict, model, mask, image_size, n_steps: int) -> dict:
+def closed_loop_predictors(cfg: dict, model, mask, image_size, n_steps: int, cache: dict | None = None) -> dict:
     """Every predictor of the module docstring for one loaded policy (``model`` as
     :func:`exaug.trainer.loading.load_policy` gives it; ``mask`` (h, w) uint8 or None); ``cfg``
-    the offline evaluation's resolved config (its shards, split, samples, robot, ``localisation``)."""
+    the offline evaluation's resolved config (its shards, split, samples, robot, ``localisation``);
+    ``cache``: a dict the methods of one evaluation share (its episodes' images and samples are
+    read once, not once per method)."""
     nav = NavSettings(localisation=cfg.get("localisation", "confirmed"))
-    ds = ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], n_steps=n_steps, length=1, seed=cfg["seed"],
-                      split=cfg["split"], holdout=cfg["holdout"], image_size=image_size)
+    key = ("predictor-episodes", tuple(image_size) if image_size else None, int(n_steps))
+    ds = _shared(cache, key, lambda: ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], n_steps=n_steps,
+                                                  length=1, seed=cfg["seed"], split=cfg["split"],
+                                                  holdout=cfg["holdout"], image_size=image_size))
     res = localisation_metrics(ds, model, mask, cfg["robot"], nav, cfg["seed"])
-    res.update(sample_metrics(cfg, model, mask, image_size, n_steps))
+    res.update(sample_metrics(cfg, model, mask, image_size, n_steps, cache))
     res["localisation"] = nav.localisation
     return res

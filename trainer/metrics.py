@@ -95,8 +95,9 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
     """Metrics of one method ({label, run} or {label, kind: random}) on the evaluation set.
 
     ``cache``: a dict shared by the methods of one evaluation (see :func:`eval_batches`).
-    ``extra(cfg, model, mask, image_size, n_steps) -> dict``: more metrics of a trained method,
-    kept under ``predictors`` (the closed-loop predictors, exaug.evaluation.predictors)."""
+    ``extra(cfg, model, mask, image_size, n_steps, cache) -> dict``: more metrics of a trained
+    method, kept under ``predictors`` (the closed-loop predictors, exaug.evaluation.predictors);
+    it may keep what the methods share in ``cache`` too."""
     device = torch.device(cfg["device"])
     mask = None
     if method.get("kind") == "random":
@@ -175,7 +176,7 @@ def evaluate_method(cfg: dict, method: dict, truth: TruthScenes | None, cache: d
            "pcf_source": "mesh" if truth is not None and all(truth.available(i) for i in range(len(cfg["shards"])))
            else "cloud", "per_sample": per_sample}
     if model is not None and extra is not None and cfg.get("predictors", True):
-        res["predictors"] = extra(cfg, model, mask, tcfg["image_size"], tcfg["n_steps"])
+        res["predictors"] = extra(cfg, model, mask, tcfg["image_size"], tcfg["n_steps"], cache)
     return res
 
 
