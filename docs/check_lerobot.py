@@ -20,8 +20,10 @@ line per check and ``lerobot check: OK`` at the end; exits non-zero on the first
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -64,6 +66,7 @@ def main() -> int:
     export = Path(args.export).resolve()
 
     tmp = Path(tempfile.mkdtemp(prefix="exaug-lerobot-check-"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)  # on success and on the first mismatch
     # Offline, and the datasets cache in a scratch folder: nothing read from or written to the Hub's.
     os.environ.update(HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", HF_HOME=str(tmp / "hf"))
     subprocess.run([args.exaug_python, "-c", DUMP, args.shard, str(export), str(tmp / "shard.npz")], check=True)
