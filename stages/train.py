@@ -175,7 +175,10 @@ class EvaluateStage(Stage):
         result.pop("conditioning", None)
         for res in (res_a, res_p):
             if res and res.get("conditioning"):
-                result["conditioning"] = res["conditioning"]
+                result["conditioning"] = dict(res["conditioning"])
+                if result["conditioning"].get("plot"):
+                    # the copy beside tables.json (below), not the work folder's, which is removed
+                    result["conditioning"]["plot"] = "conditioning.png"
         result["table_c"] = res_c["table_c"] if res_c else []
         result["significance_c"] = res_c["significance_c"] if res_c else []
         result["shards_table_c"] = res_c["shards"] if res_c else []
