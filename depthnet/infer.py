@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from exaug.depthnet.decoder import DepthDecoderLearnedCamera, disp_to_depth
 from exaug.depthnet.official import load_official
@@ -166,8 +167,6 @@ class _Net(torch.nn.Module):
 
 
 def _fold(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d) -> torch.nn.Conv2d:
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
     return fuse_conv_bn_eval(conv.eval(), bn.eval())
 
 

@@ -29,6 +29,7 @@ import click
 
 from exaug.experiments.schemas import load_run_manifest
 from exaug.pipeline.cliutil import handle_errors, on_error_option, overwrite_option, workers_option
+from exaug.pipeline.errors import OutputError
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.layout import (
     CLOSED_LOOP_TABLES_DIR,
@@ -46,6 +47,7 @@ from exaug.pipeline.layout import (
 from exaug.pipeline.manifests import ManifestError, RunManifest, validate
 from exaug.pipeline.runner import Input, Stage, format_skips, format_warnings, run_stage, summary_table
 from exaug.stages.ingest import ingest_options
+from exaug.stages.navigate import summary_table as closed_loop_table
 
 
 @dataclass
@@ -73,7 +75,7 @@ def check_params(run: RunManifest) -> None:
     Each stage class validates its own mapping (its ``PARAMS``); ``params.render`` feeds two
     stages (render and clouds), so a key must belong to one of them; ``params.train`` is the
     trainer's, validated by the trainer whether or not the run has experiments."""
-    from exaug.stages.clouds import CLOUD_PARAMS
+    from exaug.stages.clouds import CLOUD_PARAMS  # lazy: the stage modules and the trainer load zarr, torch
     from exaug.stages.depth import DepthStage
     from exaug.stages.ingest import IngestStage
     from exaug.stages.render import RENDER_PARAMS
@@ -89,7 +91,7 @@ def check_params(run: RunManifest) -> None:
         validate(_params(run, stage), schema, run.file, run.file.parent, f"params.{stage}.")
     validate_settings(_params(run, "train"), run.file, "params.train.")
     if run.experiments and run.experiments.get("dvmpc") is not None:
-        from exaug.trainer.dvmpc.train import validate_settings as validate_dvmpc
+        from exaug.trainer.dvmpc.train import validate_settings as validate_dvmpc  # lazy: loads torch
 
         validate_dvmpc(run.experiments["dvmpc"], run.file, "experiments.dvmpc.")
 
@@ -111,7 +113,7 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
     """Every stage of ``run`` in topological order.  ``device`` is where networks run (depth and
     training) and where the render stages synthesise views: not fingerprinted, since it does not
     change what an output means."""
-    from exaug.stages.clouds import CLOUD_PARAMS, CloudStage
+    from exaug.stages.clouds import CLOUD_PARAMS, CloudStage  # lazy: the stage modules load zarr, torch, cv2
     from exaug.stages.depth import DepthStage
     from exaug.stages.ingest import IngestStage
     from exaug.stages.synth import SynthStage
@@ -158,7 +160,7 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
         for cam in run.target_cameras:
             _render(plan, run, ds.name, renders[ds.name], cam, cam["name"])
     if run.experiments:
-        from exaug.experiments.planner import experiment_stages
+        from exaug.experiments.planner import experiment_stages  # lazy: the planner's stages load zarr
         from exaug.stages.truth_views import TruthViewStage
 
         def shard(camera: dict | None, camera_name: str, dataset: str, offpath: dict | None = None) -> Input:
@@ -204,7 +206,7 @@ def build_plan(run: RunManifest, device: str = "cpu") -> Plan:
 
 def add_pictures(plan: Plan, run: RunManifest) -> None:
     """Contact sheets of the target cameras' shards (OUT/pictures/<camera>__<dataset>.png)."""
-    from exaug.stages.pictures import PicturesStage
+    from exaug.stages.pictures import PicturesStage  # lazy: loads cv2
 
     inputs = {}
     for st in plan.stages:
@@ -217,7 +219,7 @@ def _render(plan: Plan, run: RunManifest, ds_name: str, inputs, camera: dict | N
             offpath: dict | None = None) -> Input:
     """A render stage for (camera, dataset), added once; ``camera=None`` is the dataset's source camera.
     ``offpath`` (``table_a.offpath``): the shards also hold off-path views (RenderStage)."""
-    from exaug.experiments.planner import offpath_render
+    from exaug.experiments.planner import offpath_render  # lazy: the render stage loads torch
     from exaug.stages.render import RENDER_PARAMS, RenderStage
 
     key = (name, ds_name)
@@ -240,8 +242,6 @@ def claim_run_out(run: RunManifest, overwrite: bool) -> None:
     manifest owns it: the stages' outputs are named by dataset and camera, not by manifest, so a
     second manifest with the same names would replace the first's shards and policies, each run
     rebuilding what the other wrote.  ``--overwrite`` hands the out over to this manifest."""
-    from exaug.pipeline.errors import OutputError
-
     claim = run.out / RUN_CLAIM
     mine = {"manifest": str(run.file)}
     if claim.is_file() and not overwrite:
@@ -300,8 +300,6 @@ def run_cmd(run_manifest, cameras, only, device, workers, on_error, overwrite):
         click.echo(f"  tables    {tables}  (and tables.json, conditioning.png)")
     closed = sorted(p.parent for p in closed_loop_dir(run.out).glob("*/summary.json"))
     if closed:
-        from exaug.stages.navigate import summary_table as closed_loop_table
-
         click.echo(f"  closed loop  {closed_loop_dir(run.out)}/<method>/trials/*/{{birdseye.png,video.mp4}}\n")
         summaries = {p.name: json.loads((p / "summary.json").read_text())["summary"] for p in closed}
         click.echo(closed_loop_table(summaries))

@@ -16,6 +16,7 @@ import importlib
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 import traceback
@@ -43,8 +44,6 @@ BENCHES = {
 
 
 def _commit() -> str | None:
-    import subprocess
-
     try:
         res = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
     except OSError:

@@ -33,7 +33,7 @@ class TrainedPolicy:
     ``cond_mode``: how its network takes v_max and dt ("scales" or "raw")."""
 
     def __init__(self, run_dir: str | Path, device: str = "cpu", mask: bool = True):
-        import torch
+        import torch  # lazy: loads torch
 
         self.torch = torch
         self.run_dir = Path(run_dir)

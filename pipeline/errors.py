@@ -5,7 +5,10 @@ The CLI maps them to exit codes: ManifestError, OutputError -> 2, InputError / S
 
 from __future__ import annotations
 
+import errno
 import os
+import resource
+import shutil
 from pathlib import Path
 
 #: Local names under which a failing write's path is found in the innermost frames.
@@ -37,8 +40,6 @@ def named_os_error(e: OSError) -> OSError:
     as ``OSError('65536 requested and 32240 written')``, with no errno: where the file's disk is
     then (nearly) full, or the file has reached the process's file size limit, it gets ENOSPC or
     EFBIG.  Call it where the write failed, before its partial file is removed."""
-    import errno
-
     path = os_error_path(e)
     code, why = e.errno, e.strerror or str(e) or type(e).__name__
     if code is None and path is not None:
@@ -52,8 +53,6 @@ def named_os_error(e: OSError) -> OSError:
 
 
 def _free_bytes(path: str) -> float:
-    import shutil
-
     p = Path(path)
     while not p.exists() and p != p.parent:
         p = p.parent
@@ -65,8 +64,6 @@ def _free_bytes(path: str) -> float:
 
 def _at_size_limit(path: str) -> bool:
     try:
-        import resource
-
         soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
         return soft != resource.RLIM_INFINITY and os.path.getsize(path) >= soft
     except (ImportError, OSError, ValueError):

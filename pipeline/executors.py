@@ -12,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -117,8 +118,6 @@ def worker_died(stage, workers: list) -> "StageError":
     the stage's output, how the worker ended and the output's free space, instead of
     BrokenProcessPool's traceback.  Nothing of the stage is published; finished partitions stay for
     a rerun."""
-    import shutil
-
     how = "ended abruptly"
     for _ in range(20):  # the dead worker's exit code is set once the pool has reaped it
         codes = [p.exitcode for p in workers if p.exitcode not in (None, 0, -signal.SIGTERM)]

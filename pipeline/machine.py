@@ -32,7 +32,7 @@ def _median_s(fn, repeats: int) -> float:
 
 def sgemm_gflops(threads: int | None = None, n: int = SGEMM_N, repeats: int = 3) -> float:
     """GFLOP/s of an n x n float32 matrix product at ``threads`` threads (default: torch's setting)."""
-    import torch
+    import torch  # lazy: loads torch (machine facts are read without it)
 
     before = torch.get_num_threads()
     if threads:
@@ -57,7 +57,7 @@ def memory_gbps(mib: int = 256, repeats: int = 3) -> float:
 
 def bench() -> dict:
     """``make bench``'s ``machine.*``: sgemm at torch's threads and at one, memory bandwidth, load."""
-    import torch
+    import torch  # lazy: loads torch (machine facts are read without it)
 
     threads = torch.get_num_threads()
     return {"sgemm_gflops": round(sgemm_gflops(threads), 1), "sgemm_threads": threads,

@@ -47,10 +47,13 @@ import math
 import numbers
 import re
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 from typing import Any, Callable
 
 import yaml
+
+from exaug.pipeline.errors import StoreError
 
 
 class ManifestError(Exception):
@@ -122,8 +125,6 @@ def stored_name(attrs: dict, key: str, store, default: str) -> str:
     config line.  A store's attributes are untrusted (it may come from elsewhere, or from an exaug that
     did not check its ``--name``), so they pass the manifest's rule, :func:`name_problem`; a bad one is
     :class:`~exaug.pipeline.errors.StoreError` naming the store and the attribute."""
-    from exaug.pipeline.errors import StoreError
-
     name = attrs.get(key)
     name = default if name is None else name
     err = name_problem(name)
@@ -244,8 +245,6 @@ def shipped_manifest(kind: str, name: str) -> Path:
 
     Resolved through the installed package (``exaug.manifests``), never relative to a
     module file, so a plain ``pip install`` finds the same files as a checkout."""
-    from importlib.resources import files
-
     path = Path(str(files("exaug.manifests").joinpath(kind, name)))
     if not path.is_file():
         raise ManifestError(path, None, f"expected the {kind[:-1]} manifest {name!r} shipped with exaug; "

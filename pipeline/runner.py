@@ -440,8 +440,6 @@ def _refuse_links(folder: Path, label: str) -> None:
     """An OutputError naming the first symbolic link (or other non-file, non-folder) inside a job's
     own folder: the job writes files there by name (``checkpoints/latest.pt.tmp``, ``config.json``),
     and a link planted at one would turn that write into one outside ``OUT``."""
-    import stat
-
     for root, dirs, files in os.walk(folder, followlinks=False):
         for name in sorted(dirs + files):
             p = Path(root) / name

@@ -38,8 +38,16 @@ from pathlib import Path
 import numpy as np
 
 from exaug.evaluation.methods import BASELINE_LABEL, VARIANT_LABEL
+from exaug.evaluation.metrics import summarise
 from exaug.evaluation.paper import PAPER_FIG5, PAPER_ROBOTS, PAPER_TABLE_B, PAPER_TABLE_II
+from exaug.evaluation.trials import body_clearance
+from exaug.navigation.topomap import TopoMap
 from exaug.pipeline.runner import PartResult, Stage
+from exaug.sim import gapworld
+from exaug.sim.obstacles import SimWorld
+from exaug.sim.pictures import write_png
+from exaug.sim.robot import SimRobot
+from exaug.trainer import stats
 
 #: The table's environment column of a world kind (row labels of the methods: exaug.evaluation.methods).
 KIND_ENV = {"gs": "Indoor", "recon": "Outdoor", "gap": "Indoor (gap)"}
@@ -58,8 +66,6 @@ def _paper(t) -> list[str]:
 
 def _cell(s: dict, k: str) -> str:
     """``0.44 [0.30, 0.58]``: a pooled row's mean of metric ``k`` and its 95 % interval."""
-    from exaug.trainer import stats
-
     return stats.format_cell({"mean": s[k], **s["ci"][k]}, digits=2)
 
 
@@ -78,9 +84,6 @@ def pooled(seeds: list[tuple[str, dict]]) -> dict:
     as in a NavigateStage's summary.json ``trials``): exaug.sim.metrics.summarise over every
     trial of every seed, plus ``seeds``, ``ci`` ({GA, CF, TC: {lo, hi}}, 95 %, bootstrap over
     seeds and trials) and ``per_seed`` (each seed's means)."""
-    from exaug.evaluation.metrics import summarise
-    from exaug.trainer import stats
-
     s = summarise([r for _f, rows in seeds for r in rows.values()])
     s["seeds"] = len(seeds)
     s["ci"] = {}
@@ -99,8 +102,6 @@ def paired_seeds(a: list[tuple[str, dict]], b: list[tuple[str, dict]], metric: s
     worlds and trials).  Seed k pairs with seed k; a one-seed side (a baseline: no training
     variance) is tiled across the other's seeds; with two different seed counts the first
     min(S_a, S_b) pair.  None when they share no trial."""
-    from exaug.trainer import stats
-
     ra, rb = [rows for _f, rows in a], [rows for _f, rows in b]
     if len(ra) != len(rb):
         if len(rb) == 1:
@@ -291,10 +292,6 @@ class ClosedLoopTablesStage(Stage):
 
     # -- Fig. 5
     def _conditioning(self, exp, e, work):
-        from exaug.evaluation.trials import body_clearance
-        from exaug.sim import gapworld
-        from exaug.sim.robot import SimRobot
-
         lines = [f"### {exp}: Fig. 5 analogue (robot conditioning in the gap world: gap "
                  f"{gapworld.GAP_WIDTH:.2f} m wide, a way round {gapworld.ROUND_WIDTH:.1f} m wide)", "",
                  "| Pair | Method | seed | r_s (m) | ω_l (rad/s) | trial | way past the partition | crossing y (m) | "
@@ -335,13 +332,9 @@ class ClosedLoopTablesStage(Stage):
             node_xy = None
             for d in sorted(maps.iterdir()):
                 if (d / "map.json").is_file():
-                    from exaug.navigation.topomap import TopoMap
-
                     node_xy = TopoMap.load(d).node_pose[:, :2]
                     break
             img = gapworld.draw_paths(paths, node_xy)
-            from exaug.sim.pictures import write_png
-
             write_png(work / f"paths_{exp}_{p['name']}.png", img)
         lines += ["", f"Paper (Fig. 5, qualitative): {PAPER_FIG5['radius']}; {PAPER_FIG5['w_limit']}.",
                   f"Paths: paths_{exp}_<pair>.png (this folder; each condition's first trial of seed 0). The body clearance is the physical robot's "
@@ -377,9 +370,6 @@ class ClosedLoopTablesStage(Stage):
 
 
 def _gap_world(obstacles):
-    from exaug.sim import gapworld
-    from exaug.sim.obstacles import SimWorld
-
     world, _route = gapworld.build_gap_world(gapworld.params(8))
     return SimWorld(world, obstacles or None)
 

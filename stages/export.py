@@ -226,7 +226,7 @@ class ExportStage(Stage):
     # ------------------------------------------------------------------ zarr2
 
     def _zarr2_root(self, path: Path):
-        import zarr
+        import zarr  # lazy: loads zarr (only the zarr2 export needs it)
 
         return zarr.open_group(str(path), mode="w", zarr_format=2)
 

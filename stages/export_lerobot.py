@@ -52,7 +52,7 @@ NO_STATS = ("exaug.valid", "exaug.cloud")
 
 def need_pyarrow():
     try:
-        import pyarrow
+        import pyarrow  # optional: the lerobot extra
         import pyarrow.parquet  # noqa: F401
     except ImportError as e:
         raise StageError("exaug export --format lerobot needs pyarrow (parquet's reference writer): "
@@ -224,7 +224,7 @@ def episode_table(sch, feats: dict, columns: dict):
 
 def parquet_writer(path, sch):
     """lerobot's data-file writer settings (io_utils.write_table_one_row_group_per_episode)."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # optional: the lerobot extra
 
     return pq.ParquetWriter(str(path), sch, compression="snappy", use_dictionary=True)
 
@@ -232,7 +232,7 @@ def parquet_writer(path, sch):
 def write_episodes(path, rows: list[dict]) -> None:
     """meta/episodes/...parquet: one row per episode, the columns lerobot's writer gives them."""
     pa = need_pyarrow()
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # optional: the lerobot extra
 
     cols: dict[str, list] = {}
     for r in rows:
@@ -266,7 +266,7 @@ def write_tasks(path, tasks: list[str]) -> None:
     pandas metadata makes ``pd.read_parquet`` give the task strings as the index, which lerobot
     looks the task up in (``tasks.iloc[task_index].name``)."""
     pa = need_pyarrow()
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # optional: the lerobot extra
 
     pandas_meta = {
         "index_columns": ["task"],

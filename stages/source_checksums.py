@@ -29,6 +29,7 @@ import stat
 from pathlib import Path, PurePosixPath
 
 from exaug.pipeline.errors import InputError
+from exaug.stages.ingest_common import MAX_TEXT_FILE_BYTES, read_source_file
 
 _LINE = re.compile(r"^([0-9a-fA-F]{64}) [ *](.+)$")
 _CHUNK = 1 << 20
@@ -37,8 +38,6 @@ _CHUNK = 1 << 20
 def read_checksums(path: str | Path) -> dict[str, str]:
     """{relative POSIX path: lowercase sha256 hex} from a ``sha256sum`` list, or InputError naming
     the list and the line that is not ``<64 hex digits>  <relative path>``."""
-    from exaug.stages.ingest_common import MAX_TEXT_FILE_BYTES, read_source_file
-
     path = Path(path)
     # a regular file of bounded size: a FIFO or /dev/zero given as the list never hangs the run
     raw = read_source_file(path, "a readable UTF-8 sha256sum list", limit=MAX_TEXT_FILE_BYTES)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from functools import partial
 from pathlib import Path
 
 from exaug.pipeline.runner import PartResult, Stage
@@ -53,7 +54,7 @@ class TrainStage(Stage):
         return cfg
 
     def process(self, key, work):
-        from exaug.trainer.train import train
+        from exaug.trainer.train import train  # lazy: loads torch
 
         # Training resumes from the checkpoints of the partition's state folder, which survives a
         # killed run of the same fingerprint (work does not).
@@ -119,15 +120,13 @@ class EvaluateStage(Stage):
         return str(self.inputs[f"policy:{name}"].path)
 
     def process(self, key, work):
-        from functools import partial
-
-        from exaug.evaluation.predictors import closed_loop_predictors
+        from exaug.evaluation.predictors import closed_loop_predictors  # lazy: loads torch
         from exaug.trainer.evaluate import evaluate as evaluate_tables
         from exaug.trainer.evaluate import render_tables
 
         # Table I[a]'s methods also get the closed-loop predictors (Table I[c]'s rows do not)
         evaluate = partial(evaluate_tables, predictors=closed_loop_predictors)
-        from exaug.trainer.scene import WorldCache
+        from exaug.trainer.scene import WorldCache  # lazy: loads zarr, open3d
 
         worlds = WorldCache()  # both tables judge collisions in the same true worlds: sample each once
 
@@ -184,7 +183,7 @@ class EvaluateStage(Stage):
         result["shards_table_c"] = res_c["shards"] if res_c else []
         cameras = {"table_a": c.get("camera_a"), "table_c": c.get("camera_c")}
         if res_p:
-            from exaug.pipeline.stores import ShardStore
+            from exaug.pipeline.stores import ShardStore  # lazy: loads zarr
 
             cameras["table_a_paper"] = c.get("camera_paper")
             result.update(table_a_paper=res_p["table_a"], shards_table_a_paper=res_p["shards"],

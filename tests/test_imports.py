@@ -202,3 +202,33 @@ def test_the_import_reader_sees_imports_inside_functions_and_of_submodules():
     assert "exaug.trainer.train" in {t for t, _n, _l in GRAPH["exaug.stages.train"]}
     assert "exaug.trainer.loading" in {t for t, _n, _l in GRAPH["exaug.navigation.trained_policy"]}
     assert "exaug.stages.ingest_gnm" in {t for t, _n, _l in GRAPH["exaug.stages.ingest_gs"]}
+
+
+def unexplained_local_imports(path: Path) -> list[int]:
+    """Lines of ``path``'s imports inside functions whose run of consecutive imports carries no
+    comment (on one of its lines or the line above) saying why it is not at the top."""
+    src = path.read_text().splitlines()
+    out = []
+    for fn in ast.walk(ast.parse("\n".join(src))):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for holder in ast.walk(fn):
+            body = getattr(holder, "body", None)
+            if not isinstance(body, list):
+                continue
+            run: list[ast.stmt] = []
+            for st in [*body, None]:
+                if isinstance(st, (ast.Import, ast.ImportFrom)):
+                    run.append(st)
+                    continue
+                if run and not any("#" in line for line in src[run[0].lineno - 2:run[-1].end_lineno]):
+                    out.append(run[0].lineno)
+                run = []
+    return sorted(set(out))
+
+
+def test_an_import_inside_a_function_says_why():
+    """Imports sit at the top of a module; one inside a function is there to keep a heavy library
+    (torch, zarr, open3d, cv2, ray, an optional extra) out of start-up, and says so."""
+    bad = [f"{f.relative_to(REPO)}:{n}" for f in MODULES.values() for n in unexplained_local_imports(f)]
+    assert not bad, "imports inside functions without a comment saying why: " + ", ".join(bad)

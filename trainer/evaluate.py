@@ -64,7 +64,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from exaug.pipeline.manifests import Field, ManifestError, validate
+import torch
+
+from exaug.pipeline.manifests import Field, ManifestError, load_robot, validate
+from exaug.pipeline.runner import JobOutput, claim_output
 from exaug.trainer.conditioning import conditioning
 from exaug.trainer.dataset import ShardSource
 from exaug.trainer.metrics import evaluate_seeds, significance
@@ -136,8 +139,6 @@ def resolve_eval_config(config: dict, base: Path | None = None, file=None) -> di
     cfg["out"] = rel(cfg["out"])
     robot = cfg["robot"]
     if isinstance(robot, str):
-        from exaug.pipeline.manifests import load_robot
-
         robot = load_robot(rel(robot))
     if not isinstance(robot, dict) or "radius" not in robot or "w_max" not in robot:
         raise ManifestError(file, "robot", "expected a robot manifest path or {radius, w_max}")
@@ -183,8 +184,6 @@ def evaluate(config: dict, base: Path | None = None, worlds: WorldCache | None =
     :class:`~exaug.trainer.scene.WorldCache` the caller owns); default one for this call.
     ``predictors``: the closed-loop predictors of each trained method of Table I[a]
     (:func:`exaug.evaluation.predictors.closed_loop_predictors`, handed in by the layer above)."""
-    import torch
-
     cfg = resolve_eval_config(config, base)
     prev = torch.get_num_threads()
     torch.set_num_threads(cfg["threads"])
@@ -208,8 +207,6 @@ def is_evaluation_folder(out: Path) -> bool:
 
 
 def _evaluate(cfg: dict, worlds: WorldCache | None, predictors=None, overwrite: bool = False) -> dict:
-    from exaug.pipeline.runner import JobOutput, claim_output
-
     out = Path(cfg["out"])
     # the runner's output checks, as train's: never a shard it reads, never a folder (a dataset, a
     # user's own tables.json) that is not an evaluation, unless overwrite (which replaces it)

@@ -71,6 +71,7 @@ import json
 import math
 import os
 import random
+import stat
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -394,8 +395,6 @@ def read_summary(path: Path, what: str = "train summary") -> dict | None:
     that name: anything that is not a regular file holding a JSON mapping with a ``learning_key``
     is a :class:`StageError` naming the file and what it holds (the run neither resumes over it
     nor replaces it, and never writes through a link or into a FIFO planted there)."""
-    import stat
-
     path = Path(path)
     try:
         st = path.lstat()
@@ -478,7 +477,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
         step = int(ck["step"])
     net = model
     if dd.world > 1:
-        from torch.nn.parallel import DistributedDataParallel
+        from torch.nn.parallel import DistributedDataParallel  # only under torchrun with several processes
 
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     if dd.main:
@@ -560,7 +559,7 @@ def training_inputs(ds: ShardDataset, cfg: dict) -> dict:
 
 def write_mask_png(path: Path, mask: np.ndarray) -> None:
     """``mask`` (h, w) bool as an 8-bit grey PNG (255 inside)."""
-    import cv2
+    import cv2  # lazy: loads cv2 (only the mask picture needs it)
 
     if not cv2.imwrite(str(path), np.where(mask, 255, 0).astype(np.uint8)):
         raise StageError(f"{path}: could not write the coverage mask PNG")

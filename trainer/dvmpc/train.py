@@ -69,6 +69,7 @@ from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.image_quality import psnr, ssim
 from exaug.pipeline.manifests import Field, read_yaml, validate
 from exaug.pipeline.progress import Progress
+from exaug.pipeline.runner import JobOutput, claim_output
 from exaug.trainer.dataset import ShardDataset, ShardSource, collate
 from exaug.trainer.dvmpc.data import SequenceDataset, free_ahead
 from exaug.trainer.dvmpc.losses import mpc_objective, predictor_loss, traversability_loss
@@ -290,8 +291,6 @@ def train_dvmpc(config: dict, run_dir: str | Path | None = None, base: Path | No
     The run folder gets the runner's output checks, as the ExAug trainer's: never a shard it reads
     or a folder holding one, never a folder that is not a DVMPC run unless ``overwrite`` (which
     replaces it)."""
-    from exaug.pipeline.runner import JobOutput, claim_output
-
     cfg = resolve_config(config, base)
     out = settle_run(cfg, run_dir)
     claim_output(JobOutput("dvmpc-train", out, {f"shards[{i}]": s["path"] for i, s in enumerate(cfg["shards"])},
