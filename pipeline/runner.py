@@ -323,13 +323,7 @@ def _run_partition(stage: Stage, key: str) -> tuple[str, dict]:
         shutil.rmtree(work, ignore_errors=True)
         raise
     result.seconds = time.perf_counter() - t0
-    _write_json_atomic(work / PART_REPORT, result.to_json())
-    dest = root / "parts" / key
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    if dest.exists():  # another worker finished it first (Ray retries): keep the first
-        shutil.rmtree(work, ignore_errors=True)
-    else:
-        os.rename(work, dest)
+    _publish_piece(work, root / "parts" / key, result)
     return key, result.to_json()
 
 
@@ -346,14 +340,19 @@ def _run_assembly(stage: Stage, key: str) -> tuple[str, dict]:
         shutil.rmtree(work, ignore_errors=True)
         raise
     result.seconds = time.perf_counter() - t0
+    _publish_piece(work, root / "assembled" / key, result)
+    return key, result.to_json()
+
+
+def _publish_piece(work: Path, dest: Path, result: PartResult) -> None:
+    """A finished partition or assembly piece: its report into ``work``, then ``work`` renamed to
+    ``dest``; if another worker finished it first (Ray retries a task), the first one stays."""
     _write_json_atomic(work / PART_REPORT, result.to_json())
-    dest = root / "assembled" / key
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists():
         shutil.rmtree(work, ignore_errors=True)
     else:
         os.rename(work, dest)
-    return key, result.to_json()
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
