@@ -138,8 +138,9 @@ def j_diff(vel: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
 
 
 def j_trav(trav: torch.Tensor, trav_gt: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
-    """Traversability term: sum_i (t_gt_i - t_i)^2.  trav, trav_gt (B, N_s) in [0, 1]."""
-    return _reduce(((trav_gt - trav) ** 2).sum(dim=1), reduction)
+    """Traversability term: sum_i (t_gt_i - t_i)^2.  trav, trav_gt (B, ..., N_s) in [0, 1] (the
+    sum runs over the last axis: one term per trajectory, e.g. (B, K) for K probes per sample)."""
+    return _reduce(((trav_gt - trav) ** 2).sum(dim=-1), reduction)
 
 
 def j_imitation(vel: torch.Tensor, vel_target: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
@@ -192,7 +193,7 @@ def objective(out: dict, batch: dict, w_g: float = DEFAULT_WEIGHTS["w_g"], w_d: 
         gt = traversability_gt(pw.reshape(B, K * N, 3), pts, val, r_t, band).reshape(B, K, N)
         terms["trav_probe_gt"] = gt
         terms["trav_probe_neg"] = 1.0 - gt.mean()  # the share of t_gt = 0 the head learns from (logged)
-        terms["trav_probe"] = _reduce(((gt - out["trav_probe"]) ** 2).sum(dim=2).mean(dim=1), reduction)
+        terms["trav_probe"] = _reduce(j_trav(out["trav_probe"], gt, "none").mean(dim=1), reduction)
         total = total + w_t * terms["trav_probe"]
     terms["total"] = total
     return terms

@@ -324,8 +324,8 @@ def loader_generator(seed: int) -> torch.Generator:
 def make_dataset(cfg: dict, length: int, split: str = "train", **over) -> ShardDataset:
     kw = dict(n_steps=cfg["n_steps"], length=length, seed=cfg["seed"], split=split, holdout=cfg["holdout"],
               image_size=cfg["image_size"], radius_range=cfg["radius_range"], w_limit_range=cfg["w_limit_range"],
-              max_points=cfg["max_points"], offpath=cfg.get("offpath", 0.0),
-              radius_trav_extra=cfg.get("radius_trav_extra"), trav_probes=cfg.get("trav_probes", 0))
+              max_points=cfg["max_points"], offpath=cfg["offpath"],
+              radius_trav_extra=cfg["radius_trav_extra"], trav_probes=cfg["trav_probes"])
     kw.update(over)
     return ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], **kw)
 
