@@ -524,20 +524,21 @@ def _furniture(mb: MeshBuilder, kind, x, y, sx, sy, h, yaw, rng):
     def at(dx, dy):
         return x + c * dx - s * dy, y + s * dx + c * dy
 
-    if kind == "table":
-        mb.box((x, y, h - 0.02), (sx, sy, 0.04), M["furniture_wood"], yaw)
+    def legs(inset, side, top):
+        # four metal legs under a top of thickness ``top``, ``inset`` from its corners
         for ex in (-1, 1):
             for ey in (-1, 1):
-                px, py = at(ex * (sx / 2 - 0.05), ey * (sy / 2 - 0.05))
-                mb.box((px, py, (h - 0.04) / 2), (0.05, 0.05, h - 0.04), M["metal"], yaw)
+                px, py = at(ex * (sx / 2 - inset), ey * (sy / 2 - inset))
+                mb.box((px, py, (h - top) / 2), (side, side, h - top), M["metal"], yaw)
+
+    if kind == "table":
+        mb.box((x, y, h - 0.02), (sx, sy, 0.04), M["furniture_wood"], yaw)
+        legs(0.05, 0.05, 0.04)
     elif kind == "cabinet":
         mb.box((x, y, h / 2), (sx, sy, h), M["furniture_wood"], yaw)
     elif kind == "chair":
         mb.box((x, y, h - 0.03), (sx, sy, 0.06), M["fabric_blue"], yaw)
-        for ex in (-1, 1):
-            for ey in (-1, 1):
-                px, py = at(ex * (sx / 2 - 0.03), ey * (sy / 2 - 0.03))
-                mb.box((px, py, (h - 0.06) / 2), (0.04, 0.04, h - 0.06), M["metal"], yaw)
+        legs(0.03, 0.04, 0.06)
         bx, by = at(-sx / 2 + 0.03, 0.0)
         mb.box((bx, by, h + 0.25), (0.05, sy, 0.5), M["fabric_blue"], yaw)
     elif kind == "sofa":
