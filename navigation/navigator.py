@@ -234,7 +234,7 @@ def nav_step(n_c: int, n_last: int, outputs: dict, nodes: list[int], settings: N
     v1, w1 = (float(x) for x in outputs["vel"][k][0])
     trav = outputs.get("trav")
     # the paper's t_1; with safety_steps h > 1 (beyond the paper) the least of t_1..t_h
-    t1 = None if trav is None else float(min(trav[k][:max(1, settings.safety_steps)]))
+    t1 = None if trav is None else float(min(trav[k][:settings.safety_steps]))
     v, w, piv = safety(v1, w1, t1, settings.trav_threshold, w_limit, settings.pivot_min,
                        settings.backoff, settings.backoff_trav)
     info.update(t1=t1, pivot=piv, v1=v1, w1=w1)
