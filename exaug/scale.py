@@ -185,7 +185,8 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
               help="With --executor ray: each worker count N on a fresh cluster of N separate `ray start` nodes "
                    "of one CPU on this machine, joined by address (pipeline/ray_cluster.py), not one local Ray.")
 @click.option("--partition-frames", type=click.IntRange(min=1), default=None,
-              help="Frames per partition of depth, clouds and render (default: their zarr shard size).")
+              help="Frames per partition of depth, clouds and render (default: their zarr shard size) and of a "
+                   "long ingest source (default 1024).")
 @click.option("--device", default="cpu", show_default=True, help="Where depth inference and rendering run.")
 @click.option("--frames", "corpus", multiple=True, metavar="NAME=N",
               help="The corpus to extrapolate to, frames per dataset (repeatable; default: recon=430000 "

@@ -78,7 +78,7 @@ def _debug():
 def workers_option(fn):
     """``--workers N`` and where the partitions run: ``--executor process|ray``, ``--address
     auto|HOST:PORT`` (a Ray cluster to join) and ``--partition-frames N`` (frames per partition of
-    depth, clouds and render).  The command receives ``workers``; the rest configures
+    depth, clouds and render, and of a long ingest source).  The command receives ``workers``; the rest configures
     :func:`exaug.pipeline.executors.make_executor` for this process."""
 
     @functools.wraps(fn)
@@ -96,7 +96,8 @@ def workers_option(fn):
         click.option("--address", default=None,
                      help="With --executor ray: the cluster to join, 'auto' or HOST:PORT (default: a local Ray)."),
         click.option("--partition-frames", type=click.IntRange(min=1), default=None,
-                     help="Frames per partition of depth, clouds and render (default: their zarr shard size); "
+                     help="Frames per partition of depth, clouds and render (default: their zarr shard size) and of "
+                          "a long ingest source (default 1024); "
                           "the output bytes do not depend on it."),
     ]
     for opt in reversed(opts):

@@ -12,6 +12,7 @@ import numpy as np
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
 from exaug.pipeline.render_defaults import FLYING_RATIO, FLYING_REL_JUMP
+from exaug.pipeline.runner import frame_blocks, frame_range_key
 from exaug.pipeline.stores import DEFAULT_SHARD_FRAMES, DepthStore, EpisodeStore, ReplayStore
 
 #: Back-projection params shared by the clouds and render stages.
@@ -67,11 +68,6 @@ def depth_scale(stage, ds: DepthStore) -> float:
     return float(given)
 
 
-def frame_blocks(n: int, block: int) -> list[tuple[int, int]]:
-    """[a, b) frame ranges of at most ``block`` frames covering [0, n)."""
-    return [(a, min(n, a + block)) for a in range(0, n, block)]
-
-
 def frame_partitions(stage, n: int, default: int) -> list[str]:
     """Partition keys ``frames-AAAAAAA-BBBBBBB`` of the frame-range stages (depth, clouds, render):
     [A, B) ranges of at most ``stage.partition_frames`` frames (``--partition-frames``; unset:
@@ -87,13 +83,7 @@ def frame_partitions(stage, n: int, default: int) -> list[str]:
     size = int(getattr(stage, "partition_frames", None) or default)
     if size <= 0:
         raise StageError(f"{stage.label}: partition size must be a positive number of frames, got {size}")
-    return [f"frames-{a:07d}-{b:07d}" for a, b in frame_blocks(n, size)]
-
-
-def partition_range(key: str) -> tuple[int, int]:
-    """(a, b) of a :func:`frame_partitions` key."""
-    _, a, b = key.split("-")
-    return int(a), int(b)
+    return [frame_range_key(a, b) for a, b in frame_blocks(n, size)]
 
 
 def read_depth(ds: DepthStore, a: int, b: int, scale: float) -> np.ndarray:

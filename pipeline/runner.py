@@ -120,6 +120,22 @@ class Input:
         return raw_fingerprint(self.path)
 
 
+def frame_blocks(n: int, block: int) -> list[tuple[int, int]]:
+    """[a, b) frame ranges of at most ``block`` frames covering [0, n)."""
+    return [(a, min(n, a + block)) for a in range(0, n, block)]
+
+
+def frame_range_key(a: int, b: int) -> str:
+    """The partition key ``frames-AAAAAAA-BBBBBBB`` of frames [a, b)."""
+    return f"frames-{a:07d}-{b:07d}"
+
+
+def partition_range(key: str) -> tuple[int, int]:
+    """(a, b) of a :func:`frame_range_key` key."""
+    _, a, b = key.split("-")
+    return int(a), int(b)
+
+
 def raw_fingerprint(path: Path) -> str:
     """Hash of a raw dataset tree: relative names, sizes and mtimes (like make/DVC)."""
     path = Path(path)
@@ -240,6 +256,12 @@ class Stage:
         """Encode assembly piece ``key`` into ``work`` (a fresh folder), from what :meth:`assembly` left
         in ``folder``."""
         raise NotImplementedError
+
+    def driver_results(self, results: dict[str, PartResult], parts: dict[str, Path]) -> dict[str, PartResult]:
+        """Optional: counts and skipped items of the driver's own work on the finished partitions
+        (ingest: a long source's partitions cleaned together), each reported under the partition
+        key it names, after that partition's own.  Called after :meth:`finalize`.  Default: none."""
+        return {}
 
     # --- provided -----------------------------------------------------------
 
@@ -609,7 +631,7 @@ def _run_locked(stage: Stage, executor, on_error: str, progress: bool) -> StageO
     t1 = time.perf_counter()
     extra = stage.finalize(ordered, parts, final) or {}
     t2 = time.perf_counter()
-    counts, skipped = _merged_counts(results, keys)
+    counts, skipped = _merged_counts(results, keys, stage.driver_results(ordered, parts))
     timings = {
         "total_s": round(time.perf_counter() - t0, 3),
         "partitions_s": round(sum(r.seconds for r in results.values()), 3),
@@ -715,16 +737,19 @@ def _run_assembly_pieces(stage: Stage, executor, root: Path, ordered: dict[str, 
     return akeys, assembled
 
 
-def _merged_counts(results: dict[str, PartResult], keys: list[str]) -> tuple[dict[str, int], list[dict]]:
+def _merged_counts(results: dict[str, PartResult], keys: list[str],
+                   driver: dict[str, PartResult] | None = None) -> tuple[dict[str, int], list[dict]]:
     """The partitions' counts summed per name, and their skipped items each tagged with its
-    partition, in ``keys``' (the partition) order."""
+    partition, in ``keys``' (the partition) order; ``driver`` (:meth:`Stage.driver_results`) adds
+    to the partition it names, after the partition's own."""
     counts: dict[str, int] = {}
     skipped: list[dict] = []
     for k in keys:
-        for ck, cv in results[k].counts.items():
-            counts[ck] = counts.get(ck, 0) + int(cv)
-        for s in results[k].skipped:
-            skipped.append(dict(s, partition=k))
+        for r in (results[k], *(() if driver is None or k not in driver else (driver[k],))):
+            for ck, cv in r.counts.items():
+                counts[ck] = counts.get(ck, 0) + int(cv)
+            for s in r.skipped:
+                skipped.append(dict(s, partition=k))
     return counts, skipped
 
 

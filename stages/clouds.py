@@ -37,12 +37,11 @@ from exaug.pipeline.depth_inputs import (
     episode_segments,
     frame_partitions,
     open_inputs,
-    partition_range,
     read_depth,
 )
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.manifests import Field
-from exaug.pipeline.runner import PartResult, Stage, sha256
+from exaug.pipeline.runner import PartResult, Stage, partition_range, sha256
 from exaug.pipeline.schemas import MAX_ROBOT_RADIUS, jgeo_reach, pair_window, trainer_v_max
 from exaug.pipeline.stores import (
     CLOUD_CHUNK_POINTS,

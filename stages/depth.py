@@ -44,12 +44,12 @@ import numpy as np
 from exaug.depthnet.metrics import depth_quality, run_pairs
 from exaug.pipeline.checkpoints import save_torch
 from exaug.pipeline.cliutil import handle_errors, overwrite_option, workers_option
-from exaug.pipeline.depth_inputs import frame_partitions, partition_range
+from exaug.pipeline.depth_inputs import frame_partitions
 from exaug.pipeline.errors import InputError, StageError
 from exaug.pipeline.executors import make_executor
 from exaug.pipeline.machine import sgemm_gflops
 from exaug.pipeline.manifests import Field
-from exaug.pipeline.runner import Input, PartResult, Stage, run_stage, summary_table
+from exaug.pipeline.runner import Input, PartResult, Stage, partition_range, run_stage, summary_table
 from exaug.pipeline.stores import (
     DEFAULT_SHARD_FRAMES,
     DEPTH_SCHEMA,

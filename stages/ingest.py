@@ -2,7 +2,8 @@
 
 Readers (one module per format) turn each source (a RECON file, a GNM trajectory folder, a
 KITTI sequence) into validated metadata plus encoded frames; this stage decodes the frames,
-converts them to the working size, cleans the episodes and writes the store.
+converts them to the working size, cleans the episodes and writes the store.  A partition is a
+source, or a frame range of a long one; the driver cleans each source's ranges together.
 
 Store layout (N frames, E episodes; working size W x H, default 416 x 128)::
 
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -61,11 +63,23 @@ from exaug.pipeline.manifests import (
     load_robot,
     validate,
 )
-from exaug.pipeline.runner import Input, PartResult, Stage, format_skips, run_stage, sha256, summary_table
+from exaug.pipeline.runner import (
+    Input,
+    PartResult,
+    Stage,
+    format_skips,
+    frame_blocks,
+    frame_range_key,
+    partition_range,
+    run_stage,
+    sha256,
+    summary_table,
+)
 from exaug.pipeline.schemas import SERIES, empty_series
 from exaug.pipeline.truth import TRUE_DEPTH, TRUTH_DIR, TRUTH_INDEX
 from exaug.stages import ingest_gnm, ingest_gs, ingest_kitti, ingest_recon, source_checksums
 from exaug.stages.ingest_common import (
+    Cleaning,
     allocated_memmap,
     apply_camera_ops,
     apply_image_ops,
@@ -82,6 +96,26 @@ DEFAULT_RATES = {"gs": 3.0}
 
 RGB_FILE = "rgb.npy"
 DEPTH_FILE = "depth_true.npy"
+
+
+#: Frames per ingest partition of a long source (a KITTI sequence, a RECON file, a GNM folder)
+#: unless ``--partition-frames`` says otherwise: four zarr shards' worth, so that one sequence
+#: spreads over workers while each partition still amortises opening its source.
+SOURCE_PARTITION_FRAMES = 1024
+#: Between a source's key and its frame range in a partition key (never in a source key: safe_key).
+RANGE_MARK = "@"
+
+
+@dataclass
+class CleanSource:
+    """One source after cleaning: its partitions in frame order, its episodes as [a, b) source
+    frames (none if refused: ``refused`` says why) and the cleaning that made them."""
+
+    rel: str
+    keys: list[str]
+    episodes: list[tuple[int, int]]
+    cl: Cleaning | None = None
+    refused: str | None = None
 
 
 def _positive(x):
@@ -128,6 +162,7 @@ class IngestStage(Stage):
             raise StageError(f"ingest: unknown format {fmt!r}; expected one of {', '.join(READERS)}")
         self._listing = None
         self._checksums = None
+        self._cleaned: list[CleanSource] | None = None
 
     # --- sources -------------------------------------------------------------
 
@@ -147,34 +182,54 @@ class IngestStage(Stage):
         return self._listing
 
     def partitions(self) -> list[str]:
+        """One key per source (``<source>``), or per frame range of a long one
+        (``<source>@frames-AAAAAAA-BBBBBBB``: at most ``partition_frames`` frames, ``--partition-frames``;
+        unset: :data:`SOURCE_PARTITION_FRAMES`) where its reader counts its frames up front.  The
+        size is scheduling, not content: a source's frames are cleaned together in the driver
+        (:meth:`cleaned`) and the store's bytes are the same for any size."""
         refs, refused = self.listing()
         if not refs:
             # An empty store that "succeeded" would hide the problem from every later stage.
             why = "; ".join(f"{r['file']}: {r['reason']}" for r in refused) or f"no {self.config['format']} sources found"
-            raise StageError(f"{self.src}: nothing to ingest ({why})")
-        return [r.key for r in refs]
+            raise StageError(f"{self.label}: {self.src}: nothing to ingest ({why})")
+        size = int(self.partition_frames or SOURCE_PARTITION_FRAMES)
+        keys = []
+        for ref in refs:
+            n = self.reader.count_frames(self.src, ref, self._reader_config()) if size else None
+            if n is None or n <= size:
+                keys.append(ref.key)
+            else:
+                keys += [f"{ref.key}{RANGE_MARK}{frame_range_key(a, b)}" for a, b in frame_blocks(n, size)]
+        return keys
 
     def _reader_config(self) -> dict:
         return {"camera": self.config["camera"], "rate": self.config.get("rate"),
                 "options": self.config.get("options") or {}}
 
-    # --- one source ----------------------------------------------------------
+    # --- one partition: a source, or a frame range of one -------------------
 
     def process(self, key: str, work: Path) -> PartResult:
-        ref = {r.key: r for r in self.listing()[0]}[key]
+        source_key, _, frames = key.partition(RANGE_MARK)
+        ref = {r.key: r for r in self.listing()[0]}[source_key]
+        span = partition_range(frames) if frames else None
         try:
-            return self._process(ref, work)
+            return self._process(ref, span, work)
         except InputError as e:
             if self.on_error != "skip":
                 raise
-            # The whole source is unusable: every frame it has is skipped, with the reason.
+            # The whole source is unusable: every frame this partition holds is skipped, with the reason.
             for p in work.iterdir():
                 p.unlink()
+            m = e.frames if span is None else span[1] - span[0]
+            first = span is None or span[0] == 0
+            skip = dict(e.as_skip(), frames=m, kind="bad_input", source=ref.rel)
+            if span is not None:
+                skip["frame"] = e.frame if e.frame is not None and span[0] <= e.frame < span[1] else span[0]
             return PartResult(
-                counts={"frames_in": e.frames, "frames_out": 0, "frames_skipped": e.frames, "frames_bad": e.frames,
-                        "sources_in": 1, "sources_skipped": 1, "episodes_out": 0},
-                skipped=[dict(e.as_skip(), kind="bad_input", source=ref.rel)],
-                extra={"source": ref.rel, "split": ref.split, "episodes": []},
+                counts={"frames_in": m, "frames_out": 0, "frames_skipped": m, "frames_bad": m,
+                        "sources_in": int(first), "sources_skipped": int(first), "episodes_out": 0},
+                skipped=[skip], extra={"source": ref.rel, "split": ref.split, "unusable": e.expected,
+                                       "frames": list(span) if span else [0, m]},
             )
 
     def checksums(self) -> dict[str, str] | None:
@@ -184,20 +239,32 @@ class IngestStage(Stage):
             self._checksums = source_checksums.read_checksums(path)
         return self._checksums if path else None
 
-    def _process(self, ref, work: Path) -> PartResult:
+    def _process(self, ref, span: tuple[int, int] | None, work: Path) -> PartResult:
+        """Decode frames ``span`` = [a, b) of source ``ref`` (None: all).  ``work`` receives, one row
+        per frame of the range: rgb.npy (zeros where bad), bad.npy, the raw series (time, pose, cmd,
+        collision; vel where the source measures it) and depth_true.npy (synthetic sources)."""
         p = self.params
-        src = self.reader.open_source(self.src, ref, self._reader_config())
+        config = self._reader_config()
+        if span is not None:
+            config["frames"] = span
+        src = self.reader.open_source(self.src, ref, config)
         n = src.n
-        table = self.checksums()
+        a, b = span or (0, n)
+        if b > n:
+            raise InputError(self.src / ref.rel, f"frames {a}..{b - 1} as planned; the source has {n} (it changed "
+                             "during the run)", frames=b - a)
+        table = self.checksums() if a == 0 else None  # the source's files, once
         files_verified = 0 if table is None else source_checksums.verify_source(
             self.src, ref.rel, table, str(self.config["options"]["checksums"]), frames=n)
         skipped: list[dict] = []
-        bad = np.zeros(n, bool)
+        bad = np.zeros(b - a, bool)
         for issue in sorted(src.issues, key=lambda i: i.frame):
+            if not a <= issue.frame < b:
+                continue
             if self.on_error != "skip":
                 raise InputError(issue.file, issue.reason, frame=issue.frame, frames=1)
-            if not bad[issue.frame]:
-                bad[issue.frame] = True
+            if not bad[issue.frame - a]:
+                bad[issue.frame - a] = True
                 skipped.append({"file": issue.file, "frame": issue.frame, "frames": 1, "reason": issue.reason,
                                 "kind": "bad_input", "source": ref.rel})
 
@@ -208,66 +275,44 @@ class IngestStage(Stage):
         ops = working_ops(native_size, src.image_ops, p["width"], p["height"], p["fit"])
         W, H = ops_output_size(native_size, ops)  # 2 x width for both lenses of a dual fisheye
 
-        # Decode and convert every usable frame.  Rows of rgb.npy are source frame indices.
-        rgb = allocated_memmap(work / RGB_FILE, np.uint8, (n, H, W, 3))
-        for k in range(n):
-            if bad[k]:
+        # Decode and convert every usable frame.  Row i of rgb.npy is source frame a + i.
+        rgb = allocated_memmap(work / RGB_FILE, np.uint8, (b - a, H, W, 3))
+        for k in range(a, b):
+            if bad[k - a]:
                 continue
             try:
                 img = decode_rgb(src.encoded(k), src.codec, src.image_file(k), k, size=native_size)
             except InputError as e:
                 if self.on_error != "skip":
                     raise
-                bad[k] = True
+                bad[k - a] = True
                 skipped.append(dict(e.as_skip(), kind="bad_input", source=ref.rel))
                 continue
-            rgb[k] = apply_image_ops(img, ops)
+            rgb[k - a] = apply_image_ops(img, ops)
         rgb.flush()
         del rgb
 
-        robot = self.config["robot"]
-        cl = clean_episodes(src.time, src.pose, bad, v_max=float(robot["v_max"]), w_max=float(robot["w_max"]),
-                            max_gap_factor=p["max_gap_factor"], jump_speed_factor=p["jump_speed_factor"],
-                            backwards_eps_m=p["backwards_eps_m"], split_backwards=p["split_backwards"],
-                            min_episode_frames=p["min_episode_frames"])
-        for a, cnt, reason in cl.dropped:
-            skipped.append({"file": ref.rel, "frame": a, "frames": cnt, "reason": reason, "kind": "cleaning",
-                            "source": ref.rel})
-
-        # Per-frame series of the kept frames, episode by episode.
-        rows = np.concatenate([np.arange(a, b) for a, b in cl.episodes]) if cl.episodes else np.zeros(0, np.int64)
+        series = {"time": src.time, "pose": src.pose, "cmd": src.cmd, "collision": src.collision, "bad": None}
         if src.vel is not None:
-            vel = src.vel[rows] if len(rows) else np.zeros((0, 2))
-        else:
-            vel = np.concatenate([finite_difference_velocity(src.pose[a:b], src.time[a:b]) for a, b in cl.episodes]) \
-                if cl.episodes else np.zeros((0, 2))
-        series = {"time": src.time[rows], "pose": src.pose[rows], "vel": vel, "cmd": src.cmd[rows],
-                  "collision": src.collision[rows], "source_frame": rows.astype(np.int64)}
+            series["vel"] = src.vel
         for name, arr in series.items():
-            np.save(work / f"{name}.npy", np.ascontiguousarray(arr))
+            np.save(work / f"{name}.npy", np.ascontiguousarray(bad if arr is None else arr[a:b]))
+        truth_id = self._ingest_truth(ref, src, ops, a, b, native_size, work)
 
-        truth_id = self._ingest_truth(ref, src, ops, rows, native_size, work)
-
-        frames_out = len(rows)
-        n_bad = int(bad.sum())
-        frames_skipped = n - frames_out
-        dropped = sum(c for _a, c, _r in cl.dropped)
-        assert n_bad + dropped == frames_skipped, (n_bad, dropped, frames_skipped)  # every frame accounted for
-        counts = {"frames_in": n, "frames_out": frames_out, "frames_skipped": frames_skipped, "frames_bad": n_bad,
-                  "sources_in": 1, "sources_skipped": 0, "episodes_out": len(cl.episodes), **cl.counts}
+        counts = {"frames_in": b - a, "frames_bad": int(bad.sum()), "sources_in": int(a == 0), "sources_skipped": 0}
         if table is not None:
             counts["files_verified"] = files_verified
         extra = {
-            "source": ref.rel, "split": ref.split, "truth_id": truth_id,
-            "episodes": [[int(a), int(b)] for a, b in cl.episodes], "native_camera": src.camera,
+            "source": ref.rel, "split": ref.split, "truth_id": truth_id, "frames": [a, b], "source_frames": n,
+            "measured_vel": src.vel is not None, "native_camera": src.camera,
             "camera_ops": [list(o) for o in src.camera_ops], "ops": [list(o) for o in ops],
             "image_kind": src.image_kind,
             "notes": src.notes, **src.extra,
         }
         return PartResult(counts=counts, skipped=skipped, extra=extra)
 
-    def _ingest_truth(self, ref, src, ops, rows, native_size, work: Path) -> str | None:
-        """True depth of a synthetic dataset, through the same steps as the pixels (nearest)."""
+    def _ingest_truth(self, ref, src, ops, a: int, b: int, native_size, work: Path) -> str | None:
+        """True depth of frames [a, b) of a synthetic dataset, through the same steps as the pixels (nearest)."""
         truth_json = self.src / TRUTH_DIR / TRUTH_INDEX
         if not truth_json.is_file():
             return None
@@ -288,32 +333,109 @@ class IngestStage(Stage):
             raise InputError(path, f"true depth of shape {want} (one native-size map per source frame), got "
                              f"{depth.shape}", frames=src.n)
         W, H = ops_output_size(native_size, ops)
-        out = allocated_memmap(work / DEPTH_FILE, np.float16, (len(rows), H, W))
-        for i, k in enumerate(rows.tolist()):
-            out[i] = apply_image_ops(np.asarray(depth[k]), ops, nearest=True)
+        out = allocated_memmap(work / DEPTH_FILE, np.float16, (b - a, H, W))
+        for k in range(a, b):
+            out[k - a] = apply_image_ops(np.asarray(depth[k]), ops, nearest=True)
         out.flush()
         return str(entry["id"])
+
+    # --- the driver: each source's partitions together ------------------------
+
+    def cleaned(self, results: dict[str, PartResult], parts: dict[str, Path]) -> list[CleanSource]:
+        """Every usable source, its partitions' frames cleaned together (in the driver: cleaning
+        needs all of a source's frames, and it is cheap), in partition order; computed once."""
+        if self._cleaned is not None:
+            return self._cleaned
+        robot, p = self.config["robot"], self.params
+        by_source: dict[str, list[str]] = {}
+        for k, r in results.items():
+            by_source.setdefault(r.extra["source"], []).append(k)
+        out: list[CleanSource] = []
+        for rel, keys in by_source.items():
+            keys = sorted(keys, key=lambda k: results[k].extra["frames"][0])
+            if any(results[k].extra.get("unusable") for k in keys):
+                # a source refused in one partition (its checksums are verified in its first) is refused whole
+                why = next(results[k].extra["unusable"] for k in keys if results[k].extra.get("unusable"))
+                out.append(CleanSource(rel, keys, [], refused=why))
+                continue
+            time, pose, bad = (np.concatenate([np.load(parts[k] / f"{name}.npy") for k in keys])
+                               for name in ("time", "pose", "bad"))
+            cl = clean_episodes(time, pose, bad, v_max=float(robot["v_max"]), w_max=float(robot["w_max"]),
+                                max_gap_factor=p["max_gap_factor"], jump_speed_factor=p["jump_speed_factor"],
+                                backwards_eps_m=p["backwards_eps_m"], split_backwards=p["split_backwards"],
+                                min_episode_frames=p["min_episode_frames"])
+            frames_out = sum(e1 - e0 for e0, e1 in cl.episodes)
+            dropped = sum(c for _a, c, _r in cl.dropped)
+            assert int(bad.sum()) + dropped == len(bad) - frames_out, rel  # every frame accounted for
+            out.append(CleanSource(rel, keys, [(int(e0), int(e1)) for e0, e1 in cl.episodes], cl=cl))
+        self._cleaned = out
+        return out
+
+    def driver_results(self, results: dict[str, PartResult], parts: dict[str, Path]) -> dict[str, PartResult]:
+        """What cleaning found, per source, reported under the source's first partition: the frames
+        it kept and the episodes it made, the frames it dropped (with the reason); a source refused
+        in one of its partitions has its other partitions' frames skipped with that reason."""
+        found: dict[str, PartResult] = {}
+        for cs in self.cleaned(results, parts):
+            if cs.refused is not None:
+                for i, k in enumerate(cs.keys):
+                    r = results[k]
+                    if r.extra.get("unusable"):
+                        continue
+                    a, b = r.extra["frames"]
+                    found[k] = PartResult(
+                        counts={"frames_out": 0, "frames_skipped": b - a, "frames_bad": b - a - r.counts["frames_bad"],
+                                "episodes_out": 0, "sources_skipped": int(i == 0)},
+                        skipped=[{"file": cs.rel, "frame": a, "frames": b - a, "kind": "bad_input", "source": cs.rel,
+                                  "reason": f"the source was refused in another of its partitions: {cs.refused}"}])
+                continue
+            n = sum(results[k].extra["frames"][1] - results[k].extra["frames"][0] for k in cs.keys)
+            frames_out = sum(e1 - e0 for e0, e1 in cs.episodes)
+            found[cs.keys[0]] = PartResult(
+                counts={"frames_out": frames_out, "frames_skipped": n - frames_out, "episodes_out": len(cs.episodes),
+                        **cs.cl.counts})
+            for a, cnt, reason in cs.cl.dropped:  # under the partition of the first frame dropped
+                k = next(k for k in reversed(cs.keys) if results[k].extra["frames"][0] <= a)
+                found.setdefault(k, PartResult()).skipped.append(
+                    {"file": cs.rel, "frame": a, "frames": cnt, "reason": reason, "kind": "cleaning", "source": cs.rel})
+        return found
+
+    @staticmethod
+    def _rows(cs: CleanSource, results: dict[str, PartResult]) -> list[tuple[str, int, int]]:
+        """The kept frames of source ``cs`` in store order, as (partition, first row, end row) of its parts' files."""
+        rows = []
+        for e0, e1 in cs.episodes:
+            for k in cs.keys:
+                a, b = results[k].extra["frames"]
+                lo, hi = max(a, e0), min(b, e1)
+                if lo < hi:
+                    rows.append((k, lo - a, hi - a))
+        return rows
+
+    def _used(self, results, parts) -> list[tuple[CleanSource, PartResult]]:
+        """The sources that kept frames, each with its first partition's result (camera, split, truth)."""
+        return [(cs, results[cs.keys[0]]) for cs in self.cleaned(results, parts) if cs.episodes]
 
     # --- the store -----------------------------------------------------------
 
     def assembly(self, results: dict[str, PartResult], parts: dict[str, Path], folder: Path) -> list[str]:
         """One piece per zarr shard of ``data/rgb`` (and ``data/depth_true``): where a source's frames
-        land in the store is known only once every source is decoded (skips, cleaning), so the shards
-        are encoded after the partitions, in parallel (:meth:`assemble`), and finalize links them.
-        ``folder/layout.json``: the store's frames, shard size and the parts' kept rows, in order; the
-        keys carry its hash."""
+        land in the store is known only once every source is decoded and cleaned (skips, cleaning), so
+        the shards are encoded after the partitions, in parallel (:meth:`assemble`), and finalize
+        links them.  ``folder/layout.json``: the store's frames, shard size and the parts' kept rows,
+        in order; the keys carry its hash."""
         from exaug.pipeline.stores import array_spec  # lazy: loads numcodecs, zarr
 
-        used = [(k, r) for k, r in results.items() if r.extra.get("episodes")]
-        n = sum(b - a for _k, r in used for a, b in r.extra["episodes"])
+        used = self._used(results, parts)
+        rows = [list(r) for cs, _r in used for r in self._rows(cs, results)]
+        n = sum(hi - lo for _k, lo, hi in rows)
         if n == 0:
             return []
         # the parts' frames as decoded: a GS raw frame with both lenses is two lens images wide
-        H, W = (int(x) for x in np.load(self.partial_dir / "parts" / used[0][0] / RGB_FILE, mmap_mode="r").shape[1:3])
+        H, W = (int(x) for x in np.load(parts[rows[0][0]] / RGB_FILE, mmap_mode="r").shape[1:3])
         per = array_spec((n, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())["shards"][0]
         layout = {"n": n, "width": W, "height": H, "per": per,
-                  "truth": all(r.extra.get("truth_id") is not None for _k, r in used),
-                  "parts": [[k, r.extra["episodes"]] for k, r in used]}
+                  "truth": all(r.extra.get("truth_id") is not None for _cs, r in used), "rows": rows}
         body = json.dumps(layout, sort_keys=True)
         (folder / "layout.json").write_text(body)
         tag = sha256(body)[:12]
@@ -330,22 +452,15 @@ class IngestStage(Stage):
         a, b = s * per, min(n, (s + 1) * per)
         rgb = np.empty((b - a, H, W, 3), np.uint8)
         depth = np.empty((b - a, H, W), np.float16) if lay["truth"] else None
-        off = 0  # the store's first frame of each part
-        for k, episodes in lay["parts"]:
-            count = sum(e1 - e0 for e0, e1 in episodes)
-            if off < b and off + count > a:
+        g = 0  # the store's frame of each run of rows
+        for k, r0, r1 in lay["rows"]:
+            lo, hi = max(a, g), min(b, g + r1 - r0)
+            if lo < hi:
                 part = self.partial_dir / "parts" / k
-                rows_all = np.load(part / RGB_FILE, mmap_mode="r")
-                g = off
-                for e0, e1 in episodes:  # rows [e0, e1) of the part's rgb.npy are frames [g, g + e1 - e0)
-                    lo, hi = max(a, g), min(b, g + e1 - e0)
-                    if lo < hi:
-                        rgb[lo - a:hi - a] = rows_all[e0 + lo - g:e0 + hi - g]
-                    g += e1 - e0
-                if depth is not None:  # depth_true.npy holds the kept rows only
-                    lo, hi = max(a, off), min(b, off + count)
-                    depth[lo - a:hi - a] = np.load(part / DEPTH_FILE, mmap_mode="r")[lo - off:hi - off]
-            off += count
+                rgb[lo - a:hi - a] = np.load(part / RGB_FILE, mmap_mode="r")[r0 + lo - g:r0 + hi - g]
+                if depth is not None:
+                    depth[lo - a:hi - a] = np.load(part / DEPTH_FILE, mmap_mode="r")[r0 + lo - g:r0 + hi - g]
+            g += r1 - r0
         ps = PartShards(work, a, b, n)  # the rows it leaves (none: the piece is a whole shard) go to finalize
         np.save(work / RGB_FILE, ps.encode("data/rgb", rgb, shard_frames=self._shard_frames()))
         if depth is not None:
@@ -354,27 +469,27 @@ class IngestStage(Stage):
         return PartResult(counts={"frames": b - a})
 
     def finalize(self, results: dict[str, PartResult], parts: dict[str, Path], final: Path) -> dict:
-        used = [(k, r) for k, r in results.items() if r.extra.get("episodes")]
-        for _k, r in used:
+        used = self._used(results, parts)
+        for _cs, r in used:
             r.extra["camera"] = working_camera(r.extra["native_camera"], r.extra["camera_ops"] + r.extra["ops"])
-        cams = [r.extra["camera"] for _k, r in used]
+        cams = [r.extra["camera"] for _cs, r in used]
         camera = cams[0] if cams else self._fallback_camera()
         per_episode_camera = any(c != camera for c in cams)
-        kinds = sorted({r.extra.get("image_kind") for _k, r in used if r.extra.get("image_kind")})
+        kinds = sorted({r.extra.get("image_kind") for _cs, r in used if r.extra.get("image_kind")})
         if len(kinds) > 1:
             raise StageError(f"{self.label}: sources mix image kinds {kinds} (raw dual-fisheye and cropped); set "
                              "image_kind in the dataset manifest or ingest them separately")
-        with_truth = [r.extra.get("truth_id") is not None for _k, r in used]
+        with_truth = [r.extra.get("truth_id") is not None for _cs, r in used]
         has_truth = bool(used) and all(with_truth)
         W, H = int(camera["width"]), int(camera["height"])  # the stored images' size (2 lenses: 2 x width)
-        lenses = sorted({r.extra.get("lens") for _k, r in used if r.extra.get("lens")})
+        lenses = sorted({r.extra.get("lens") for _cs, r in used if r.extra.get("lens")})
         if len(lenses) > 1:
             raise StageError(f"{self.label}: sources keep different lenses {lenses} (cropped images hold the front "
                              "lens only); set lens in the dataset manifest or ingest them separately")
 
         episodes, ends, n_total = [], [], 0
-        for _k, r in used:
-            for a, b in r.extra["episodes"]:
+        for cs, r in used:
+            for a, b in cs.episodes:
                 n_total += b - a
                 ends.append(n_total)
                 ep = {"source": r.extra["source"], "split": r.extra.get("split"), "truth_id": r.extra.get("truth_id"),
@@ -386,7 +501,7 @@ class IngestStage(Stage):
         truth_rel = os.path.relpath(truth_dir.resolve(), self.out.parent.resolve()) if has_truth else None
         rate = self.config.get("rate")
         if rate is None:
-            rates = [r.extra.get("rate_from_times") for _k, r in used if r.extra.get("rate_from_times")]
+            rates = [r.extra.get("rate_from_times") for _cs, r in used if r.extra.get("rate_from_times")]
             rate = float(np.median(rates)) if rates else None
         attrs = {
             "dataset": self.config.get("name"), "format": self.config["format"], "rate": rate,
@@ -415,36 +530,47 @@ class IngestStage(Stage):
         rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())
         depth = (w.appender("data/depth_true", (n_total, H, W), np.float16, per_frame=True,
                             shard_frames=self._shard_frames()) if has_truth else None)
-        cols = {name: [] for name in SERIES}
-        block = DEFAULT_SHARD_FRAMES  # frames copied at a time: one zarr shard
         for piece in self.assembled.values():  # the shards the assembly pieces encoded: linked
             rgb.append_part(piece, np.load(piece / RGB_FILE))
             if depth is not None:
                 depth.append_part(piece, np.load(piece / DEPTH_FILE))
-        for k, r in used:
-            part = parts[k]
+        cols: dict[str, list[np.ndarray]] = {name: [] for name in SERIES}
+        block = DEFAULT_SHARD_FRAMES  # frames copied at a time: one zarr shard
+        for cs, r in used:
+            rows = self._rows(cs, results)
             if not self.assembled:  # called without the runner's assembly: the rows themselves
-                rows_all = np.load(part / RGB_FILE, mmap_mode="r")
-                for a, b in r.extra["episodes"]:
-                    for s in range(a, b, block):
-                        rgb.append(np.asarray(rows_all[s:min(b, s + block)]))
-                if depth is not None:
-                    d = np.load(part / DEPTH_FILE, mmap_mode="r")
-                    for s in range(0, len(d), block):
-                        depth.append(np.asarray(d[s:s + block]))
+                for k, r0, r1 in rows:
+                    for name, app in (("rgb", rgb), ("depth", depth)):
+                        if app is not None:
+                            arr = np.load(parts[k] / (RGB_FILE if name == "rgb" else DEPTH_FILE), mmap_mode="r")
+                            for s in range(r0, r1, block):
+                                app.append(np.asarray(arr[s:min(r1, s + block)]))
             for name in SERIES:
-                cols[name].append(np.load(part / f"{name}.npy"))
+                if name in ("vel", "source_frame"):
+                    continue
+                cols[name].append(np.concatenate([np.load(parts[k] / f"{name}.npy")[r0:r1] for k, r0, r1 in rows]))
+            if r.extra["measured_vel"]:
+                cols["vel"].append(np.concatenate([np.load(parts[k] / "vel.npy")[r0:r1] for k, r0, r1 in rows]))
+            else:
+                time = np.concatenate([np.load(parts[k] / "time.npy") for k in cs.keys])
+                pose = np.concatenate([np.load(parts[k] / "pose.npy") for k in cs.keys])
+                cols["vel"] += [finite_difference_velocity(pose[a:b], time[a:b]) for a, b in cs.episodes]
+            cols["source_frame"] += [np.arange(a, b, dtype=np.int64) for a, b in cs.episodes]
         for name, (dtype, _shape) in SERIES.items():
             arr = np.concatenate(cols[name]) if cols[name] else empty_series(name)
             w.write(f"data/{name}", arr.astype(dtype))
         w.write("meta/episode_ends", np.asarray(ends, np.int64))
         w.close()
 
-        sources = [{"source": r.extra.get("source"), "partition": k, "frames_in": r.counts.get("frames_in", 0),
-                    "frames_out": r.counts.get("frames_out", 0), "frames_skipped": r.counts.get("frames_skipped", 0),
-                    "episodes": len(r.extra.get("episodes") or [])} for k, r in results.items()]
+        sources = []
+        for cs in self.cleaned(results, parts):
+            rs = [results[k] for k in cs.keys]
+            f_in = sum(r.counts.get("frames_in", 0) for r in rs)
+            f_out = sum(e1 - e0 for e0, e1 in cs.episodes)
+            sources.append({"source": cs.rel, "partitions": cs.keys, "frames_in": f_in, "frames_out": f_out,
+                            "frames_skipped": f_in - f_out, "episodes": len(cs.episodes)})
         refused = self.listing()[1]
-        notes = sorted({n for _k, r in used for n in r.extra.get("notes", [])})
+        notes = sorted({n for _cs, r in used for n in r.extra.get("notes", [])})
         return {"sources": sources, "refused": refused, "notes": notes, "frames_stored": n_total,
                 "episodes_stored": len(ends), "depth_true": has_truth}
 

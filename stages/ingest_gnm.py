@@ -168,6 +168,15 @@ def _as_float(a, what: str, path: Path, frames: int) -> np.ndarray:
         raise InputError(path, f"numeric '{what}': {e}", frames=frames) from None
 
 
+def count_frames(src: Path, ref: SourceRef, config: dict) -> int | None:
+    """The frames of trajectory folder ``ref`` (its .jpg images), to plan its partitions; None when
+    it is not a folder (:func:`open_source` then says why)."""
+    folder = src / ref.rel
+    if not folder.is_dir():
+        return None
+    return sum(1 for p in folder.glob("*.jpg") if not is_hidden(p.name)) or None
+
+
 def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     folder = src / ref.rel
     if not folder.is_dir():

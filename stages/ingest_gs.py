@@ -42,6 +42,10 @@ def list_sources(src: Path, options: dict, dataset: str = "") -> tuple[list[Sour
     return ingest_gnm.list_sources(src, options, dataset)
 
 
+def count_frames(src: Path, ref: SourceRef, config: dict) -> int | None:
+    return ingest_gnm.count_frames(src, ref, config)
+
+
 def _upright(lens: str) -> list:
     cx, cy = LENS_CENTRES[lens]
     return [("crop", cx - CROP // 2, cy - CROP // 2, CROP, CROP), ("rotate90", LENS_TURNS[lens])]

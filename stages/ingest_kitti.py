@@ -101,6 +101,16 @@ def kitti_planar_pose(T: np.ndarray) -> np.ndarray:
     return np.stack([x, y, yaw], axis=1)
 
 
+def count_frames(src: Path, ref: SourceRef, config: dict) -> int | None:
+    """The frames of sequence ``ref`` (its image_2 files), to plan its partitions; None when they
+    cannot be counted (:func:`open_source` then says why)."""
+    try:
+        seq_dir, _pose_dir = _layout(src)
+        return len(_sequence_images(seq_dir / ref.rel.split("/")[-1] / IMAGE_DIR))
+    except InputError:
+        return None
+
+
 def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     """One sequence ``ref`` of the KITTI odometry tree ``src`` as a :class:`Source`: its image_2
     PNGs, planar poses (n, 3) [x m, y m, yaw rad] in frame 0's ground frame, times (n,) s, and the

@@ -88,23 +88,40 @@ def _vector(f, key: str, T: int, path: Path, required: bool) -> np.ndarray | Non
     return a
 
 
-def _jpeg_list(ds, T: int, path: Path) -> list[bytes]:
-    """Element k of images/rgb_left as bytes, trailing NUL padding removed."""
+def _jpeg_list(ds, T: int, path: Path, a: int = 0, b: int | None = None) -> list[bytes]:
+    """Elements a..b-1 (default all) of images/rgb_left as bytes, trailing NUL padding removed."""
+    b = T if b is None else b
     try:
-        raw = ds[()]
+        raw = ds[a:b]
     except (OSError, ValueError) as e:
         raise InputError(path, f"a readable '{IMAGES}' dataset (the file may be truncated): {e}", frames=T) from None
     if raw.dtype.kind in ("S", "V"):
-        return [raw[k].tobytes().rstrip(b"\0") for k in range(T)]
+        return [raw[k].tobytes().rstrip(b"\0") for k in range(b - a)]
     if raw.dtype.kind == "O":
-        return [bytes(raw[k]).rstrip(b"\0") for k in range(T)]
+        return [bytes(raw[k]).rstrip(b"\0") for k in range(b - a)]
     if raw.dtype == np.uint8 and raw.ndim == 2:
-        return [raw[k].tobytes().rstrip(b"\0") for k in range(T)]
+        return [raw[k].tobytes().rstrip(b"\0") for k in range(b - a)]
     raise InputError(path, f"'{IMAGES}' as (T,) fixed-length bytes (one JPEG each), got dtype {raw.dtype} "
                      f"shape {raw.shape}", frames=T)
 
 
+def count_frames(src: Path, ref: SourceRef, config: dict) -> int | None:
+    """The frames of file ``ref`` (its images' first dimension, nothing read), to plan its
+    partitions; None when it cannot be counted (:func:`open_source` then says why)."""
+    import h5py  # lazy: loads h5py
+
+    path = src / ref.rel
+    try:
+        check_regular_file(path, "a RECON HDF5 file", frames=0)  # h5py would block on a FIFO
+        with h5py.File(path, "r") as f:
+            return int(f[IMAGES].shape[0]) if IMAGES in f and f[IMAGES].ndim >= 1 else None
+    except (InputError, OSError, ValueError, TypeError):
+        return None
+
+
 def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
+    """File ``ref`` as a :class:`Source`: its whole series, checked; the JPEGs of frames
+    ``config["frames"]`` = [a, b) only (default all: ``encoded(k)`` for k in that range)."""
     import h5py  # lazy: loads h5py
 
     path = src / ref.rel
@@ -153,7 +170,11 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
                          else "no collision/* keys: collisions recorded as False")
         if cv is None or cw is None:
             notes.append("no commands/*: commanded velocities recorded as NaN")
-        jpegs = _jpeg_list(ds, T, path)
+        a, b = config.get("frames") or (0, T)
+        if not 0 <= a < b <= T:
+            raise InputError(path, f"frames {a}..{b - 1} as planned; the file has {T} (it changed during the run)",
+                             frames=T)
+        jpegs = _jpeg_list(ds, T, path, a, b)
     pose = np.stack([position[:, 0], position[:, 1], yaw], axis=1)
     issues = validate_poses(pose, str(path))
     vel = np.stack([v, w], axis=1)
@@ -168,7 +189,7 @@ def open_source(src: Path, ref: SourceRef, config: dict) -> Source:
     issues.sort(key=lambda i: i.frame)
 
     def encoded(k: int) -> bytes:
-        return jpegs[k]
+        return jpegs[k - a]
 
     return Source(
         rel=ref.rel, n=T, time=np.arange(T, dtype=np.float64) / float(rate), pose=pose, cmd=cmd,

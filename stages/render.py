@@ -42,7 +42,6 @@ from exaug.pipeline.depth_inputs import (
     drop_unset,
     frame_partitions,
     open_inputs,
-    partition_range,
 )
 from exaug.pipeline.errors import StageError, StoreError
 from exaug.pipeline.layout import SHARDS_DIR
@@ -53,7 +52,7 @@ from exaug.pipeline.render_defaults import (
     VISIBILITY_RADIUS,
     VISIBILITY_TOL,
 )
-from exaug.pipeline.runner import PartResult, Stage
+from exaug.pipeline.runner import PartResult, Stage, partition_range
 from exaug.pipeline.shard_writer import save_render_part, shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore, EpisodeStore, ShardStore
 from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses

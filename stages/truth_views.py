@@ -31,10 +31,9 @@ from exaug.pipeline.depth_inputs import (
     episode_segments,
     frame_partitions,
     open_inputs,
-    partition_range,
 )
 from exaug.pipeline.errors import StageError, StoreError
-from exaug.pipeline.runner import PartResult, Stage
+from exaug.pipeline.runner import PartResult, Stage, partition_range
 from exaug.pipeline.schemas import pair_window
 from exaug.pipeline.shard_writer import save_render_part, shard_attrs, write_shard
 from exaug.pipeline.stores import CloudStore, EpisodeStore, store_height_band
