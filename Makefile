@@ -44,8 +44,9 @@ demo: setup
 closed-loop: setup
 	$(EXAUG) run manifests/runs/closed_loop.yaml --workers $(WORKERS)
 
-# The evidence run (issue 13): Table I[a], I[c], the conditioning probe and the closed-loop tables,
-# 3 training seeds per method, 95 % intervals, at the scale that fits about 2 hours on 2 cores
+# The evidence run: Table I[a], I[c], the conditioning probe and the closed-loop tables (Table I[b],
+# Table II, Fig. 5, the new robots),
+# 3 training seeds per method, 95 % intervals, at the scale that fits about 3 hours on 2 cores
 # (manifests/runs/paper.yaml); then copies tables, plots and provenance to results/paper/.
 # A killed run resumes; the stages' own times are summed into results/paper/provenance.json.
 paper: setup

@@ -1,6 +1,7 @@
-# The paper's experiments at the largest scale that fits about 2 hours on 2 cores (`make paper`,
-# issue 13): Table I[a] and I[c] in the paper's offline setting, the conditioning probe (Fig. 6),
-# and the closed-loop tables (Table I[b], Fig. 5), every trained method with 3 seeds,
+# The paper's experiments at the largest scale that fits about 3 hours on 2 cores (`make paper`):
+# Table I[a] and I[c] in the paper's offline setting, the conditioning probe (Fig. 6), and the
+# closed-loop tables (Table I[b]'s three camera types, Table II, Fig. 5, the new robots), every
+# trained method with 3 seeds,
 # every table with 95 % bootstrap intervals (trainer/stats.py).  `make paper` copies the tables,
 # plots and closed-loop summary to results/paper/ with the commit and command that made them.
 #
@@ -24,9 +25,15 @@ datasets:
   - ../datasets/recon_paper.yaml
   - ../datasets/kitti_paper.yaml
 target_cameras:
-  - ../cameras/vizbot_spherical.yaml    # ExAug's training camera here is the evaluation camera
-  # Table II (camera height, vizbot_theta_low/high) is in closed_loop.yaml: its six more policies
-  # and 108 trials do not fit this run's two hours
+  # ExAug's training camera is the evaluation camera in every experiment: Table I[a]'s and Table
+  # I[b]'s three camera types on the Vizbot (0.55 m), Table II's two heights, the new robots' own
+  - ../cameras/vizbot_spherical.yaml
+  - ../cameras/vizbot_elp.yaml
+  - ../cameras/vizbot_realsense.yaml
+  - ../cameras/vizbot_theta_high.yaml
+  - ../cameras/vizbot_theta_low.yaml
+  - ../cameras/locobot_realsense.yaml
+  - ../cameras/vizbot_double_spherical.yaml
 depth:
   estimator: selfsup
   checkpoint: ../../models/depth_demo.pt
@@ -75,8 +82,24 @@ experiments:
         - {label: spherical, camera: ../cameras/vizbot_spherical.yaml,
            policies: {exaug: full@vizbot_spherical, no_aug: no-aug, imitation: imitation, dvmpc: dvmpc,
                       oracle: oracle@vizbot_spherical}}
-        # The wide- and narrow-FoV pairs (ExAug trained for vizbot_elp / vizbot_realsense) are in
-        # closed_loop.yaml: their six more policies do not fit this run's two hours.
+        # Wide and narrow FoV: ExAug trained for the ELP fisheye / the RealSense at the Vizbot's
+        # mount drives the Vizbot carrying it, against imitation learning (GS raw views)
+        - {label: wide FoV, camera: ../cameras/vizbot_elp.yaml,
+           policies: {exaug: full@vizbot_elp, imitation: imitation}}
+        - {label: narrow FoV, camera: ../cameras/vizbot_realsense.yaml,
+           policies: {exaug: full@vizbot_realsense, imitation: imitation}}
+    # Table II: the spherical camera at 0.6 m and 0.3 m; ExAug trained for that height against
+    # ExAug trained for the other one (it never saw this height) and DVMPC.
+    table_ii:
+      table: heights
+      robot: ../robots/vizbot.yaml
+      settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
+      train: {steps: 1000, datasets: [gs, recon]}
+      pairs:
+        - {name: high, label: High (0.6m), camera: ../cameras/vizbot_theta_high.yaml,
+           policies: {exaug: full@vizbot_theta_high, other_height: full@vizbot_theta_low, dvmpc: dvmpc}}
+        - {name: low, label: Low (0.3m), camera: ../cameras/vizbot_theta_low.yaml,
+           policies: {exaug: full@vizbot_theta_low, other_height: full@vizbot_theta_high, dvmpc: dvmpc}}
     # Fig. 5: Table I[a]'s full ExAug (every seed) told r_s = 0.2 vs 1.0 and a low vs high ω_l,
     # through the gap world (a 1.1 m gap on the route, a 3 m way round).
     fig5:
@@ -90,3 +113,15 @@ experiments:
                      wl_0.3: full@vizbot_spherical, wl_1.0: full@vizbot_spherical}
           conditions: {rs_0.2: {radius: 0.2}, rs_1.0: {radius: 1.0}, wl_0.3: {w_limit: 0.3},
                        wl_1.0: {w_limit: 1.0}}
+    # New robots: a LoCoBot-like robot (Kobuki base, RealSense at 0.6 m) and a double-size Vizbot,
+    # each driven by ExAug trained for its own camera and told its own radius and turning limit.
+    new_robots:
+      table: robots
+      baselines: [random]
+      settings: {kinds: [gs, recon], envs_per_kind: 3, trials: 1, route_m: {gs: 6.0, recon: 10.0}}
+      train: {steps: 1000, datasets: [gs, recon]}
+      pairs:
+        - {name: locobot, label: LoCoBot-like, robot: ../robots/locobot.yaml,
+           camera: ../cameras/locobot_realsense.yaml, policies: {exaug: full@locobot_realsense}}
+        - {name: vizbot_double, label: double-size Vizbot, robot: ../robots/vizbot_double.yaml,
+           camera: ../cameras/vizbot_double_spherical.yaml, policies: {exaug: full@vizbot_double_spherical}}
