@@ -14,7 +14,7 @@ RUN ?= manifests/runs/demo.yaml
 CAMERA ?=
 WORKERS ?= 2
 
-.PHONY: paper setup test demo closed-loop bench scale gpu-check lint typing-tree shards depth-train clean
+.PHONY: paper paper-front setup test demo closed-loop bench scale gpu-check lint typing-tree shards depth-train clean
 
 setup: $(STAMP)
 
@@ -54,6 +54,16 @@ paper: setup
 	  $(EXAUG) run manifests/runs/paper.yaml --workers $(WORKERS) && \
 	  $(EXAUG) results manifests/runs/paper.yaml results/paper --command "make paper" --commit $$commit \
 	    --wall-s $$(( $$(date +%s) - start ))
+
+# The both-lenses ablation of the evidence run (manifests/runs/paper_front.yaml: Table I[a] and the
+# spherical closed-loop row with GS's front lens only, on make paper's synthesised frames, about
+# 30 min); publishes results/paper-front/.
+paper-front: setup
+	@[ -d out/paper/raw/gs ] || { echo "make paper-front reads make paper's out/paper/raw: run make paper first"; exit 2; }
+	@start=$$(date +%s); commit=$$(git rev-parse HEAD 2>/dev/null || echo unknown); \
+	  $(EXAUG) run manifests/runs/paper_front.yaml --workers $(WORKERS) && \
+	  $(EXAUG) results manifests/runs/paper_front.yaml results/paper-front --command "make paper-front" \
+	    --commit $$commit --wall-s $$(( $$(date +%s) - start ))
 
 # A new target camera: depth and clouds are reused (cache hits), only render runs.
 # The experiments (training, evaluation) are not rerun for it.
