@@ -520,31 +520,19 @@ class IngestStage(Stage):
                            "camera_steps": used[0][1].extra.get("ops") if used else None},
         }
         # zarr only here (the parent's finalize): workers that only decode need not import it
-        from exaug.pipeline.stores import (  # lazy: loads numcodecs, zarr
-            DEFAULT_SHARD_FRAMES,
-            EPISODES_SCHEMA,
-            StoreWriter,
-        )
+        from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter  # lazy: loads numcodecs, zarr
 
         w = StoreWriter(final, EPISODES_SCHEMA, attrs)
         rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())
         depth = (w.appender("data/depth_true", (n_total, H, W), np.float16, per_frame=True,
                             shard_frames=self._shard_frames()) if has_truth else None)
-        for piece in self.assembled.values():  # the shards the assembly pieces encoded: linked
+        for piece in self.assembled.values():  # every frame's shards, as the assembly pieces encoded them: linked
             rgb.append_part(piece, np.load(piece / RGB_FILE))
             if depth is not None:
                 depth.append_part(piece, np.load(piece / DEPTH_FILE))
         cols: dict[str, list[np.ndarray]] = {name: [] for name in SERIES}
-        block = DEFAULT_SHARD_FRAMES  # frames copied at a time: one zarr shard
         for cs, r in used:
             rows = self._rows(cs, results)
-            if not self.assembled:  # called without the runner's assembly: the rows themselves
-                for k, r0, r1 in rows:
-                    for name, app in (("rgb", rgb), ("depth", depth)):
-                        if app is not None:
-                            arr = np.load(parts[k] / (RGB_FILE if name == "rgb" else DEPTH_FILE), mmap_mode="r")
-                            for s in range(r0, r1, block):
-                                app.append(np.asarray(arr[s:min(r1, s + block)]))
             for name in SERIES:
                 if name in ("vel", "source_frame"):
                     continue
