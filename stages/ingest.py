@@ -520,7 +520,11 @@ class IngestStage(Stage):
                            "camera_steps": used[0][1].extra.get("ops") if used else None},
         }
         # zarr only here (the parent's finalize): workers that only decode need not import it
-        from exaug.pipeline.stores import EPISODES_SCHEMA, StoreWriter  # lazy: loads numcodecs, zarr
+        from exaug.pipeline.stores import (  # lazy: loads numcodecs, zarr
+            DEFAULT_SHARD_FRAMES,
+            EPISODES_SCHEMA,
+            StoreWriter,
+        )
 
         w = StoreWriter(final, EPISODES_SCHEMA, attrs)
         rgb = w.appender("data/rgb", (n_total, H, W, 3), np.uint8, per_frame=True, shard_frames=self._shard_frames())
@@ -533,6 +537,12 @@ class IngestStage(Stage):
         cols: dict[str, list[np.ndarray]] = {name: [] for name in SERIES}
         for cs, r in used:
             rows = self._rows(cs, results)
+            if not self.assembled:  # no assembly pieces (tests/test_scale.py's driver-encoded reference): the rows
+                for file, app in ((RGB_FILE, rgb), (DEPTH_FILE, depth)):
+                    for k, r0, r1 in rows if app is not None else ():
+                        arr = np.load(parts[k] / file, mmap_mode="r")
+                        for s0 in range(r0, r1, DEFAULT_SHARD_FRAMES):  # one zarr shard's frames at a time
+                            app.append(np.asarray(arr[s0:min(r1, s0 + DEFAULT_SHARD_FRAMES)]))
             for name in SERIES:
                 if name in ("vel", "source_frame"):
                     continue
