@@ -18,6 +18,8 @@
 #   training          experiments.table_a.steps (Table I[a] and the closed-loop policies),
 #                     params.train.steps (Table I[c]'s subsets)
 #   evaluation        experiments.evaluate.samples; closed_loops.*.settings (worlds, trials)
+#   a GPU             exaug run manifests/runs/paper.yaml --device cuda (depth, render, training)
+# At this size it takes 78 min of stage time on a 2-core AMD EPYC (results/paper/provenance.json).
 name: paper
 out: ../../out/paper
 datasets:
