@@ -1,13 +1,17 @@
 """What every ingest reader shares: the source record, image decoding, planar motion, cleaning.
 
 A reader module (``ingest_kitti``, ``ingest_recon``, ``ingest_gs``, ``ingest_gnm``) knows one
-native layout.  It offers two functions:
+native layout.  It offers three functions:
 
-* ``list_sources(src: Path, options: dict) -> list[SourceRef]``: the partitions, one per source
+* ``list_sources(src: Path, options: dict) -> list[SourceRef]``: the sources, one per source
   file / trajectory folder / sequence, in a stable order;
+* ``count_frames(src: Path, ref: SourceRef, config: dict) -> int | None``: the frames of one
+  source, counted without reading them (None: unknown), so that a long source is split into
+  frame-range partitions;
 * ``open_source(src: Path, ref: SourceRef, config: dict) -> Source``: everything about one
-  source except the decoded pixels, validated.  Problems that make the whole source unusable
-  raise :class:`InputError` (with ``frames`` = what it costs); problems of single frames are
+  source except the decoded pixels, validated (``config["frames"]`` = [a, b): the range whose
+  frames ``encoded`` must serve; readers may read only those).  Problems that make the whole source
+  unusable raise :class:`InputError` (with ``frames`` = what it costs); problems of single frames are
   listed in ``Source.issues`` so the stage can fail on the first one or drop the frame.
 
 The stage (``ingest.py``) decodes the frames, converts them to the working size through the
