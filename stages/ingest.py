@@ -109,13 +109,24 @@ RANGE_MARK = "@"
 @dataclass
 class CleanSource:
     """One source after cleaning: its partitions in frame order, its episodes as [a, b) source
-    frames (none if refused: ``refused`` says why) and the cleaning that made them."""
+    frames (none if refused: ``refused`` says why), the cleaning that made them, and the source's
+    (n,) times [s] and (n, 3) planar poses it cleaned (None if refused)."""
 
     rel: str
     keys: list[str]
     episodes: list[tuple[int, int]]
     cl: Cleaning | None = None
     refused: str | None = None
+    time: np.ndarray | None = None
+    pose: np.ndarray | None = None
+
+    @property
+    def frames_out(self) -> int:
+        return sum(b - a for a, b in self.episodes)
+
+    def kept(self) -> np.ndarray:
+        """The source frames kept, in store order."""
+        return np.concatenate([np.arange(a, b, dtype=np.int64) for a, b in self.episodes])
 
 
 def _positive(x):
@@ -195,7 +206,7 @@ class IngestStage(Stage):
         size = int(self.partition_frames or SOURCE_PARTITION_FRAMES)
         keys = []
         for ref in refs:
-            n = self.reader.count_frames(self.src, ref, self._reader_config()) if size else None
+            n = self.reader.count_frames(self.src, ref, self._reader_config())
             if n is None or n <= size:
                 keys.append(ref.key)
             else:
@@ -364,10 +375,10 @@ class IngestStage(Stage):
                                 max_gap_factor=p["max_gap_factor"], jump_speed_factor=p["jump_speed_factor"],
                                 backwards_eps_m=p["backwards_eps_m"], split_backwards=p["split_backwards"],
                                 min_episode_frames=p["min_episode_frames"])
-            frames_out = sum(e1 - e0 for e0, e1 in cl.episodes)
+            cs = CleanSource(rel, keys, [(int(e0), int(e1)) for e0, e1 in cl.episodes], cl=cl, time=time, pose=pose)
             dropped = sum(c for _a, c, _r in cl.dropped)
-            assert int(bad.sum()) + dropped == len(bad) - frames_out, rel  # every frame accounted for
-            out.append(CleanSource(rel, keys, [(int(e0), int(e1)) for e0, e1 in cl.episodes], cl=cl))
+            assert int(bad.sum()) + dropped == len(bad) - cs.frames_out, rel  # every frame accounted for
+            out.append(cs)
         self._cleaned = out
         return out
 
@@ -389,11 +400,9 @@ class IngestStage(Stage):
                         skipped=[{"file": cs.rel, "frame": a, "frames": b - a, "kind": "bad_input", "source": cs.rel,
                                   "reason": f"the source was refused in another of its partitions: {cs.refused}"}])
                 continue
-            n = sum(results[k].extra["frames"][1] - results[k].extra["frames"][0] for k in cs.keys)
-            frames_out = sum(e1 - e0 for e0, e1 in cs.episodes)
             found[cs.keys[0]] = PartResult(
-                counts={"frames_out": frames_out, "frames_skipped": n - frames_out, "episodes_out": len(cs.episodes),
-                        **cs.cl.counts})
+                counts={"frames_out": cs.frames_out, "frames_skipped": len(cs.time) - cs.frames_out,
+                        "episodes_out": len(cs.episodes), **cs.cl.counts})
             for a, cnt, reason in cs.cl.dropped:  # under the partition of the first frame dropped
                 k = next(k for k in reversed(cs.keys) if results[k].extra["frames"][0] <= a)
                 found.setdefault(k, PartResult()).skipped.append(
@@ -543,17 +552,14 @@ class IngestStage(Stage):
                         arr = np.load(parts[k] / file, mmap_mode="r")
                         for s0 in range(r0, r1, DEFAULT_SHARD_FRAMES):  # one zarr shard's frames at a time
                             app.append(np.asarray(arr[s0:min(r1, s0 + DEFAULT_SHARD_FRAMES)]))
-            for name in SERIES:
-                if name in ("vel", "source_frame"):
-                    continue
+            kept = cs.kept()
+            cols["time"].append(cs.time[kept])
+            cols["pose"].append(cs.pose[kept])
+            cols["source_frame"].append(kept)
+            for name in ("cmd", "collision", *(("vel",) if r.extra["measured_vel"] else ())):
                 cols[name].append(np.concatenate([np.load(parts[k] / f"{name}.npy")[r0:r1] for k, r0, r1 in rows]))
-            if r.extra["measured_vel"]:
-                cols["vel"].append(np.concatenate([np.load(parts[k] / "vel.npy")[r0:r1] for k, r0, r1 in rows]))
-            else:
-                time = np.concatenate([np.load(parts[k] / "time.npy") for k in cs.keys])
-                pose = np.concatenate([np.load(parts[k] / "pose.npy") for k in cs.keys])
-                cols["vel"] += [finite_difference_velocity(pose[a:b], time[a:b]) for a, b in cs.episodes]
-            cols["source_frame"] += [np.arange(a, b, dtype=np.int64) for a, b in cs.episodes]
+            if not r.extra["measured_vel"]:
+                cols["vel"] += [finite_difference_velocity(cs.pose[a:b], cs.time[a:b]) for a, b in cs.episodes]
         for name, (dtype, _shape) in SERIES.items():
             arr = np.concatenate(cols[name]) if cols[name] else empty_series(name)
             w.write(f"data/{name}", arr.astype(dtype))
@@ -564,9 +570,8 @@ class IngestStage(Stage):
         for cs in self.cleaned(results, parts):
             rs = [results[k] for k in cs.keys]
             f_in = sum(r.counts.get("frames_in", 0) for r in rs)
-            f_out = sum(e1 - e0 for e0, e1 in cs.episodes)
-            sources.append({"source": cs.rel, "partitions": cs.keys, "frames_in": f_in, "frames_out": f_out,
-                            "frames_skipped": f_in - f_out, "episodes": len(cs.episodes)})
+            sources.append({"source": cs.rel, "partitions": cs.keys, "frames_in": f_in, "frames_out": cs.frames_out,
+                            "frames_skipped": f_in - cs.frames_out, "episodes": len(cs.episodes)})
         refused = self.listing()[1]
         notes = sorted({n for _cs, r in used for n in r.extra.get("notes", [])})
         return {"sources": sources, "refused": refused, "notes": notes, "frames_stored": n_total,
