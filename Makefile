@@ -49,21 +49,23 @@ closed-loop: setup
 # 3 training seeds per method, 95 % intervals, at the scale that fits about 3 hours on 2 cores
 # (manifests/runs/paper.yaml); then copies tables, plots and provenance to results/paper/.
 # A killed run resumes; the stages' own times are summed into results/paper/provenance.json.
+# $(call run_and_publish,RUN_MANIFEST,RESULTS_DIR): run it, then publish its tables with the commit,
+# the make target and the invocation's wall time
+define run_and_publish
+@start=$$(date +%s); commit=$$(git rev-parse HEAD 2>/dev/null || echo unknown); \
+  $(EXAUG) run $(1) --workers $(WORKERS) && \
+  $(EXAUG) results $(1) $(2) --command "make $@" --commit $$commit --wall-s $$(( $$(date +%s) - start ))
+endef
+
 paper: setup
-	@start=$$(date +%s); commit=$$(git rev-parse HEAD 2>/dev/null || echo unknown); \
-	  $(EXAUG) run manifests/runs/paper.yaml --workers $(WORKERS) && \
-	  $(EXAUG) results manifests/runs/paper.yaml results/paper --command "make paper" --commit $$commit \
-	    --wall-s $$(( $$(date +%s) - start ))
+	$(call run_and_publish,manifests/runs/paper.yaml,results/paper)
 
 # The both-lenses ablation of the evidence run (manifests/runs/paper_front.yaml: Table I[a] and the
 # spherical closed-loop row with GS's front lens only, on make paper's synthesised frames, about
 # 30 min); publishes results/paper-front/.
 paper-front: setup
 	@[ -d out/paper/raw/gs ] || { echo "make paper-front reads make paper's out/paper/raw: run make paper first"; exit 2; }
-	@start=$$(date +%s); commit=$$(git rev-parse HEAD 2>/dev/null || echo unknown); \
-	  $(EXAUG) run manifests/runs/paper_front.yaml --workers $(WORKERS) && \
-	  $(EXAUG) results manifests/runs/paper_front.yaml results/paper-front --command "make paper-front" \
-	    --commit $$commit --wall-s $$(( $$(date +%s) - start ))
+	$(call run_and_publish,manifests/runs/paper_front.yaml,results/paper-front)
 
 # A new target camera: depth and clouds are reused (cache hits), only render runs.
 # The experiments (training, evaluation) are not rerun for it.
