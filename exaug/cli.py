@@ -59,3 +59,6 @@ def main():
     Stages (each also runs inside `exaug run RUN_MANIFEST`):
       synth -> ingest -> depth -> render (per target camera) -> train / evaluate
     """
+    from exaug.pipeline.machine import keep_freed_memory  # lazy: loads numpy
+
+    keep_freed_memory()  # torch's fresh buffers per operator, kept rather than faulted in again

@@ -22,6 +22,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Iterator
 
 from exaug.pipeline.errors import OutputError, StageError
+from exaug.pipeline.machine import keep_freed_memory
 
 
 class Executor:
@@ -67,6 +68,7 @@ def _die_with_parent(parent: int) -> None:
 def _init_worker(threads: int, parent: int | None = None) -> None:
     if parent is not None:
         _die_with_parent(parent)
+    keep_freed_memory()
     # Each worker gets its share of the cores; BLAS/torch pools would otherwise oversubscribe.
     # The variables cover libraries a partition imports later; importing torch here
     # would cost every worker a second of start-up even for stages that never use it.

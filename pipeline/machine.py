@@ -8,11 +8,16 @@
 
 Both are medians over ``repeats`` after a warm-up.  A shared machine's figures move with its load;
 ratios are best taken against a reference measured in the same round (see the depth bench).
+
+:func:`keep_freed_memory` is the one process setting exaug makes for speed (every CLI command and
+every worker calls it): it changes where memory comes from, never a value.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 import time
 
 import numpy as np
@@ -28,6 +33,36 @@ def _median_s(fn, repeats: int) -> float:
         fn()
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_HEAP_KEPT = False
+
+
+def keep_freed_memory(mmap_threshold: int = 256 << 20, trim_threshold: int = 1 << 30) -> bool:
+    """Let glibc's malloc serve blocks up to ``mmap_threshold`` bytes from its heap and keep up to
+    ``trim_threshold`` freed bytes there, rather than map each large block on allocation and unmap
+    it on free.  Returns whether the setting took (False off glibc).  Idempotent.
+
+    Why: torch allocates every operator's output afresh, and with glibc's default (blocks above
+    128 KiB - 32 MiB mapped one by one) each batch's activations are new pages that fault in again:
+    the depth network (``small``, batch 16, 416x128, one thread) ran 32 ms/frame mapped and 26 kept,
+    the same bytes.  The cost is a process holding on to its peak heap until it exits.
+    """
+    global _HEAP_KEPT
+    if _HEAP_KEPT:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))) and \
+            bool(libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
+    except (OSError, AttributeError):  # musl or no libc.so.6: nothing to set
+        return False
+    _HEAP_KEPT = ok
+    return ok
 
 
 def sgemm_gflops(threads: int | None = None, n: int = SGEMM_N, repeats: int = 3) -> float:
@@ -65,4 +100,4 @@ def bench() -> dict:
             "load_avg": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
 
 
-__all__ = ["bench", "memory_gbps", "sgemm_gflops"]
+__all__ = ["bench", "keep_freed_memory", "memory_gbps", "sgemm_gflops"]
