@@ -17,9 +17,11 @@ milliseconds of work per frame, wall milliseconds per frame with each worker cou
 efficiency of the largest count against one worker, KiB per frame; and an extrapolation to a
 corpus of ``--frames`` frames (default: RECON 430k, GO Stanford about 200k, KITTI odometry 00-10
 23.2k) rendered for every measured camera, on one machine of this kind, on ``--machines`` of
-them, and per stage.  The extrapolation takes the work per frame measured at the largest worker
-count (at full load: its contention included), divides it by the cores of all machines (linear
-across machines: assumed, not measured), and adds the finalize per frame, which is serial.
+them, and per stage.  The extrapolation takes each dataset's work per frame measured at the largest
+worker count (at full load: its contention included; a dataset of the corpus that was not measured
+gets the measured frames' mean), weights it by that dataset's frames in the corpus, divides it by
+the cores of all machines (linear across machines: assumed, not measured), and adds the finalize
+per frame, which is serial.
 
 A killed measurement resumes: finished stages are cache hits whose reports keep the timings of
 the run that made them (so figures from a shared, loaded machine stay what they were: rerun with
@@ -128,21 +130,63 @@ def summarise(runs: dict[int, list[dict]]) -> list[dict]:
     return out
 
 
-def extrapolate(summary: list[dict], frames: int, machines: list[int], cores: int) -> dict:
-    """Hours for ``frames`` frames through every summarised stage (every measured camera): partition
-    work / (machines * cores) + finalize (serial), per machine count; and the output bytes."""
-    work = sum(r["work_ms_per_frame"] for r in summary) / 1000 * frames
-    fin = sum(r["finalize_ms_per_frame"] for r in summary) / 1000 * frames
+def dataset_of(row: dict) -> str:
+    """The dataset a stage row measured, from its label (``depth:gs``, ``render:CAMERA/gs``)."""
+    return row["label"].split(":", 1)[-1].rsplit("/", 1)[-1]
+
+
+def per_dataset(rows: list[dict]) -> dict[str, dict]:
+    """Per dataset of one worker count's stage rows: frames (its ingest's, else its largest stage's),
+    and per stage (render per camera) and summed over them: ms of work and of driver per frame and
+    KiB per frame.  The datasets cost differently per frame (GS's two lens images double its depth
+    work), so the corpus is extrapolated dataset by dataset, not at the measured mix."""
+    out: dict[str, dict] = {}
+    for r in rows:
+        d = out.setdefault(dataset_of(r), {"frames": 0, "stages": {}})
+        f = max(r["frames"], 1)
+        d["stages"][_key(r)] = {"frames": r["frames"], "work_ms_per_frame": 1000 * r["partitions_s"] / f,
+                                "finalize_ms_per_frame": 1000 * r["finalize_s"] / f,
+                                "kib_per_frame": r["bytes"] / 1024 / f}
+    for d in out.values():
+        st = d["stages"]
+        d["frames"] = st["ingest"]["frames"] if "ingest" in st else max(x["frames"] for x in st.values())
+        for k in ("work_ms_per_frame", "finalize_ms_per_frame", "kib_per_frame"):
+            d[k] = sum(st[k] for st in d["stages"].values())
+    return out
+
+
+def extrapolate(summary: list[dict], corpus: dict[str, int], machines: list[int], cores: int,
+                datasets: dict[str, dict] | None = None) -> dict:
+    """Hours for the ``corpus`` (frames per dataset) through every summarised stage (every measured
+    camera): partition work / (machines * cores) + finalize (serial), per machine count; and the
+    output bytes.  A corpus dataset that was measured (``datasets``, :func:`per_dataset`) costs its
+    own per-frame figures; any other costs the measured frames' pooled mean (``summary``), and
+    ``basis`` says which each got."""
+    datasets = datasets or {}
+    pooled = {"work_ms_per_frame": sum(r["work_ms_per_frame"] for r in summary),
+              "finalize_ms_per_frame": sum(r["finalize_ms_per_frame"] for r in summary),
+              "stages": {r["stage"]: r for r in summary}}
+    work = fin = 0.0
+    per_stage = {r["stage"]: 0.0 for r in summary}
+    basis = {}
+    for name, n in corpus.items():
+        d = datasets.get(name)
+        basis[name] = "measured" if d else "pooled"
+        d = d or pooled
+        work += d["work_ms_per_frame"] / 1000 * n
+        fin += d["finalize_ms_per_frame"] / 1000 * n
+        for k in per_stage:
+            per_stage[k] += (d["stages"].get(k) or pooled["stages"][k])["kib_per_frame"] * 1024 * n
     return {
-        "frames": frames, "cores_per_machine": cores,
+        "frames": sum(corpus.values()), "cores_per_machine": cores, "basis": basis,
         "hours": {m: {"partitions_h": work / (m * cores) / 3600, "finalize_h": fin / 3600,
                       "total_h": (work / (m * cores) + fin) / 3600} for m in machines},
-        "bytes": sum(r["kib_per_frame"] for r in summary) * 1024 * frames,
-        "per_stage_bytes": {r["stage"]: r["kib_per_frame"] * 1024 * frames for r in summary},
+        "bytes": sum(per_stage.values()),
+        "per_stage_bytes": per_stage,
     }
 
 
-def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
+def format_md(summary: list[dict], ex: dict, meta: dict, datasets: dict[str, dict] | None = None) -> str:
     ns = sorted(next(iter(summary))["wall_ms_per_frame"]) if summary else []
     top = ns[-1] if ns else 1
     lines = [f"Measured on {meta['cpu']} ({meta['executor']} executor), {meta['measured_frames']} frames of "
@@ -158,8 +202,18 @@ def format_md(summary: list[dict], ex: dict, meta: dict) -> str:
                      + " | ".join(f"{r['wall_ms_per_frame'][n]:.1f}" for n in ns)
                      + f" | {eff} | {r['kib_per_frame']:.0f} |")
     cams = [r["stage"] for r in summary if r["stage"].startswith("render")]
+    if datasets:
+        lines += ["", f"Per dataset, every stage and camera, at {top} worker(s):", "",
+                  "| dataset | frames measured | work ms/frame | driver ms/frame | corpus frames |", "|---|---|---|---|---|"]
+        for name, d in datasets.items():
+            lines.append(f"| {name} | {d['frames']} | {d['work_ms_per_frame']:.1f} | {d['finalize_ms_per_frame']:.1f} | "
+                         f"{meta['corpus'].get(name, 0):,} |")
+    basis = ex.get("basis") or {}
+    pooled = [k for k, b in basis.items() if b == "pooled"]
+    how = ("each dataset at its own measured cost per frame" if not pooled else
+           f"each dataset at its own measured cost per frame, {', '.join(pooled)} (not measured) at the measured mean")
     lines += ["", f"Extrapolated to {ex['frames']:,} frames ({', '.join(f'{k} {v:,}' for k, v in meta['corpus'].items())})"
-              f" x {len(cams)} camera(s), {ex['cores_per_machine']} cores per machine:", "",
+              f" x {len(cams)} camera(s), {ex['cores_per_machine']} cores per machine, {how}:", "",
               "| machines | partitions (h) | driver, serial (h) | total (h) | serial share | parallel efficiency |",
               "|---|---|---|---|---|---|"]
     one = ex["hours"].get(1, ex["hours"].get("1"))
@@ -228,15 +282,16 @@ def scale_cmd(run_manifest, out, workers, executor, address, local_cluster, part
                               device)
     summary = summarise(runs)
     cores = os.cpu_count() or 1
-    ex = extrapolate(summary, sum(frames.values()), sorted(set(machines)), cores)
+    datasets = per_dataset(runs[max(runs)])
+    ex = extrapolate(summary, frames, sorted(set(machines)), cores, datasets)
     meta = {"cpu": cpu_name(), "executor": executor + (" (local cluster: N nodes of 1 CPU)" if local_cluster else ""),
             "device": device, "manifest": str(run_manifest),
             "measured_frames": max((r["frames"] for r in summary if r["stage"] == "ingest"), default=0),
             "corpus": frames, "wall_s": round(time.perf_counter() - t0, 1)}
     out.mkdir(parents=True, exist_ok=True)
     (out / "scale.json").write_text(json.dumps({"meta": meta, "runs": runs, "summary": summary,
-                                                "extrapolation": ex}, indent=1) + "\n")
-    md = format_md(summary, ex, meta)
+                                                "datasets": datasets, "extrapolation": ex}, indent=1) + "\n")
+    md = format_md(summary, ex, meta, datasets)
     (out / "scale.md").write_text(md)
     click.echo("\n" + md)
     click.echo(f"wrote {out / 'scale.md'} and scale.json")

@@ -444,10 +444,18 @@ def test_scale_measures_each_data_stage_per_worker_count_and_extrapolates(tmp_pa
     assert set(r["wall_ms_per_frame"]) == {"1", "2"} and r["efficiency"] > 0
     ex = d["extrapolation"]
     cores = ex["cores_per_machine"]
-    work_s = sum(x["work_ms_per_frame"] for x in d["summary"]) / 1000 * 1e6
-    fin_s = sum(x["finalize_ms_per_frame"] for x in d["summary"]) / 1000 * 1e6
+    # recon was measured: the corpus costs recon's own work per frame, every stage and camera
+    rec = [r for r in d["runs"]["2"] if r["label"].split(":")[1].split("/")[-1] == "recon"]
+    assert ex["basis"] == {"recon": "measured"} and d["datasets"]["recon"]["frames"] == rows["ingest"]["frames"]
+    work_s = sum(r["partitions_s"] / r["frames"] for r in rec) * 1e6
+    fin_s = sum(r["finalize_s"] / r["frames"] for r in rec) * 1e6
     for m in (1, 4):
         assert ex["hours"][str(m)]["total_h"] * 3600 == pytest.approx(work_s / (m * cores) + fin_s)
-    assert extrapolate(d["summary"], 10, [1], cores)["bytes"] == pytest.approx(
-        sum(x["kib_per_frame"] for x in d["summary"]) * 1024 * 10)
-    assert "| render (realsense_d435i) |" in (out / "scale.md").read_text()
+    # a dataset that was not measured costs the measured frames' mean
+    other = extrapolate(d["summary"], {"kitti": 10}, [1], cores, d["datasets"])
+    assert other["basis"] == {"kitti": "pooled"}
+    assert other["bytes"] == pytest.approx(sum(x["kib_per_frame"] for x in d["summary"]) * 1024 * 10)
+    assert other["hours"][1]["partitions_h"] * 3600 == pytest.approx(
+        sum(x["work_ms_per_frame"] for x in d["summary"]) / 1000 * 10 / cores)
+    md = (out / "scale.md").read_text()
+    assert "| render (realsense_d435i) |" in md and "| recon |" in md
