@@ -31,10 +31,15 @@ TABLE_A_METHODS = tuple((TABLE_A_LABEL[v], v, on_source) for v, on_source in (
 OFFPATH_LABEL = TABLE_A_LABEL[OFFPATH_VARIANT]
 
 
-def offpath_render(off: dict) -> dict:
-    """The render stage's ``offpath`` config of a ``table_a.offpath`` mapping."""
+def offpath_render(off: dict, approach: bool = True) -> dict:
+    """The render stage's ``offpath`` config of a ``table_a.offpath`` mapping (its near-contact
+    ``approach`` views where set and ``approach``; the evaluation's off-path starts leave them out)."""
     off = {**OFFPATH_DEFAULTS, **off}
-    return {"lateral": float(off["lateral"]), "yaw": float(off["yaw"]), "seed": int(off["seed"])}
+    out = {"lateral": float(off["lateral"]), "yaw": float(off["yaw"]), "seed": int(off["seed"])}
+    if approach and off["approach"] > 0:
+        out.update(approach=float(off["approach"]), approach_gap=[float(g) for g in off["approach_gap"]],
+                   approach_cone=float(off["approach_cone"]), approach_reach=float(off["approach_reach"]))
+    return out
 
 
 def offpath_train(off: dict) -> dict:
@@ -265,7 +270,7 @@ def _table_a(run: _Run, a: dict, eval_inputs: dict[str, Input]) -> _TableA:
     n = a.get("steps")  # the compared policies train equally long
     # the evaluation shards hold off-path views too (the closed-loop predictors' off-path starts,
     # evaluation/predictors.py): table_a.offpath's offsets, else the defaults
-    eval_offpath = offpath_render(a.get("offpath") or {})
+    eval_offpath = offpath_render(a.get("offpath") or {}, approach=False)
     train_cam = a.get("train_camera")
     # (the paper's setting: ExAug renders for the evaluation camera; the cross-camera test)
     settings = ([("paper", cam_a, a["eval_camera"])] if a.get("eval_datasets") else []) + \

@@ -24,6 +24,7 @@ from exaug.pipeline.manifests import (
     load_run,
     validate,
 )
+from exaug.pipeline.viewsynth import APPROACH_CONE, APPROACH_GAP, APPROACH_REACH
 from exaug.trainer.variants import VARIANTS
 
 #: The paper's offline evaluation (Table I[a], I[c], Fig. 6) as run by ``exaug run``.
@@ -192,7 +193,8 @@ def load_closed_loops(d: dict, run_file: Path, base: Path, camera_names: list[st
 
 #: ``experiments.table_a.offpath`` (absent: no off-path row): its keys and defaults.
 OFFPATH_DEFAULTS = {"lateral": 0.3, "yaw": 0.4, "seed": 0, "probability": 0.5, "radius_trav_extra": None,
-                    "trav_probes": 0}
+                    "trav_probes": 0, "approach": 0.0, "approach_gap": list(APPROACH_GAP),
+                    "approach_cone": APPROACH_CONE, "approach_reach": APPROACH_REACH}
 
 
 def _offpath_check(d: dict) -> str | None:
@@ -209,6 +211,18 @@ def _offpath_check(d: dict) -> str | None:
     if r is not None and not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, num) for x in r)
                               and 0 <= r[0] <= r[1]):
         return f"radius_trav_extra [lo, hi] m with 0 <= lo <= hi, got {r!r}"
+    if "approach" in d and not (isinstance(d["approach"], num) and 0 <= d["approach"] <= 1):
+        return f"approach a share in [0, 1] (frames whose off-path view is a near-contact pose), got {d['approach']!r}"
+    g = d.get("approach_gap")
+    if g is not None and not (isinstance(g, list) and len(g) == 2 and all(isinstance(x, num) for x in g)
+                              and 0 <= g[0] <= g[1]):
+        return f"approach_gap [lo, hi] m with 0 <= lo <= hi, got {g!r}"
+    c = d.get("approach_cone", APPROACH_CONE)
+    if not (isinstance(c, num) and 0 < c < 1.5708):
+        return f"approach_cone a half-angle in (0, pi/2) rad, got {c!r}"
+    m = d.get("approach_reach", APPROACH_REACH)
+    if not (isinstance(m, num) and m > 0):
+        return f"approach_reach a distance > 0 m, got {m!r}"
     k = d.get("trav_probes", 0)
     if not (isinstance(k, int) and not isinstance(k, bool) and k >= 0):
         return f"trav_probes an integer >= 0 (probe arcs per sample), got {k!r}"

@@ -825,12 +825,13 @@ class ShardStore(ReplayStore):
         clouds/weights    (P,) float32        the appendix's area weights w^g, m^2
         clouds/offsets    (N+1,) int64        frame i's points: [offsets[i], offsets[i+1])
 
-    Optional, with the ``offpath`` attribute {lateral, yaw, seed} (the render stage's off-path
-    views, beyond the paper)::
+    Optional, with the ``offpath`` attribute {lateral, yaw, seed[, approach, approach_gap]} (the
+    render stage's off-path views, beyond the paper)::
 
         data/offpath_image (N, h, w, 3) uint8 the view of a robot offset from the recorded pose
         data/offpath_valid (N, h, w)    bool
-        data/offpath      (N, 3) float64      that offset [0, dy m, dyaw rad] in the recorded robot frame
+        data/offpath      (N, 3) float64      that offset [dx m, dy m, dyaw rad] in the recorded robot
+                                              frame (dx = 0 but for approach views)
 
     Image-like arrays have one-frame chunks inside zarr shards of ``block_frames``
     frames (256), each written whole by one writer; the ragged cloud arrays have

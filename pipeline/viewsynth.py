@@ -15,6 +15,7 @@ compiler, within a tolerance); :func:`render_range` is the stage's work on a par
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
@@ -201,6 +202,54 @@ def offpath_offsets(frames, lateral: float, yaw: float, seed: int = 0) -> np.nda
         rng = np.random.default_rng((int(seed), 0x0FF9A7, int(f)))
         out[k, 1] = rng.uniform(-lateral, lateral)
         out[k, 2] = rng.uniform(-yaw, yaw)
+    return out
+
+
+#: ``approach_gap``'s default [lo, hi] m: how far short of the nearest cloud point an approach view's
+#: robot stops (below the robot radius: in contact; above it: about to be).
+APPROACH_GAP = (0.1, 0.6)
+#: ``approach_cone``'s default [rad]: the nearest point is sought within +-this of the recorded heading,
+#: where the closed loop meets its obstacles (driving on) and the source camera saw them best.
+APPROACH_CONE = 0.8
+#: ``approach_reach``'s default [m]: the farthest an approach view's robot moves from the recorded
+#: pose.  The trainer uses an off-path view only where the clouds cover r_s' from it (by default
+#: 1.0 m beyond the farthest waypoint), so a longer move would serve almost no sample.
+APPROACH_REACH = 0.6
+
+
+def approach_offsets(frames, offsets: np.ndarray, cloud_points, cloud_offsets, share: float,
+                     gap=APPROACH_GAP, yaw: float = 0.4, seed: int = 0, cone: float = APPROACH_CONE,
+                     reach: float = APPROACH_REACH) -> np.ndarray:
+    """Near-contact off-path offsets: ``offsets`` (n, 3) (:func:`offpath_offsets` of global frame
+    indices ``frames``) with a ``share`` of them replaced by the pose ``g`` ~ U(``gap``) m short of the
+    frame's nearest J_geo cloud point within +-``cone`` rad of its heading (planar distance; only
+    points farther than ``g`` and at most ``reach`` + ``g``), facing it within +-``yaw``/2: the views
+    of a robot about to touch,
+    or touching, an obstacle, which a
+    recorded (collision-free) drive never contains.  ``cloud_points`` (P, 3) and ``cloud_offsets``
+    (n + 1,) hold the frames' clouds in their robot frames (a clouds store's rows for ``frames``,
+    offsets relative to the first).  A frame without such a point keeps its lateral offset.
+    Drawn from ``(seed, frame)`` (its own stream); scalar libm atan2 and IEEE square roots, so the
+    offsets, and the rendered bytes, do not depend on the CPU.  Returns a new (n, 3) array."""
+    out = np.array(offsets, np.float64, copy=True)
+    lo, hi = (float(g) for g in gap)
+    for k, f in enumerate(frames):
+        rng = np.random.default_rng((int(seed), 0xA99C, int(f)))
+        u, ug, uy = rng.uniform(size=3)
+        if u >= share:
+            continue
+        g = lo + ug * (hi - lo)
+        xy = np.asarray(cloud_points[int(cloud_offsets[k]):int(cloud_offsets[k + 1]), :2], np.float64)
+        d = np.sqrt(xy[:, 0] * xy[:, 0] + xy[:, 1] * xy[:, 1])
+        # within the cone: x > 0 and |y| <= x tan(cone), exact comparisons (no per-point atan2)
+        far = np.flatnonzero((d > g) & (d <= g + reach) & (xy[:, 0] > 0)
+                             & (np.abs(xy[:, 1]) <= xy[:, 0] * math.tan(cone)))
+        if not len(far):
+            continue
+        i = int(far[np.argmin(d[far])])
+        px, py, di = float(xy[i, 0]), float(xy[i, 1]), float(d[i])
+        t = (di - g) / di
+        out[k] = (px * t, py * t, math.atan2(py, px) + (uy - 0.5) * yaw)
     return out
 
 

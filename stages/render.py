@@ -54,8 +54,16 @@ from exaug.pipeline.render_defaults import (
 )
 from exaug.pipeline.runner import PartResult, Stage, partition_range
 from exaug.pipeline.shard_writer import save_render_part, shard_attrs, write_shard
-from exaug.pipeline.stores import CloudStore, EpisodeStore, ShardStore
-from exaug.pipeline.viewsynth import offpath_offsets, render_range, target_lenses
+from exaug.pipeline.stores import CLOUD_POINTS, CloudStore, EpisodeStore, ShardStore
+from exaug.pipeline.viewsynth import (
+    APPROACH_CONE,
+    APPROACH_GAP,
+    APPROACH_REACH,
+    approach_offsets,
+    offpath_offsets,
+    render_range,
+    target_lenses,
+)
 
 #: Params of the render stage (``params.render`` of a run manifest): view synthesis, and the
 #: back-projection params it shares with the clouds stage (the plan routes those to both, and
@@ -94,7 +102,11 @@ class RenderStage(Stage):
     is also rendered from a robot offset by (0, dy, dyaw) in its recorded robot frame, dy and dyaw
     uniform within +-lateral and +-yaw, drawn from (seed, frame) (``viewsynth.offpath_offsets``):
     ``data/offpath_image``, ``data/offpath_valid`` and ``data/offpath`` (N, 3) [0, dy, dyaw], the
-    offset of each frame's off-path view.  The trainer's ``offpath`` setting uses them.
+    offset of each frame's off-path view.  The trainer's ``offpath`` setting uses them.  With
+    ``approach`` p > 0 (and ``approach_gap`` [lo, hi] m, ``approach_cone`` rad, ``approach_reach`` m) a share p of the frames
+    is rendered instead from a near-contact pose, short of the frame's nearest J_geo cloud point
+    ahead and facing it
+    (``viewsynth.approach_offsets``): [dx, dy, dyaw] of that pose.
     """
 
     name = "render"
@@ -145,6 +157,8 @@ class RenderStage(Stage):
         off = self.config.get("offpath")
         if off:
             offsets = offpath_offsets(range(a, b), off["lateral"], off["yaw"], off.get("seed", 0))
+            if off.get("approach"):
+                offsets = self._approach(offsets, a, b, off)
             oi, ov = render_range(es, ds, a, b, scale, target, target_lenses(target), method=p["method"],
                                   max_fill_distance=p["max_fill_distance"], fill_min_neighbours=p["fill_min_neighbours"],
                                   visibility_radius=p["visibility_radius"], visibility_tol=p["visibility_tol"],
@@ -159,6 +173,18 @@ class RenderStage(Stage):
                                  "empty_frames": int((~valid.reshape(len(valid), -1).any(axis=1)).sum()),
                                  "render_backend": "kernel" if kernel else "torch",
                                  "render_build": splat_kernel.backend_name() if kernel else "torch"})
+
+    def _approach(self, offsets: np.ndarray, a: int, b: int, off: dict) -> np.ndarray:
+        """``offsets`` of frames [a, b) with ``off["approach"]`` of them near-contact poses, from the
+        frames' J_geo clouds (``viewsynth.approach_offsets``)."""
+        if "clouds" not in self.inputs:
+            raise StageError(f"{self.label}: offpath approach views need the input 'clouds' (the J_geo clouds)")
+        cs = CloudStore(self.inputs["clouds"].path)
+        p0, p1 = int(cs.offsets[a]), int(cs.offsets[b])
+        pts = np.asarray(cs.root[CLOUD_POINTS][p0:p1])  # the partition's rows once, not a slice per frame
+        return approach_offsets(range(a, b), offsets, pts, cs.offsets[a:b + 1] - p0, float(off["approach"]),
+                                off.get("approach_gap", APPROACH_GAP), off["yaw"], off.get("seed", 0),
+                                off.get("approach_cone", APPROACH_CONE), off.get("approach_reach", APPROACH_REACH))
 
     def finalize(self, results, parts, final: Path) -> dict:
         es, ds = open_inputs(self)

@@ -13,8 +13,8 @@ from test_render import SRC, make_stores, stages
 from exaug.pipeline.errors import InputError
 from exaug.pipeline.manifests import validate_camera
 from exaug.pipeline.runner import run_stage
-from exaug.pipeline.stores import ShardStore
-from exaug.pipeline.viewsynth import offpath_offsets
+from exaug.pipeline.stores import CloudStore, ShardStore
+from exaug.pipeline.viewsynth import approach_offsets, offpath_offsets
 from exaug.trainer.dataset import ShardDataset, collate, relabel_offpath
 from exaug.trainer.geometry import relative_pose
 from exaug.trainer.objective import traversability_gt
@@ -30,6 +30,50 @@ def test_offsets_are_a_function_of_seed_and_frame_alone():
     assert not np.array_equal(offpath_offsets(range(10), 0.3, 0.4, seed=2), a)
     assert (a[:, 0] == 0).all() and (np.abs(a[:, 1]) <= 0.3).all() and (np.abs(a[:, 2]) <= 0.4).all()
     assert np.std(a[:, 1]) > 0.1 and np.std(a[:, 2]) > 0.1
+
+
+def test_approach_views_stop_short_of_the_nearest_cloud_point_and_face_it():
+    """A near-contact offset puts the robot g ~ U(gap) m short of its frame's nearest cloud point
+    (planar), facing it within +-yaw/2; a frame without a point beyond g keeps its lateral offset."""
+    lateral = offpath_offsets(range(3), 0.3, 0.4, seed=0)
+    pts = np.array([[2.0, 0.0, 0.3], [3.0, 1.0, 0.3], [0.0, 1.0, 0.3],  # frame 0: 2 m ahead (1 m beside)
+                    [1.5, -1.5, 0.2], [4.0, 0.0, 0.2],   # frame 1: 45 degrees to the right, 2.1 m
+                    [0.05, 0.0, 0.2], [-1.0, 0.0, 0.2]], np.float32)  # frame 2: nothing ahead beyond the gap
+    offs = np.array([0, 3, 5, 7])
+    a = approach_offsets(range(3), lateral, pts, offs, share=1.0, gap=(0.2, 0.4), yaw=0.4, seed=0, cone=0.8,
+                         reach=2.0)
+    for k, (target, bearing) in enumerate([((2.0, 0.0), 0.0), ((1.5, -1.5), -math.pi / 4)]):
+        d = math.hypot(target[0] - a[k, 0], target[1] - a[k, 1])
+        assert 0.2 <= d <= 0.4 + 1e-9
+        assert math.atan2(target[1] - a[k, 1], target[0] - a[k, 0]) == pytest.approx(bearing, abs=1e-9)
+        assert abs(a[k, 2] - bearing) <= 0.2 + 1e-9
+    assert np.array_equal(a[2], lateral[2])
+    # share 0: the lateral offsets; any partitioning gives the same offsets
+    assert np.array_equal(approach_offsets(range(3), lateral, pts, offs, share=0.0), lateral)
+    one = approach_offsets([1], lateral[1:2], pts[3:5], offs[1:3] - 3, share=1.0, gap=(0.2, 0.4), yaw=0.4, seed=0,
+                           cone=0.8, reach=2.0)
+    # beyond reach + gap: the lateral offset (the trainer's clouds would not cover the move)
+    near = approach_offsets(range(3), lateral, pts, offs, share=1.0, gap=(0.2, 0.4), yaw=0.4, seed=0, reach=1.0)
+    assert np.array_equal(near, lateral)
+    assert np.array_equal(one[0], a[1])
+
+
+def test_render_stage_writes_approach_views_from_the_clouds(tmp_path):
+    ep, dp, rgb = make_stores(tmp_path)
+    cs, rs = stages(tmp_path, ep, dp, SRC)
+    rs.config["offpath"] = dict(OFF, approach=1.0, approach_gap=[0.1, 0.3], approach_cone=1.2, approach_reach=3.0)
+    run_stage(cs, progress=False)
+    run_stage(rs, progress=False)
+    sh = ShardStore(rs.out)
+    assert sh.attrs["offpath"]["approach"] == 1.0
+    clouds = CloudStore(cs.out)
+    want = approach_offsets(range(len(rgb)), offpath_offsets(range(len(rgb)), 0.3, 0.4, 0),
+                            np.asarray(clouds.root["clouds/points"][:]), clouds.offsets, 1.0, (0.1, 0.3), 0.4, 0,
+                            1.2, 3.0)
+    offs = np.asarray(sh.data["offpath"][:])
+    assert np.array_equal(offs, want) and (offs[:, 0] != 0).any()
+    moved = [i for i in range(len(rgb)) if offs[i, 0] != 0]
+    assert not np.array_equal(np.asarray(sh.data["offpath_image"][moved[0]]), np.asarray(sh.data["image"][moved[0]]))
 
 
 def test_relabelling_with_a_known_offset_and_goal_is_exact():

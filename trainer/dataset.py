@@ -16,10 +16,11 @@ episode)].
 
 Off-path samples (``offpath`` > 0; beyond the paper): with that probability a sample's I_c
 is its frame's off-path view (``data/offpath_image``, rendered by the render stage from a
-robot offset by (0, dy, dyaw) in the recorded robot frame, ``data/offpath``), and the goal
-pose and J_geo cloud are relabelled into that offset robot frame, exactly.  A sample takes
-its off-path view only when the clouds cover its collision checks from the offset origin
-(r_s' + |dy| within the cut); the draw is a pure function of ``(seed, index)`` as well.
+robot offset by (dx, dy, dyaw) in the recorded robot frame, ``data/offpath``: lateral offsets,
+and near-contact poses with the render's ``approach``), and the goal pose and J_geo cloud are
+relabelled into that offset robot frame, exactly.  A sample takes its off-path view only when
+the clouds cover its collision checks from the offset origin (r_s' + |(dx, dy)| within the cut);
+the draw is a pure function of ``(seed, index)`` as well.
 
 Traversability probes (``trav_probes`` K > 0; beyond the paper): each sample also carries K
 constant-velocity arcs, v ~ U(0, v_max), w ~ U(-w_l, w_l), that the trainer scores with the
@@ -379,7 +380,7 @@ class ShardDataset(Dataset):
             lo, hi = self.radius_trav_extra
             rt = max(r, min(r + lo + e * (hi - lo), ix.cover))
         off = (bool(u < self.offpath) and ix.offpath is not None
-               and abs(float(ix.offpath[c, 1])) + max(r, rt) <= ix.cover + 1e-9)
+               and math.hypot(float(ix.offpath[c, 0]), float(ix.offpath[c, 1])) + max(r, rt) <= ix.cover + 1e-9)
         return off, (rt if self.radius_trav_extra is not None else None)
 
     def _offpath_image(self, s: int, frame: int) -> np.ndarray:
