@@ -58,3 +58,23 @@ def test_the_policy_multiplies_its_inputs_by_the_mask_and_an_old_run_folder_has_
     torch.save(ck, old / "model.pt")
     legacy = TrainedPolicy(old)
     assert legacy.mask is None and legacy.trained is None and (legacy.prepare(img) == 200).all()
+
+
+def test_mask_inputs_trains_on_the_masked_images_only(run):
+    """With ``mask_inputs`` the loss cannot see a pixel outside the coverage mask (inference blanks
+    it); without, it can."""
+    from exaug.trainer.dataset import collate
+    from exaug.trainer.loading import load_policy
+
+    model, _ = load_policy(run)
+    cfg = {**json.loads((run / "config.json").read_text()), "mask_inputs": True}
+    ds = tr.make_dataset(cfg, 8)
+    b = collate([ds[i] for i in range(4)])
+    mask = torch.load(run / "model.pt", weights_only=True)["input_mask"]  # (h, w) bool
+    noisy = dict(b)
+    for k in ("image_c", "image_g"):
+        noisy[k] = b[k].clone()
+        noisy[k][..., ~mask] = 255  # outside the mask only
+    masked = [tr.loss_terms(model, x, cfg, torch.device("cpu"), mask)["loss"].item() for x in (b, noisy)]
+    plain = [tr.loss_terms(model, x, cfg, torch.device("cpu"))["loss"].item() for x in (b, noisy)]
+    assert masked[0] == masked[1] and plain[0] != plain[1]

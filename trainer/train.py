@@ -162,6 +162,10 @@ TRAIN_SETTINGS: dict[str, Field] = {
     # beyond the paper: K probe arcs per sample that the traversability head learns to score
     # (trainer/dataset.py), so that t_gt = 0 occurs; 0 = the paper's t_gt at the own waypoints only
     "trav_probes": Field("int", default=0, check=_non_negative),
+    # beyond the paper: multiply I_c and I_g by the training coverage mask in training too, as the
+    # navigator and the evaluation do at inference (the head cannot then learn from pixels that
+    # inference blanks: off-path renders colour some outside the mask)
+    "mask_inputs": Field("bool", default=False),
     "workers": Field("int", default=2, check=_non_negative),
     # Intra-op CPU threads: "auto" = default_threads(), resolved before the learning key is formed,
     # so a run records (and is deterministic for) the count it used.  2 threads train 1.9x faster
@@ -330,9 +334,13 @@ def make_dataset(cfg: dict, length: int, split: str = "train", **over) -> ShardD
     return ShardDataset([ShardSource.coerce(s) for s in cfg["shards"]], **kw)
 
 
-def loss_terms(model: Policy, batch: dict, cfg: dict, device) -> dict:
-    """The variant's loss on a batch (on ``device``): a dict with ``loss`` and the logged terms."""
+def loss_terms(model: Policy, batch: dict, cfg: dict, device, input_mask: torch.Tensor | None = None) -> dict:
+    """The variant's loss on a batch (on ``device``): a dict with ``loss`` and the logged terms.
+    ``input_mask`` (h, w) bool: multiplies both images first (``mask_inputs``)."""
     b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    if input_mask is not None:
+        m = input_mask.to(device=device, dtype=b["image_c"].dtype)
+        b["image_c"], b["image_g"] = b["image_c"] * m, b["image_g"] * m
     out = model(**policy_inputs(b))
     w = cfg["weights"]
     if cfg["variant"] == "imitation":
@@ -504,7 +512,7 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     model.train()
     last = {}
     for batch in loader:
-        terms = loss_terms(net, batch, cfg, device)
+        terms = loss_terms(net, batch, cfg, device, extras["input_mask"] if cfg["mask_inputs"] else None)
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         opt.step()
