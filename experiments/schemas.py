@@ -197,6 +197,15 @@ OFFPATH_DEFAULTS = {"lateral": 0.3, "yaw": 0.4, "seed": 0, "probability": 0.5, "
                     "approach_cone": APPROACH_CONE, "approach_reach": APPROACH_REACH}
 
 
+def _metre_range(d: dict, key: str) -> str | None:
+    """None, or what is wrong with ``d[key]`` as a [lo, hi] range in metres (absent: fine)."""
+    r = d.get(key)
+    if r is not None and not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, (int, float)) for x in r)
+                              and 0 <= r[0] <= r[1]):
+        return f"{key} [lo, hi] m with 0 <= lo <= hi, got {r!r}"
+    return None
+
+
 def _offpath_check(d: dict) -> str | None:
     unknown = sorted(set(d) - set(OFFPATH_DEFAULTS))
     if unknown:
@@ -207,16 +216,11 @@ def _offpath_check(d: dict) -> str | None:
             return f"{k} a number >= 0, got {d[k]!r}"
     if "probability" in d and not (isinstance(d["probability"], num) and 0 <= d["probability"] <= 1):
         return f"probability in [0, 1], got {d['probability']!r}"
-    r = d.get("radius_trav_extra")
-    if r is not None and not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, num) for x in r)
-                              and 0 <= r[0] <= r[1]):
-        return f"radius_trav_extra [lo, hi] m with 0 <= lo <= hi, got {r!r}"
+    bad = _metre_range(d, "radius_trav_extra") or _metre_range(d, "approach_gap")
+    if bad:
+        return bad
     if "approach" in d and not (isinstance(d["approach"], num) and 0 <= d["approach"] <= 1):
         return f"approach a share in [0, 1] (frames whose off-path view is a near-contact pose), got {d['approach']!r}"
-    g = d.get("approach_gap")
-    if g is not None and not (isinstance(g, list) and len(g) == 2 and all(isinstance(x, num) for x in g)
-                              and 0 <= g[0] <= g[1]):
-        return f"approach_gap [lo, hi] m with 0 <= lo <= hi, got {g!r}"
     c = d.get("approach_cone", APPROACH_CONE)
     if not (isinstance(c, num) and 0 < c < 1.5708):
         return f"approach_cone a half-angle in (0, pi/2) rad, got {c!r}"

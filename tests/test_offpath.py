@@ -194,3 +194,16 @@ def test_traversability_negatives_rise_with_offsets_and_a_larger_r_s_prime(off_s
     for i in range(20):
         smp = ds[i]
         assert float(smp["radius"]) + 0.1 - 1e-6 <= float(smp["radius_trav"]) <= float(smp["radius"]) + 0.3 + 1e-6
+
+
+@pytest.mark.parametrize("edit,named", [({"approach": 1.5}, "approach a share"),
+                                        ({"approach_gap": [0.5, 0.1]}, "approach_gap [lo, hi]"),
+                                        ({"approach_cone": 2.0}, "approach_cone"),
+                                        ({"approach_reach": 0}, "approach_reach"),
+                                        ({"radius_trav_extra": [1.0, 0.0]}, "radius_trav_extra [lo, hi]")])
+def test_a_bad_offpath_setting_is_named(edit, named):
+    from exaug.experiments.schemas import _offpath_check
+
+    assert named in _offpath_check(edit)
+    assert _offpath_check({"approach": 0.5, "approach_gap": [0.1, 0.3], "approach_cone": 0.8,
+                           "approach_reach": 1.0, "radius_trav_extra": [0.0, 0.5]}) is None
