@@ -24,6 +24,7 @@ import traceback
 import click
 
 from exaug.figures import cpu_model
+from exaug.pipeline.machine import keep_freed_memory
 
 #: part -> "module:function"; the order is the data flow's.
 BENCHES = {
@@ -66,6 +67,7 @@ def machine() -> dict:
 @click.option("--out", default="bench.json", show_default=True)
 @click.option("--only", default="", help="Comma-separated parts to run (default: all).")
 def main(out, only):
+    keep_freed_memory()  # as every exaug command and worker runs: the figures are the pipeline's
     started = time.perf_counter()
     parts = [p for p in BENCHES if not only or p in only.split(",")]
     results: dict = {"machine": machine(), "figures": {}, "tables": {}, "errors": {}}
