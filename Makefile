@@ -95,8 +95,8 @@ bench: setup
 
 # The scale table (README, Scaling out): the data stages of manifests/runs/scale.yaml (2240
 # frames, 3 cameras) on local Ray with 1 and then 2 workers, per-stage cost and bytes per frame,
-# extrapolated to RECON + GS + KITTI; out/scale/scale.md.  About 15 min on 2 cores once the
-# worlds exist (`make paper` makes them; else they are synthesised first).
+# extrapolated to RECON + GS + KITTI dataset by dataset; out/scale/scale.md.  About 5 min on 2
+# quiet cores once the worlds exist (`make paper` makes them; else they are synthesised first).
 # CLUSTER=1: each worker count N on N separate `ray start` nodes of 1 CPU joined by address.
 scale: setup
 	$(EXAUG) scale manifests/runs/scale.yaml --out out/scale$(if $(CLUSTER),-cluster) --workers 1 --workers 2 \
