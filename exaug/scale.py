@@ -142,16 +142,16 @@ def per_dataset(rows: list[dict]) -> dict[str, dict]:
     work), so the corpus is extrapolated dataset by dataset, not at the measured mix."""
     out: dict[str, dict] = {}
     for r in rows:
-        d = out.setdefault(dataset_of(r), {"frames": 0, "stages": {}})
+        d = out.setdefault(dataset_of(r), {"stages": {}})
         f = max(r["frames"], 1)
         d["stages"][_key(r)] = {"frames": r["frames"], "work_ms_per_frame": 1000 * r["partitions_s"] / f,
                                 "finalize_ms_per_frame": 1000 * r["finalize_s"] / f,
                                 "kib_per_frame": r["bytes"] / 1024 / f}
     for d in out.values():
-        st = d["stages"]
-        d["frames"] = st["ingest"]["frames"] if "ingest" in st else max(x["frames"] for x in st.values())
+        stages = d["stages"]
+        d["frames"] = stages["ingest"]["frames"] if "ingest" in stages else max(x["frames"] for x in stages.values())
         for k in ("work_ms_per_frame", "finalize_ms_per_frame", "kib_per_frame"):
-            d[k] = sum(st[k] for st in d["stages"].values())
+            d[k] = sum(x[k] for x in stages.values())
     return out
 
 

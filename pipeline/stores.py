@@ -825,8 +825,8 @@ class ShardStore(ReplayStore):
         clouds/weights    (P,) float32        the appendix's area weights w^g, m^2
         clouds/offsets    (N+1,) int64        frame i's points: [offsets[i], offsets[i+1])
 
-    Optional, with the ``offpath`` attribute {lateral, yaw, seed[, approach, approach_gap]} (the
-    render stage's off-path views, beyond the paper)::
+    Optional, with the ``offpath`` attribute {lateral, yaw, seed[, approach, approach_gap,
+    approach_cone, approach_reach]} (the render stage's off-path views, beyond the paper)::
 
         data/offpath_image (N, h, w, 3) uint8 the view of a robot offset from the recorded pose
         data/offpath_valid (N, h, w)    bool

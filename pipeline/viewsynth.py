@@ -224,15 +224,15 @@ def approach_offsets(frames, offsets: np.ndarray, cloud_points, cloud_offsets, s
     indices ``frames``) with a ``share`` of them replaced by the pose ``g`` ~ U(``gap``) m short of the
     frame's nearest J_geo cloud point within +-``cone`` rad of its heading (planar distance; only
     points farther than ``g`` and at most ``reach`` + ``g``), facing it within +-``yaw``/2: the views
-    of a robot about to touch,
-    or touching, an obstacle, which a
-    recorded (collision-free) drive never contains.  ``cloud_points`` (P, 3) and ``cloud_offsets``
+    of a robot about to touch, or touching, an obstacle, which a recorded (collision-free) drive
+    never contains.  ``cloud_points`` (P, 3) and ``cloud_offsets``
     (n + 1,) hold the frames' clouds in their robot frames (a clouds store's rows for ``frames``,
     offsets relative to the first).  A frame without such a point keeps its lateral offset.
     Drawn from ``(seed, frame)`` (its own stream); scalar libm atan2 and IEEE square roots, so the
     offsets, and the rendered bytes, do not depend on the CPU.  Returns a new (n, 3) array."""
     out = np.array(offsets, np.float64, copy=True)
     lo, hi = (float(g) for g in gap)
+    slope = math.tan(cone)
     for k, f in enumerate(frames):
         rng = np.random.default_rng((int(seed), 0xA99C, int(f)))
         u, ug, uy = rng.uniform(size=3)
@@ -243,7 +243,7 @@ def approach_offsets(frames, offsets: np.ndarray, cloud_points, cloud_offsets, s
         d = np.sqrt(xy[:, 0] * xy[:, 0] + xy[:, 1] * xy[:, 1])
         # within the cone: x > 0 and |y| <= x tan(cone), exact comparisons (no per-point atan2)
         far = np.flatnonzero((d > g) & (d <= g + reach) & (xy[:, 0] > 0)
-                             & (np.abs(xy[:, 1]) <= xy[:, 0] * math.tan(cone)))
+                             & (np.abs(xy[:, 1]) <= xy[:, 0] * slope))
         if not len(far):
             continue
         i = int(far[np.argmin(d[far])])

@@ -103,10 +103,10 @@ class RenderStage(Stage):
     uniform within +-lateral and +-yaw, drawn from (seed, frame) (``viewsynth.offpath_offsets``):
     ``data/offpath_image``, ``data/offpath_valid`` and ``data/offpath`` (N, 3) [0, dy, dyaw], the
     offset of each frame's off-path view.  The trainer's ``offpath`` setting uses them.  With
-    ``approach`` p > 0 (and ``approach_gap`` [lo, hi] m, ``approach_cone`` rad, ``approach_reach`` m) a share p of the frames
-    is rendered instead from a near-contact pose, short of the frame's nearest J_geo cloud point
-    ahead and facing it
-    (``viewsynth.approach_offsets``): [dx, dy, dyaw] of that pose.
+    ``approach`` p > 0 (and ``approach_gap`` [lo, hi] m, ``approach_cone`` rad, ``approach_reach`` m)
+    a share p of the frames is rendered instead from a near-contact pose, short of the frame's
+    nearest J_geo cloud point ahead and facing it (``viewsynth.approach_offsets``): [dx, dy, dyaw]
+    of that pose.
     """
 
     name = "render"

@@ -511,8 +511,11 @@ def _fit(cfg: dict, out: Path, dd, device: torch.device, determinism: dict, prog
     start_step = step
     model.train()
     last = {}
+    # converted once to the images' dtype and device: loss_terms' .to is then a no-op each step
+    input_mask = extras["input_mask"].to(device=device, dtype=torch.uint8) \
+        if cfg["mask_inputs"] and extras["input_mask"] is not None else None
     for batch in loader:
-        terms = loss_terms(net, batch, cfg, device, extras["input_mask"] if cfg["mask_inputs"] else None)
+        terms = loss_terms(net, batch, cfg, device, input_mask)
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         opt.step()
